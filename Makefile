@@ -1,0 +1,33 @@
+# Two entry points (see README Quickstart): `make demo` and `make test`.
+PY ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-fast bench venv clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "make: $(PY) not found (set PY=python3.x, 3.11 or newer)"; exit 2; }
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[test]"
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/epvajax demo --out out
+
+# Whole suite, slow tests included (what CI runs).
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# Default developer loop: everything but the slow marker.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/level_one.py
+
+clean:
+	rm -rf $(VENV) out

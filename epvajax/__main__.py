@@ -1,0 +1,5 @@
+import sys
+
+from epvajax.cli import main
+
+sys.exit(main())

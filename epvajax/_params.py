@@ -1,0 +1,350 @@
+"""The parameter pytree of the EPVA models, with named presets.
+
+All values are SI. The thesis gives no numbers for the hardware, so every value below was
+chosen as a physically plausible figure and then calibrated to the responses the thesis
+describes (Sec. 2.4.2 for ``chapter2``, Tables 5.1-5.3 for ``bench``). The unit and the
+source or reasoning of each value is in :data:`PARAM_INFO` (and in ``docs/MODEL.md``).
+
+Public names of the parameters users fit (stable): ``c_f``, ``cd_in``, ``cd_out``,
+``alpha_p``, ``cd_in_l``, ``cd_out_l``, ``alpha_l``, ``cd_oil_in``, ``cd_oil_out``; the
+level-two ``c_f1``, ``c_f2``, ``c_dwell``, ``dt1``, ``dt2``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+
+# name: (unit, description, source or reasoning). Values live in the presets below.
+PARAM_INFO: dict[str, tuple[str, str, str]] = {
+    # --- ambient and gas
+    "p_atm": ("Pa", "ambient pressure", "ISO 2533 standard atmosphere"),
+    "t_atm": ("K", "ambient and supply temperature", "thesis Sec. 2.3.1: T_in = T_atm = 295 K"),
+    "gas_r": ("J/(kg K)", "gas constant of air", "dry air, 287.05"),
+    "gas_k": ("-", "ratio of specific heats of air", "diatomic ideal gas, 1.4"),
+    # --- solenoids (Eqs. 2.54-2.55), both alike
+    "sol_v": ("V", "driver supply voltage", "12 V automotive driver (thesis: IGBT/MOSFET switch)"),
+    "sol_r": ("ohm", "coil resistance incl. 0.5 ohm sense resistor", "small push-pull solenoid class of the STP2416; gives ~2 A hold"),
+    "sol_r_off": ("ohm", "extra resistance of the flyback clamp while off", "fast-release driver (thesis Sec. 3.4.2); sets the ~0.5 ms release"),
+    "sol_l0": ("H", "coil inductance at the open gap", "tau = L/R ~ 2 ms: electrical part of the 2-3 ms delay (Sec. 2.3.2)"),
+    "sol_a": ("m", "force-law gap constant a of Eq. (2.55)", "calibrated to the 2-3 ms solenoid delay"),
+    "sol_b": ("N/A^2", "force-law gain b of Eq. (2.55)", "calibrated: a few N at ~1.5 A, class of small push-pull solenoids"),
+    "sol_gap0": ("m", "armature gap at rest (= spool travel)", "equal to spool travel"),
+    # --- spool valves (Eq. 2.53), both alike
+    "spool_m": ("kg", "spool plus armature mass", "10 g, small armature and spool"),
+    "spool_c": ("N s/m", "spool friction damping", "near critical with the stop contact; chosen"),
+    "spool_k": ("N/m", "spool return spring rate", "1.5 N/mm, small return spring"),
+    "spool_delta": ("m", "spool spring preload compression", "3 N preload with spool_k"),
+    "spool_travel": ("m", "spool travel x_0 of Eq. (2.53)", "0.8 mm, typical for a small 3/2 spool"),
+    # --- port valves (Eqs. 2.33-2.34, 2.51-2.52)
+    "r1": ("m", "inner (port) radius of the port valves", "4 mm port (Fig 2.4), chosen to charge the chamber in ~1 ms"),
+    "r2": ("m", "outer radius of the port valves", "6 mm, gives the area difference that keeps them shut"),
+    "m_cr": ("kg", "inlet port valve mass", "5 g light poppet"),
+    "c_cr": ("N s/m", "inlet port valve damping", "chosen: well damped, ~0.3 ms motion"),
+    "k_cr": ("N/m", "inlet port valve spring", "0.5 N/mm light return spring"),
+    "w_max": ("m", "inlet port valve travel", "1.5 mm"),
+    "m_cl": ("kg", "outlet port valve mass", "5 g light poppet"),
+    "c_cl": ("N s/m", "outlet port valve damping", "as inlet"),
+    "k_cl": ("N/m", "outlet port valve spring", "as inlet"),
+    "delta_cl": ("m", "outlet port valve spring preload compression", "keeps it seated at rest (0.5 N)"),
+    "z_max": ("m", "outlet port valve travel", "1.5 mm"),
+    # --- actuator chamber (Eqs. 2.1-2.22)
+    "r_p": ("m", "actuator piston radius", "calibrated to the Sec. 2.4.2 lifts"),
+    "v_dead_p": ("m^3", "chamber dead volume at y = 0", "ports and clearance; regularises Eq. (2.20) at y = 0"),
+    "cd_in": ("-", "chamber inlet discharge coefficient C_din", "calibrated; sharp-edged orifice 0.6-0.85"),
+    "cd_out": ("-", "chamber outlet discharge coefficient C_dout", "calibrated"),
+    "alpha_p": ("-", "chamber heat-loss factor alpha_p of Eq. (2.20)", "1 = adiabatic, 1/k = isothermal; calibrated"),
+    "v_dead_l": ("m^3", "outlet-valve control volume at z = 0", "regularises Eq. (2.48) at z = 0"),
+    "cd_in_l": ("-", "outlet-valve volume inlet discharge coefficient C_dinL", "as cd_out"),
+    "cd_out_l": ("-", "outlet-valve volume exhaust discharge coefficient C_doutL", "as cd_out"),
+    "alpha_l": ("-", "outlet-valve volume heat-loss factor alpha_L", "as alpha_p"),
+    # --- piston and valve (Eqs. 2.23-2.24)
+    "mass": ("kg", "moving mass M = M_piston + M_valve + M_spring/3 + M_cap", "~0.1 kg (THESIS-NOTES lead)"),
+    "c_f": ("N s/m", "piston/valve viscous damping C_f", "near critical, cf. bench C_f1 = 55-80 (Sec. 3.3)"),
+    "k_p": ("N/m", "valve spring rate K_p", "10-20 kN/m (THESIS-NOTES lead), calibrated to the rise time"),
+    "delta_p": ("m", "valve spring preload compression delta_p", "calibrated (installed load K_p delta_p)"),
+    "k_seat": ("N/m", "seat contact stiffness (penalty stop)", "stiff enough for < 10 um penetration at the preload"),
+    "c_seat": ("N s/m", "seat contact damping", "about 0.7 of critical for M on k_seat"),
+    # --- hydraulic latch and damper (Eqs. 2.25-2.32)
+    "r_cap": ("m", "radius of the cap on the piston stem (A_cap)", "chosen: latch holds the spring at a few MPa"),
+    "damper_clearance": ("m", "radial clearance cap-passage: A_oil - A_cap = 2 pi r_cap clearance", "sets the seating velocity < 0.5 m/s"),
+    "r_pass": ("m", "oil passage radius r_pass of Eq. (2.31)", "1.5 mm"),
+    "damper_p1": ("m", "damper onset lift p_1 of Eqs. (2.31)-(2.32)", "2 mm; = 2 r_pass makes the printed law continuous"),
+    "rho_oil": ("kg/m^3", "oil density", "mineral oil at 40 C, 870"),
+    "cd_oil_in": ("-", "oil inflow discharge coefficient", "sharp-edged orifice 0.7"),
+    "cd_oil_out": ("-", "oil outflow discharge coefficient", "sharp-edged orifice 0.7"),
+    "oil_c": ("-", "exponent c of the lock law P V^c = const (2.27)", "sets the dwell swing frequency (~1 kHz)"),
+    "oil_h0": ("m", "trapped oil column length at y = 0 (dead volume / A_cap)", "regularises (2.28) at y = 0; passages"),
+    "p_vapour": ("Pa", "oil cavitation pressure (absolute)", "lower clamp of the oil pressure, ~2 kPa"),
+    # --- level-two model (Ch. 3)
+    "c_f1": ("N s/m", "level-two opening damping C_f1", "thesis Sec. 3.3.2 simulation plant: 80"),
+    "c_f2": ("N s/m", "level-two closing damping C_f2", "thesis Sec. 3.3.2 simulation plant: 85"),
+    "c_dwell": ("N s/m", "level-two dwell damping C_dwell", "chosen: as c_f"),
+    "dt1": ("s", "solenoid 1 total delay Delta t_1", "thesis: 2-3 ms; from the level-one solenoid"),
+    "dt2": ("s", "solenoid 2 total delay Delta t_2", "thesis: Delta t_1 > Delta t_2"),
+    # --- exhaust valve (Ch. 4)
+    "r_valve": ("m", "poppet valve head radius", "intake 34 mm, exhaust 37.5 mm head (Ford 5.4 L 3V)"),
+}
+
+PUBLIC_FIT_NAMES = (
+    "c_f",
+    "cd_in",
+    "cd_out",
+    "alpha_p",
+    "cd_in_l",
+    "cd_out_l",
+    "alpha_l",
+    "cd_oil_in",
+    "cd_oil_out",
+)
+
+
+class Params(eqx.Module):
+    """All parameters of the level-one and level-two models (SI units; see ``PARAM_INFO``).
+
+    Every field is a float64 scalar array, so any of them can be differentiated, vmapped
+    or fitted. Build with :func:`default_params`, change with :func:`replace_params`.
+    """
+
+    p_atm: jnp.ndarray
+    t_atm: jnp.ndarray
+    gas_r: jnp.ndarray
+    gas_k: jnp.ndarray
+    sol_v: jnp.ndarray
+    sol_r: jnp.ndarray
+    sol_r_off: jnp.ndarray
+    sol_l0: jnp.ndarray
+    sol_a: jnp.ndarray
+    sol_b: jnp.ndarray
+    sol_gap0: jnp.ndarray
+    spool_m: jnp.ndarray
+    spool_c: jnp.ndarray
+    spool_k: jnp.ndarray
+    spool_delta: jnp.ndarray
+    spool_travel: jnp.ndarray
+    r1: jnp.ndarray
+    r2: jnp.ndarray
+    m_cr: jnp.ndarray
+    c_cr: jnp.ndarray
+    k_cr: jnp.ndarray
+    w_max: jnp.ndarray
+    m_cl: jnp.ndarray
+    c_cl: jnp.ndarray
+    k_cl: jnp.ndarray
+    delta_cl: jnp.ndarray
+    z_max: jnp.ndarray
+    r_p: jnp.ndarray
+    v_dead_p: jnp.ndarray
+    cd_in: jnp.ndarray
+    cd_out: jnp.ndarray
+    alpha_p: jnp.ndarray
+    v_dead_l: jnp.ndarray
+    cd_in_l: jnp.ndarray
+    cd_out_l: jnp.ndarray
+    alpha_l: jnp.ndarray
+    mass: jnp.ndarray
+    c_f: jnp.ndarray
+    k_p: jnp.ndarray
+    delta_p: jnp.ndarray
+    k_seat: jnp.ndarray
+    c_seat: jnp.ndarray
+    r_cap: jnp.ndarray
+    damper_clearance: jnp.ndarray
+    r_pass: jnp.ndarray
+    damper_p1: jnp.ndarray
+    rho_oil: jnp.ndarray
+    cd_oil_in: jnp.ndarray
+    cd_oil_out: jnp.ndarray
+    oil_c: jnp.ndarray
+    oil_h0: jnp.ndarray
+    p_vapour: jnp.ndarray
+    c_f1: jnp.ndarray
+    c_f2: jnp.ndarray
+    c_dwell: jnp.ndarray
+    dt1: jnp.ndarray
+    dt2: jnp.ndarray
+    r_valve: jnp.ndarray
+
+    # ---- derived geometry (Eqs. 2.23, 2.31, 2.33, 2.51)
+    @property
+    def a_cap(self):
+        """Area of the stem cap the oil acts on, m^2 (A_cap)."""
+        return jnp.pi * self.r_cap**2
+
+    @property
+    def a_p(self):
+        """Piston area A_p = pi r_p^2 - pi r_oil^2, m^2 (Eq. 2.23)."""
+        r_oil = self.r_cap + self.damper_clearance
+        return jnp.pi * (self.r_p**2 - r_oil**2)
+
+    @property
+    def a_leak(self):
+        """Annular clearance A_oil - A_cap, m^2 (Eq. 2.31)."""
+        r_oil = self.r_cap + self.damper_clearance
+        return jnp.pi * (r_oil**2 - self.r_cap**2)
+
+    @property
+    def preload(self):
+        """Installed spring load K_p delta_p, N."""
+        return self.k_p * self.delta_p
+
+
+PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Params))
+assert set(PARAM_NAMES) == set(PARAM_INFO), set(PARAM_NAMES) ^ set(PARAM_INFO)
+
+
+def _chapter2() -> dict[str, float]:
+    """The 4-valve head of chapter 2 (Sec. 2.4), calibrated to the responses of Sec. 2.4.2."""
+    return dict(
+        p_atm=101325.0,
+        t_atm=295.0,
+        gas_r=287.05,
+        gas_k=1.4,
+        sol_v=12.0,
+        sol_r=5.0,
+        sol_r_off=20.0,
+        sol_l0=0.011,
+        sol_a=0.5e-3,
+        sol_b=5.4,
+        sol_gap0=0.8e-3,
+        spool_m=0.010,
+        spool_c=4.0,
+        spool_k=1500.0,
+        spool_delta=2.0e-3,
+        spool_travel=0.8e-3,
+        r1=4.0e-3,
+        r2=6.0e-3,
+        m_cr=0.005,
+        c_cr=5.0,
+        k_cr=500.0,
+        w_max=1.5e-3,
+        m_cl=0.005,
+        c_cl=5.0,
+        k_cl=500.0,
+        delta_cl=1.0e-3,
+        z_max=1.5e-3,
+        r_p=15.0e-3,
+        v_dead_p=1.0e-6,
+        cd_in=0.8,
+        cd_out=0.8,
+        alpha_p=0.9,
+        v_dead_l=0.5e-6,
+        cd_in_l=0.8,
+        cd_out_l=0.8,
+        alpha_l=0.9,
+        mass=0.1,
+        c_f=60.0,
+        k_p=20000.0,
+        delta_p=5.0e-3,
+        k_seat=2.0e7,
+        c_seat=2000.0,
+        r_cap=5.0e-3,
+        damper_clearance=20e-6,
+        r_pass=1.5e-3,
+        damper_p1=2.0e-3,
+        rho_oil=870.0,
+        cd_oil_in=0.7,
+        cd_oil_out=0.7,
+        oil_c=400.0,
+        oil_h0=20e-3,
+        p_vapour=2000.0,
+        c_f1=80.0,
+        c_f2=85.0,
+        c_dwell=60.0,
+        dt1=2.5e-3,
+        dt2=2.0e-3,
+        r_valve=17.0e-3,
+    )
+
+
+def _bench() -> dict[str, float]:
+    """The 3-valve head of chapters 3-5 (80 psi air, 90 psi oil), Tables 5.1 and 5.3."""
+    v = _chapter2()
+    v.update(r_valve=17.0e-3)
+    return v
+
+
+def _exhaust() -> dict[str, float]:
+    """The exhaust valve of chapter 4 (120 psi supply, back pressure on a 37.5 mm head)."""
+    v = _bench()
+    v.update(r_valve=18.75e-3)
+    return v
+
+
+PRESETS = {"chapter2": _chapter2, "bench": _bench, "exhaust": _exhaust}
+
+
+def _as_params(values: dict[str, float]) -> Params:
+    return Params(**{k: jnp.asarray(float(v), dtype=jnp.float64) for k, v in values.items()})
+
+
+def default_params(preset: str = "chapter2") -> Params:
+    """The default parameters of a named preset.
+
+    **Arguments:**
+
+    - `preset`: ``"chapter2"`` (the 4-valve head of chapter 2, the default), ``"bench"``
+      (the 3-valve head of chapters 3-5) or ``"exhaust"`` (chapter 4).
+
+    **Returns:** a :class:`Params` pytree of float64 scalars.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
+    return _as_params(PRESETS[preset]())
+
+
+def _check_name(name: str) -> None:
+    if name not in PARAM_INFO:
+        raise ValueError(
+            f"unknown parameter {name!r}; valid names: {', '.join(sorted(PARAM_NAMES))}"
+        )
+
+
+def replace_params(params: Params, **values) -> Params:
+    """A copy of ``params`` with the named fields replaced (values in SI units).
+
+    Values may be Python floats or JAX arrays (so this works under ``jax.grad``).
+    An unknown name raises ``ValueError`` listing the valid names.
+    """
+    for name in values:
+        _check_name(name)
+    names = list(values)
+    return eqx.tree_at(
+        lambda p: [getattr(p, n) for n in names],
+        params,
+        [jnp.asarray(values[n], dtype=jnp.float64) for n in names],
+    )
+
+
+def get_param(params: Params, name: str):
+    """The value of the named parameter (SI units)."""
+    _check_name(name)
+    return getattr(params, name)
+
+
+def params_to_dict(params: Params) -> dict[str, float]:
+    """Plain-float dict of all parameters (for JSON output)."""
+    return {n: float(getattr(params, n)) for n in PARAM_NAMES}
+
+
+def params_from_dict(values: dict, base: Params | None = None, where: str = "parameters") -> Params:
+    """Parameters from a dict of name -> SI value, on top of ``base`` (default chapter2).
+
+    Unknown names or non-finite values raise ``ValueError`` naming them and ``where``.
+    """
+    base = default_params() if base is None else base
+    clean = {}
+    for k, v in values.items():
+        if k not in PARAM_INFO:
+            raise ValueError(f"{where}: unknown parameter {k!r}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: parameter {k!r} is not a number: {v!r}") from None
+        if not math.isfinite(f):
+            raise ValueError(f"{where}: parameter {k!r} is not finite: {v!r}")
+        clean[k] = f
+    return replace_params(base, **clean) if clean else base

@@ -1,0 +1,55 @@
+"""Command-line interface: a thin layer over the public API.
+
+Each subcommand lives in its own module ``epvajax/cli/_<name>.py`` defining
+``add_parser(subparsers)`` (which sets ``func`` on its parser). Errors of the user's
+making (:class:`epvajax.EpvaError`, ``ValueError``, ``OSError``) are printed as one line
+and exit with status 2; nothing prints a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Subcommand modules, in the order they appear in --help.
+_COMMANDS = ("_demo", "_simulate", "_matrix", "_synth", "_fit", "_control", "_identify", "_sweep")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="epvajax",
+        description="Differentiable simulator of electro-pneumatic valve actuators (EPVA).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _COMMANDS:
+        try:
+            mod = importlib.import_module(f"epvajax.cli.{name}")
+        except ModuleNotFoundError as e:  # a subcommand not built yet
+            if e.name == f"epvajax.cli.{name}":
+                continue
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print("epvajax: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as e:  # EpvaError is a ValueError
+        msg = str(e).strip().splitlines()
+        print(f"epvajax: error: {msg[0] if msg else type(e).__name__}", file=sys.stderr)
+        return 2
+    return 0 if rc is None else int(rc)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
