@@ -82,11 +82,11 @@ class OperatingPoint:
     def drive(self) -> Drive:
         """This point in SI units, as a :class:`Drive` pytree."""
         return Drive(
-            supply=jnp.asarray(P_ATM + self.supply_psi * PSI),
-            oil=jnp.asarray(P_ATM + self.oil_psi_effective * PSI),
-            period=jnp.asarray(self.period_ms * MS),
-            on_time=jnp.asarray(self.on_ms * MS),
-            lag=jnp.asarray(self.lag_ms * MS),
+            supply=_f64(P_ATM + self.supply_psi * PSI),
+            oil=_f64(P_ATM + self.oil_psi_effective * PSI),
+            period=_f64(self.period_ms * MS),
+            on_time=_f64(self.on_ms * MS),
+            lag=_f64(self.lag_ms * MS),
         )
 
     def as_dict(self) -> dict:
@@ -97,6 +97,10 @@ class OperatingPoint:
             lag_ms=self.lag_ms,
             oil_psi=self.oil_psi_effective,
         )
+
+
+def _f64(x):
+    return jnp.asarray(float(x), dtype=jnp.float64)
 
 
 def _check_number(name, value):
