@@ -25,3 +25,22 @@ from ._params import params_to_dict as params_to_dict  # noqa: E402
 from ._params import replace_params as replace_params  # noqa: E402
 
 __version__ = "0.1.0"
+
+# --- level-one model (chapter 2)
+from . import _metrics as metrics  # noqa: E402
+from ._export import ExportedODE as ExportedODE  # noqa: E402
+from ._export import export_ode as export_ode  # noqa: E402
+from ._export import solve_ivp_restarting as solve_ivp_restarting  # noqa: E402
+from ._level_one import LIFT_INDEX as LIFT_INDEX  # noqa: E402
+from ._level_one import N_STATES as N_STATES  # noqa: E402
+from ._level_one import STATE_NAMES as STATE_NAMES  # noqa: E402
+from ._level_one import VELOCITY_INDEX as VELOCITY_INDEX  # noqa: E402
+from ._level_one import level_one_derivatives as level_one_derivatives  # noqa: E402
+from ._level_one import rest_state as rest_state  # noqa: E402
+from ._metrics import Metrics as Metrics  # noqa: E402
+from ._simulate import Trace as Trace  # noqa: E402
+from ._simulate import check_trace as check_trace  # noqa: E402
+from ._simulate import simulate as simulate  # noqa: E402
+from ._simulate import simulate_cycle as simulate_cycle  # noqa: E402
+from ._simulate import simulate_matrix as simulate_matrix  # noqa: E402
+from ._simulate import thesis_matrix as thesis_matrix  # noqa: E402

@@ -1,0 +1,313 @@
+"""Integrating the level-one model with diffrax: single points, cycles and matrices.
+
+Solver: explicit Tsit5 with a PID step-size controller on the state scaled by
+``STATE_SCALE`` (one relative and absolute tolerance for every component), and the solenoid
+edges handed to the controller as jump times so that no step straddles a discontinuity.
+Chosen by measurement (``benchmarks/level_one.py``; README table).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._errors import EpvaError
+from ._level_one import (
+    I1,
+    I2,
+    LIFT_INDEX,
+    M_IN,
+    P_L,
+    P_P,
+    STATE_SCALE,
+    VELOCITY_INDEX,
+    W,
+    X1,
+    X2,
+    Z,
+    level_one_derivatives,
+    observe,
+    rest_state,
+)
+from ._operating import Drive, OperatingPoint, stack_drives
+from ._params import Params
+from ._units import BENCH_DT
+
+#: Default tolerances on the scaled state (see the work-precision table in the README).
+RTOL = 1e-6
+ATOL = 1e-6
+#: Step budget of one 100 ms cycle is far below this; it sizes reverse-mode memory.
+MAX_STEPS = 16384
+
+_SCALE = jnp.asarray(STATE_SCALE)
+
+
+class Trace(eqx.Module):
+    """A simulated (or measured) lift trace and the states beside it. Time axis last.
+
+    Fields (SI): ``t`` s; ``lift`` m; ``velocity`` m/s; ``chamber_pressure`` and
+    ``oil_pressure`` and ``outlet_pressure`` Pa absolute; ``inlet_valve`` and
+    ``outlet_valve`` m; ``spool1``, ``spool2`` m; ``sol1_current``, ``sol2_current`` A;
+    ``sol1_cmd``, ``sol2_cmd`` 0/1; ``air_mass_in`` kg (cumulative from the start);
+    ``result`` int (0 = the solve succeeded; see ``diffrax.RESULTS``).
+    """
+
+    t: jnp.ndarray
+    lift: jnp.ndarray
+    velocity: jnp.ndarray
+    chamber_pressure: jnp.ndarray
+    oil_pressure: jnp.ndarray
+    outlet_pressure: jnp.ndarray
+    inlet_valve: jnp.ndarray
+    outlet_valve: jnp.ndarray
+    spool1: jnp.ndarray
+    spool2: jnp.ndarray
+    sol1_current: jnp.ndarray
+    sol2_current: jnp.ndarray
+    sol1_cmd: jnp.ndarray
+    sol2_cmd: jnp.ndarray
+    air_mass_in: jnp.ndarray
+    result: jnp.ndarray
+
+
+def _vector_field_scaled(t, u, args):
+    params, drive = args
+    return level_one_derivatives(t, u * _SCALE, params, drive) / _SCALE
+
+
+def _adjoint(adjoint):
+    if adjoint is None or adjoint == "reverse":
+        return diffrax.RecursiveCheckpointAdjoint()
+    if adjoint == "forward":
+        return diffrax.ForwardMode()
+    if isinstance(adjoint, diffrax.AbstractAdjoint):
+        return adjoint
+    raise EpvaError(f"adjoint must be 'reverse', 'forward' or a diffrax adjoint, got {adjoint!r}")
+
+
+def _edges(drive: Drive, cycles: int):
+    """Solenoid edge times over ``cycles`` periods (the jump times), shape (4 * cycles,)."""
+    k = jnp.arange(cycles, dtype=jnp.float64)[:, None] * drive.period
+    per = jnp.stack([drive.lag, drive.on_time, drive.lag + drive.on_time, drive.period])
+    return (k + per[None, :]).reshape(-1)
+
+
+def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps):
+    """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1."""
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jump_ts
+    )
+    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_vector_field_scaled),
+        diffrax.Tsit5(),
+        t0,
+        t1,
+        dt0=1e-6,
+        y0=y0 / _SCALE,
+        args=(params, drive),
+        saveat=saveat,
+        stepsize_controller=controller,
+        adjoint=_adjoint(adjoint),
+        max_steps=max_steps,
+        throw=False,
+    )
+    ys, yend = sol.ys
+    return ys * _SCALE, yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
+
+
+def _trace_from_states(ts, ys, params, drive, result, valid=None):
+    obs = jax.vmap(lambda t, y: observe(t, y, params, drive))(ts, ys)
+    fields = dict(
+        t=ts,
+        lift=ys[:, LIFT_INDEX],
+        velocity=ys[:, VELOCITY_INDEX],
+        chamber_pressure=ys[:, P_P],
+        oil_pressure=obs["p_oil"],
+        outlet_pressure=ys[:, P_L],
+        inlet_valve=ys[:, W],
+        outlet_valve=ys[:, Z],
+        spool1=ys[:, X1],
+        spool2=ys[:, X2],
+        sol1_current=ys[:, I1],
+        sol2_current=ys[:, I2],
+        sol1_cmd=obs["c1"],
+        sol2_cmd=obs["c2"],
+        air_mass_in=ys[:, M_IN],
+    )
+    if valid is not None:
+        fields = {
+            k: (v if k == "t" else jnp.where(valid, v, jnp.nan)) for k, v in fields.items()
+        }
+    return Trace(**fields, result=jnp.asarray(result))
+
+
+def _sample_count(duration: float, dt: float) -> int:
+    return int(np.floor(duration / dt + 1e-9))
+
+
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
+def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+    t1 = cycles * drive.period
+    grid = jnp.arange(n_samples, dtype=jnp.float64) * dt
+    valid = grid < t1
+    ts = jnp.minimum(grid, t1)
+    ys, yend, result, nsteps = _solve(
+        params, drive, y0, 0.0, t1, ts, _edges(drive, cycles), adjoint, rtol, atol, max_steps
+    )
+    return _trace_from_states(grid, ys, params, drive, result, valid), yend, nsteps
+
+
+def _as_drive(op) -> Drive:
+    if isinstance(op, OperatingPoint):
+        return op.drive()
+    if isinstance(op, Drive):
+        return op
+    raise EpvaError(f"op must be an OperatingPoint or a Drive, got {type(op).__name__}")
+
+
+def _check_cycles(cycles):
+    if isinstance(cycles, bool) or not isinstance(cycles, (int, np.integer)) or cycles < 1:
+        raise EpvaError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    return int(cycles)
+
+
+def simulate(
+    params: Params,
+    op,
+    cycles: int = 1,
+    *,
+    dt: float = BENCH_DT,
+    adjoint=None,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+    y0=None,
+    max_steps: int = MAX_STEPS,
+) -> Trace:
+    """Simulate the level-one model at one operating point over whole solenoid periods.
+
+    **Arguments:**
+
+    - `params`: :class:`epvajax.Params` (differentiable: every leaf may be traced).
+    - `op`: an :class:`epvajax.OperatingPoint` or an SI :class:`epvajax.Drive`.
+    - `cycles`: number of solenoid periods, starting from rest (or from `y0`).
+    - `dt`: sample period of the returned trace, s (default the bench's 40 us).
+    - `adjoint`: ``"reverse"`` (default; diffrax's checkpointed adjoint, for ``jax.grad``)
+      or ``"forward"`` (``diffrax.ForwardMode``, for ``jax.jacfwd``).
+    - `rtol`, `atol`: tolerances on the scaled state.
+    - `y0`: initial state (default :func:`epvajax.rest_state`).
+
+    **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
+
+    A solver failure does not raise inside the solve; ``trace.result`` is nonzero. Use
+    :func:`check_trace` to turn it into an error naming the point.
+    """
+    cycles = _check_cycles(cycles)
+    drive = _as_drive(op)
+    try:
+        duration = cycles * float(drive.period)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        raise EpvaError(
+            "simulate needs a concrete period to size its output; under jit or vmap use "
+            "simulate_cycle with an explicit n_samples"
+        ) from None
+    n = _sample_count(duration, dt)
+    y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
+    trace, _, _ = _simulate_drive(
+        params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps
+    )
+    return trace
+
+
+def simulate_cycle(
+    params: Params,
+    drive: Drive,
+    y0,
+    n_samples: int,
+    dt: float = BENCH_DT,
+    *,
+    adjoint=None,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+    max_steps: int = MAX_STEPS,
+):
+    """One solenoid period from state ``y0``: jittable, vmappable and scannable.
+
+    Time inside the cycle starts at 0 (solenoid 1 switches on at t = 0). ``n_samples`` is
+    static; samples at or past the drive's period are NaN. Returns ``(trace, y_end)``
+    with ``y_end`` the state at the end of the period (feed it to the next cycle).
+    """
+    trace, yend, _ = _simulate_drive(
+        params, drive, jnp.asarray(y0), 1, int(n_samples), dt, adjoint, rtol, atol, max_steps
+    )
+    return trace, yend
+
+
+def simulate_matrix(
+    params: Params,
+    ops,
+    cycles: int = 1,
+    *,
+    dt: float = BENCH_DT,
+    adjoint=None,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+    max_steps: int = MAX_STEPS,
+) -> Trace:
+    """Simulate many operating points in one jitted, vmapped call.
+
+    Every point is sampled on a common grid (``dt``) over the longest ``cycles * period``;
+    samples past a point's own end are NaN. Returns a :class:`Trace` whose fields have a
+    leading points axis (``lift`` of shape (points, samples)).
+    """
+    cycles = _check_cycles(cycles)
+    ops = list(ops)
+    if not ops:
+        raise EpvaError("simulate_matrix needs at least one operating point")
+    drives = stack_drives([_as_drive(o) for o in ops])
+    n = _sample_count(cycles * float(jnp.max(drives.period)), dt)
+    return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
+def _simulate_drives(params, drives, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+    def one(drive):
+        y0 = rest_state(params, drive)
+        trace, _, _ = _simulate_drive.__wrapped__(
+            params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
+        )
+        return trace
+
+    return jax.vmap(one)(drives)
+
+
+def thesis_matrix() -> list[OperatingPoint]:
+    """The 18 operating points of Tables 2.1-2.2 (chapter 2, 4-valve head).
+
+    30 psi: 100, 40 and 24 ms periods at 30 % duty; 40 psi: the same periods at 30 % and
+    25 % duty; each with 3 ms and 5 ms between the solenoids.
+    """
+    pts = []
+    for supply, duties in ((30.0, (0.30,)), (40.0, (0.30, 0.25))):
+        for duty in duties:
+            for period in (100.0, 40.0, 24.0):
+                for lag in (3.0, 5.0):
+                    pts.append(OperatingPoint(supply, period, duty, lag))
+    # Order as the thesis's figures: 30 psi (2.12-2.14), 40 psi 30 % (2.15-2.17), 25 % (2.18-2.20)
+    return pts
+
+
+def check_trace(trace: Trace, label: str = "") -> Trace:
+    """Raise :class:`EpvaError` naming the point if the solve behind ``trace`` failed."""
+    res = np.atleast_1d(np.asarray(trace.result))
+    bad = np.nonzero(res != 0)[0]
+    if bad.size:
+        where = f" at {label}" if label else ""
+        msg = diffrax.RESULTS[int(res[bad[0]])] if hasattr(diffrax.RESULTS, "__getitem__") else ""
+        raise EpvaError(f"the level-one solve failed{where} (diffrax result {int(res[bad[0]])}{': ' + str(msg) if msg else ''})")
+    return trace

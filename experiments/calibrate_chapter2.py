@@ -1,0 +1,121 @@
+"""Calibrate the level-one defaults to the responses described in thesis Sec. 2.4.2.
+
+The thesis gives no hardware numbers; its figures are missing from the text, but the text
+describes the responses (peak lift and rising time at 30 psi; peak lift and the 4-6 ms
+range of rise times at 40 psi). This script fits a handful of the least-known parameters
+(piston radius, spring rate and preload, damping, inlet discharge coefficient, the
+solenoid clamp that sets the release delay) to those descriptions by least squares
+(SciPy, finite differences over the vmapped 18-point matrix), starting from the values in
+the preset, and prints the result with the achieved responses. The values it printed are
+the ones written into ``epvajax/_params.py`` (``chapter2`` preset) or, with ``--preset
+bench``, the bench preset's fit to Tables 5.1 and 5.3.
+
+Run: ``.venv/bin/python experiments/calibrate_chapter2.py [--preset chapter2|bench]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import least_squares
+
+import epvajax as e
+from epvajax._metrics import trace_metrics
+from epvajax._simulate import simulate_matrix, thesis_matrix
+
+FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off")
+
+# (supply psi, period ms, duty, lag ms) -> (peak mm, rise ms or None), Sec. 2.4.2.
+CH2_TARGETS = {
+    (30.0, 100.0, 0.30, 5.0): (6.0, 6.0),
+    (30.0, 100.0, 0.30, 3.0): (3.8, 5.0),
+    (30.0, 40.0, 0.30, 5.0): (6.0, 6.0),
+    (30.0, 40.0, 0.30, 3.0): (4.0, 5.0),
+    (30.0, 24.0, 0.30, 5.0): (5.0, 6.0),
+    (30.0, 24.0, 0.30, 3.0): (4.0, 5.0),
+}
+for _duty in (0.30, 0.25):
+    for _per in (100.0, 40.0):
+        CH2_TARGETS[(40.0, _per, _duty, 5.0)] = (8.0, None)
+        CH2_TARGETS[(40.0, _per, _duty, 3.0)] = (6.0, None)
+
+# Bench (Tables 5.1, 5.3): 80 psi air, 90 psi oil, 100 ms, 25 % duty: 5 ms lag -> ~9 mm
+# (Table 5.1 means 8.8-9.7 mm), 3.4 ms lag -> ~3.2 mm (Table 5.3 means 2.7-3.5 mm); at
+# 5000 rpm (24 ms, 25 %), 5 ms lag -> ~9 mm without holding (Table 5.2 means 8.6-9.1 mm).
+BENCH_TARGETS = {
+    (80.0, 100.0, 0.25, 5.0, 90.0): (9.0, None),
+    (80.0, 100.0, 0.25, 3.4, 90.0): (3.2, None),
+    (80.0, 24.0, 0.25, 5.0, 90.0): (8.9, None),
+}
+
+
+def _ops(targets):
+    return [e.OperatingPoint(*k) for k in targets]
+
+
+def responses(params, ops):
+    tr = simulate_matrix(params, ops)
+    m = trace_metrics(tr)
+    return (
+        np.asarray(m.peak_lift) * 1e3,
+        np.asarray(m.rise_time) * 1e3,
+        np.asarray(m.seating_velocity),
+        np.asarray(tr.result),
+    )
+
+
+def residuals(logx, base, ops, targets, free):
+    vals = dict(zip(free, np.exp(logx)))
+    params = e.replace_params(base, **vals)
+    peak, rise, _, res = responses(params, ops)
+    r = []
+    for (pk_t, rise_t), pk, rs, ok in zip(targets.values(), peak, rise, res):
+        bad = ok != 0 or not np.isfinite(pk)
+        r.append(10.0 if bad else (pk - pk_t) / pk_t / 0.05)  # 5 % lift ~ one unit
+        if rise_t is not None:
+            r.append(10.0 if bad or not np.isfinite(rs) else (rs - rise_t) / 0.5)  # 0.5 ms
+        elif len(targets) > 3:  # 40 psi: rise time within 4-6 ms
+            rs = 5.0 if not np.isfinite(rs) else rs
+            r.append(max(0.0, abs(rs - 5.0) - 1.0) / 0.5)
+    return np.array(r)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="chapter2", choices=["chapter2", "bench"])
+    ap.add_argument("--max-nfev", type=int, default=60)
+    args = ap.parse_args()
+    base = e.default_params(args.preset)
+    targets = CH2_TARGETS if args.preset == "chapter2" else BENCH_TARGETS
+    free = FREE if args.preset == "chapter2" else ("r_p", "delta_p", "k_p", "c_f")
+    ops = _ops(targets)
+    x0 = np.log([float(getattr(base, n)) for n in free])
+    t0 = time.time()
+    sol = least_squares(
+        residuals, x0, args=(base, ops, targets, free), diff_step=1e-3, max_nfev=args.max_nfev,
+        bounds=(x0 - 1.5, x0 + 1.5),
+    )
+    print(f"least_squares: {sol.nfev} evaluations, cost {sol.cost:.4g}, {time.time() - t0:.0f} s")
+    vals = dict(zip(free, np.exp(sol.x)))
+    for n, v in vals.items():
+        print(f"  {n} = {v:.6g} {e.PARAM_INFO[n][0]}")
+    params = e.replace_params(base, **vals)
+    all_ops = thesis_matrix() if args.preset == "chapter2" else ops
+    peak, rise, vseat, _ = responses(params, all_ops)
+    tgt = {k[:4]: v for k, v in targets.items()}
+    for op, pk, rs, vs in zip(all_ops, peak, rise, vseat):
+        key = (op.supply_psi, op.period_ms, op.duty, op.lag_ms)
+        t = tgt.get(key, (None, None))
+        print(
+            f"  {op.supply_psi:4.0f} psi {op.period_ms:5.0f} ms {op.duty:4.2f} lag {op.lag_ms:3.1f}:"
+            f" peak {pk:5.2f} mm (thesis {t[0]}), rise {rs:4.2f} ms (thesis {t[1]}),"
+            f" seat {vs:4.2f} m/s"
+        )
+    _ = jnp  # keep jax imported first for x64
+
+
+if __name__ == "__main__":
+    main()
