@@ -1,0 +1,98 @@
+"""``epvajax sweep GRID.toml``: solve an operating-matrix grid, write one CSV row per point."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sweep",
+        help="solve a grid of operating points (TOML) in vmapped chunks; CSV of metrics",
+        description=(
+            "Solve every point of GRID.toml (a product of axes, explicit points and "
+            "parameter variations; format in docs/SWEEP.md) in jitted, vmapped chunks and "
+            "write one CSV row per point with its inputs, metrics and solver status. "
+            "Interrupted sweeps resume from the chunks already written."
+        ),
+    )
+    p.add_argument("grid", metavar="GRID.toml", help="the grid (TOML)")
+    p.add_argument(
+        "--out",
+        metavar="CSV",
+        help="results CSV (default: the grid's name with .csv, in the current directory)",
+    )
+    p.add_argument("--plot", metavar="FILE", help="write lift and timing maps (PNG, PDF, SVG)")
+    p.add_argument(
+        "--devices", type=int, default=1, metavar="N",
+        help="shard each chunk over N local devices (CPU: needs "
+        "XLA_FLAGS=--xla_force_host_platform_device_count=N)",
+    )
+    p.add_argument("--chunk-size", type=int, metavar="K",
+                   help="points per vmapped solve (default: the grid's, else chosen for memory)")
+    p.add_argument("--restart", action="store_true",
+                   help="discard results already written to --out and start again")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    mh = p.add_argument_group("multi-host (jax.distributed; see docs/SWEEP.md)")
+    mh.add_argument("--coordinator", metavar="HOST:PORT",
+                    help="coordinator address of jax.distributed.initialize")
+    mh.add_argument("--num-processes", type=int, metavar="P")
+    mh.add_argument("--process-id", type=int, metavar="I")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .._errors import EpvaError
+
+    dist = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in dist):
+        if any(v is None for v in dist):
+            raise EpvaError("--coordinator, --num-processes and --process-id go together")
+        from .._sweep import initialize_distributed
+
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+
+    from .._sweep import load_grid, plot_sweep, sweep
+
+    grid = load_grid(args.grid)
+    out = args.out or os.path.splitext(os.path.basename(args.grid))[0] + ".csv"
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise EpvaError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    res = sweep(
+        None,
+        grid,
+        out=out,
+        chunk_size=args.chunk_size,
+        n_devices=args.devices,
+        progress=False if args.no_progress else None,
+        restart=args.restart,
+    )
+    import jax
+
+    if jax.process_index() != 0:
+        return 0
+    plot = None
+    if args.plot:
+        plot = plot_sweep(res, args.plot)
+    summary = res.summary()
+    summary["plot"] = plot
+    if args.json:
+        json.dump(summary, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        pps = summary["points_per_s"]
+        rate = f", {pps:g} points/s" if pps else ""
+        print(
+            f"sweep: {summary['points']} points ({summary['ok']} ok, {summary['failed']} "
+            f"failed, {summary['invalid']} invalid) -> {out}; chunks of {res.chunk_size} on "
+            f"{res.n_devices} device(s), {res.chunks_run} solved, {res.chunks_resumed} "
+            f"resumed{rate}, compile {res.compile_s:.1f} s"
+        )
+        for f in summary["first_failures"][:5]:
+            print(f"  point {f['point']}: {f['status']}: {f['reason']}")
+        if plot:
+            print(f"plot: {plot}")
+    return 0

@@ -1,0 +1,116 @@
+"""A stand-in model for testing the sweep machinery, and its check against the exact solution.
+
+The stand-in is a damped oscillator M x'' + C_f x' + K_p x = F(t), F = (P_supply - P_atm)
+A_p while solenoid 1 is on (t < on_time), solved with diffrax Tsit5 (``throw=False``). It
+is small enough to compile in a second, yet like the real model it is an adaptive solve
+under vmap whose step count depends on the parameters: a very stiff spring exhausts
+``max_steps`` (a ``diffrax`` failure reported per member), and ``mass <= 0`` raises through
+``eqx.error_if`` (a failure of the whole vmapped chunk).
+
+Imported by the other sweep tests and their subprocess scripts (``tests/`` on sys.path).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import epvajax
+from epvajax._sweep import SweepModel
+
+MAX_STEPS = 2048
+N_SAMPLES_MAX = 4096
+
+
+def _force(t, params, drive):
+    area = jnp.pi * params.r_p**2
+    return jnp.where(t < drive.on_time, (drive.supply - params.p_atm) * area, 0.0)
+
+
+@functools.lru_cache(maxsize=None)
+def oscillator_point_fn(cycles: int, dt: float, max_period: float):
+    n = min(N_SAMPLES_MAX, int(np.floor(cycles * max_period / dt + 1e-9)))
+
+    def point(params, drive):
+        m = eqx.error_if(params.mass, params.mass <= 0, "mass must be > 0")
+
+        def f(t, y, args):
+            x, v = y[0], y[1]
+            a = (_force(t, params, drive) - params.c_f * v - params.k_p * x) / m
+            return jnp.stack([v, a])
+
+        t1 = drive.period
+        ts = jnp.minimum(jnp.arange(n, dtype=jnp.float64) * dt, t1)
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(f),
+            diffrax.Tsit5(),
+            0.0,
+            t1,
+            dt0=1e-5,
+            y0=jnp.zeros(2),
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=diffrax.PIDController(
+                rtol=1e-8, atol=1e-10, jump_ts=jnp.stack([drive.on_time])
+            ),
+            max_steps=MAX_STEPS,
+            throw=False,
+        )
+        x = sol.ys[:, 0]
+        valid = jnp.arange(n, dtype=jnp.float64) * dt < t1
+        xm = jnp.where(valid, x, -jnp.inf)
+        k = jnp.argmax(xm)
+        return dict(
+            peak_lift=xm[k],
+            peak_time=k * dt,
+            lift_integral=jnp.sum(jnp.where(valid, x, 0.0)) * dt,
+            result=sol.result._value,
+        )
+
+    return point
+
+
+def oscillator_model() -> SweepModel:
+    return SweepModel(
+        name="oscillator-standin",
+        make_point_fn=oscillator_point_fn,
+        columns=(
+            ("peak_lift", "peak_lift_mm", 1e3),
+            ("peak_time", "peak_time_ms", 1e3),
+            ("lift_integral", "lift_integral_mm_ms", 1e6),
+        ),
+        finite=("peak_lift",),
+    )
+
+
+def exact_lift(t, m, c, k, force, on_time):
+    """Closed-form response to a force pulse on [0, on_time) from rest (underdamped)."""
+    wn = np.sqrt(k / m)
+    z = c / (2 * np.sqrt(k * m))
+    wd = wn * np.sqrt(1 - z**2)
+
+    def step(s):
+        s = np.maximum(s, 0.0)
+        return 1 - np.exp(-z * wn * s) * (np.cos(wd * s) + z / np.sqrt(1 - z**2) * np.sin(wd * s))
+
+    return force / k * (step(t) - np.where(t >= on_time, step(t - on_time), 0.0))
+
+
+def test_standin_matches_exact_solution():
+    p = epvajax.default_params()
+    op = epvajax.OperatingPoint(30.0, 40.0, 0.3, 3.0)
+    drive = op.drive()
+    dt = 40e-6
+    fn = oscillator_point_fn(1, dt, 40e-3)
+    got = jax.jit(fn)(p, drive)
+    assert int(got["result"]) == 0
+    t = np.arange(int(40e-3 / dt)) * dt
+    force = float((drive.supply - p.p_atm) * np.pi * p.r_p**2)
+    x = exact_lift(t, float(p.mass), float(p.c_f), float(p.k_p), force, float(drive.on_time))
+    np.testing.assert_allclose(float(got["peak_lift"]), x.max(), rtol=1e-6)
+    assert float(got["peak_time"]) == t[np.argmax(x)]
+    np.testing.assert_allclose(float(got["lift_integral"]), x.sum() * dt, rtol=1e-6)
