@@ -118,7 +118,7 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
         throw=False,
     )
     ys, yend = sol.ys
-    return ys * _SCALE, yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
+    return ys * _SCALE[None, :], yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
 
 
 def _trace_from_states(ts, ys, params, drive, result, valid=None):

@@ -1,0 +1,228 @@
+"""The level-one model: balances, consistency, calibration targets, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import epvajax as e
+from epvajax._flow import mass_flow
+from epvajax._level_one import M_IN, M_P, P_L, P_P, W, Y, Z, commands
+from epvajax._simulate import _edges, _simulate_drive, _solve
+
+P = e.default_params()
+OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
+
+
+@pytest.fixture(scope="module")
+def trace():
+    return e.simulate(P, OP)
+
+
+def test_trace_shapes_and_grid(trace):
+    n = 2500  # 100 ms on the bench's 40 us grid
+    assert trace.lift.shape == (n,)
+    np.testing.assert_allclose(np.diff(np.asarray(trace.t)), 40e-6, rtol=1e-9)
+    assert int(trace.result) == 0
+    assert np.all(np.isfinite(np.asarray(trace.lift)))
+
+
+def _full_states(params, op, ts):
+    drive = op.drive()
+    y0 = e.rest_state(params, drive)
+    ys, _, res, _ = _solve(
+        params, drive, y0, 0.0, float(drive.period), ts, _edges(drive, 1), None, 1e-9, 1e-9,
+        200000,
+    )
+    assert int(res) == 0
+    return drive, ys
+
+
+def test_chamber_mass_balance():
+    """Integrated net mass flow into the chamber equals its change of mass (Eq. 2.21)."""
+    ts = jnp.linspace(0.0, 0.025, 12501)  # 2 us steps over the opening and dwell
+    drive, ys = _full_states(P, OP, ts)
+    p = P
+
+    def net_flow(y):
+        v_p = p.v_dead_p + p.a_p * y[Y]
+        t_p = y[P_P] * v_p / (y[M_P] * p.gas_r)
+        v_l = p.v_dead_l + jnp.pi * p.r2**2 * y[Z]
+        t_l = y[P_L] * v_l / (y[13] * p.gas_r)
+        face = jnp.pi * p.r1**2
+        a_in = jnp.minimum(2 * jnp.pi * p.r1 * jnp.maximum(y[W], 0.0), face)
+        a_out = jnp.minimum(2 * jnp.pi * p.r1 * jnp.maximum(y[Z], 0.0), face)
+        mi, _ = mass_flow(p.cd_in * a_in, drive.supply, p.t_atm, y[P_P], t_p, p.gas_k, p.gas_r)
+        cd = jnp.where(y[P_P] >= y[P_L], p.cd_out, p.cd_in_l)
+        mo, _ = mass_flow(cd * a_out, y[P_P], t_p, y[P_L], t_l, p.gas_k, p.gas_r)
+        return mi - mo, mi
+
+    net, inflow = jax.vmap(net_flow)(ys)
+    dt = float(ts[1] - ts[0])
+    integral = float(jnp.sum(0.5 * (net[1:] + net[:-1])) * dt)
+    change = float(ys[-1, M_P] - ys[0, M_P])
+    assert change > 1e-6  # the chamber really filled
+    assert integral == pytest.approx(change, rel=2e-3)
+    drawn = float(jnp.sum(0.5 * (inflow[1:] + inflow[:-1])) * dt)
+    assert drawn == pytest.approx(float(ys[-1, M_IN]), rel=2e-3)
+
+
+def test_ideal_gas_temperature_physical(trace):
+    drive, ys = _full_states(P, OP, jnp.linspace(0.0, 0.1, 501))
+    v_p = P.v_dead_p + P.a_p * ys[:, Y]
+    temp = ys[:, P_P] * v_p / (ys[:, M_P] * P.gas_r)
+    assert float(jnp.min(temp)) > 150.0 and float(jnp.max(temp)) < 500.0
+
+
+@pytest.fixture(scope="module")
+def matrix():
+    ops = e.thesis_matrix()
+    tr = e.simulate_matrix(P, ops)
+    return ops, tr, e.metrics.trace_metrics(tr)
+
+
+def test_matrix_equals_point_by_point(matrix):
+    ops, mat, _ = matrix
+    assert mat.lift.shape == (18, 2500)
+    for k in (1, 10, 17):  # a 100 ms, a 40 ms and a 24 ms point
+        one = e.simulate(P, ops[k])
+        n = one.lift.shape[0]
+        # equal to within the solver's tolerance (XLA fuses the batched and single programs
+        # differently, so adaptive step decisions can differ in the last bits)
+        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(one.lift), atol=2e-7)
+        assert np.all(np.isnan(np.asarray(mat.lift[k, n:])))
+
+
+def test_second_call_does_not_recompile():
+    before = _simulate_drive._cache_size()
+    e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.6), OP)
+    e.simulate(e.replace_params(P, c_f=71.0, alpha_p=0.8), OP)
+    assert _simulate_drive._cache_size() - before <= 1
+
+
+def test_commands_timing():
+    d = OP.drive()
+    for t, c1, c2 in [(0.0, 1, 0), (0.004, 1, 0), (0.005, 1, 1), (0.0299, 1, 1), (0.0301, 0, 1),
+                      (0.0349, 0, 1), (0.0351, 0, 0), (0.1, 1, 0)]:  # fmt: skip
+        a, b = commands(t, d)
+        assert (float(a), float(b)) == (c1, c2), t
+
+
+# ---- calibration targets of Sec. 2.4.2 (issue: lift within 10 %, rise time within 1 ms)
+TARGETS_30 = {  # (period, lag): (peak mm, rise ms)
+    (100.0, 5.0): (6.0, 6.0), (100.0, 3.0): (3.8, 5.0),
+    (40.0, 5.0): (6.0, 6.0), (40.0, 3.0): (4.0, 5.0),
+    (24.0, 5.0): (5.0, 6.0), (24.0, 3.0): (4.0, 5.0),
+}  # fmt: skip
+
+
+def test_thesis_matrix_points():
+    ops = e.thesis_matrix()
+    assert len(ops) == 18
+    assert sum(op.supply_psi == 30 for op in ops) == 6
+    assert {(op.duty, op.lag_ms) for op in ops if op.supply_psi == 40} == {
+        (0.3, 3.0), (0.3, 5.0), (0.25, 3.0), (0.25, 5.0)}  # fmt: skip
+
+
+def test_calibration_30_psi(matrix):
+    ops, tr, m = matrix
+    for k, op in enumerate(ops):
+        if op.supply_psi != 30:
+            continue
+        peak_t, rise_t = TARGETS_30[(op.period_ms, op.lag_ms)]
+        assert float(m.peak_lift[k]) * 1e3 == pytest.approx(peak_t, rel=0.10), op
+        assert abs(float(m.rise_time[k]) * 1e3 - rise_t) <= 1.0, op
+
+
+def test_calibration_40_psi(matrix):
+    ops, tr, m = matrix
+    for k, op in enumerate(ops):
+        if op.supply_psi != 40:
+            continue
+        rise = float(m.rise_time[k]) * 1e3
+        assert 3.0 <= rise <= 7.0, op  # "4 to 6 ms", within 1 ms
+        if op.period_ms == 24.0:
+            continue  # reported beside the targets, not a target (issue 2, Sec. 3)
+        target = 8.0 if op.lag_ms == 5.0 else 6.0
+        assert float(m.peak_lift[k]) * 1e3 == pytest.approx(target, rel=0.10), op
+
+
+def test_lag_and_pressure_order_lift(matrix):
+    ops, tr, m = matrix
+    peak = {(o.supply_psi, o.period_ms, o.duty, o.lag_ms): float(x) for o, x in zip(ops, m.peak_lift)}
+    assert peak[(30, 100, 0.3, 5)] > peak[(30, 100, 0.3, 3)] + 1e-3
+    assert peak[(40, 100, 0.3, 5)] > peak[(30, 100, 0.3, 5)] + 1e-3
+    # 24 ms: solenoid 1 is released before full expansion, the 5 ms lift is cut
+    assert peak[(30, 24, 0.3, 5)] < peak[(30, 100, 0.3, 5)] - 0.05e-3
+
+
+def test_seating_velocity_below_half_metre_per_second(matrix):
+    ops, tr, m = matrix
+    v = np.asarray(m.seating_velocity)
+    assert np.all(np.isfinite(v)) and np.all(v < 0.5)
+
+
+def test_dwell_swing_and_damped_return(trace):
+    t = np.asarray(trace.t)
+    y = np.asarray(trace.lift)
+    v = np.asarray(trace.velocity)
+    m = e.metrics.trace_metrics(trace)
+    dwell = (t > float(m.first_peak_time)) & (t < 0.030)  # until solenoid 1 is released
+    sign_changes = np.sum(np.diff(np.sign(v[dwell])) != 0)
+    assert sign_changes >= 4  # an oscillation on top of the profile...
+    early = np.ptp(y[dwell][:50])
+    late = np.ptp(y[dwell][-50:])
+    assert late < 0.2 * early  # ...that damps out
+    ret = (t > 0.030) & (y > 0)
+    vmax = np.max(-v[ret])
+    near_seat = ret & (y < 0.3e-3)
+    assert vmax > 1.0 and np.max(-v[near_seat]) < 0.3 * vmax  # the damper slows the return
+
+
+def test_24ms_has_no_dwell(matrix):
+    ops, tr, m = matrix
+    k = next(i for i, o in enumerate(ops) if (o.supply_psi, o.period_ms, o.lag_ms) == (30, 24, 5))
+    v = np.asarray(tr.velocity[k])
+    t = np.asarray(tr.t[k])
+    after = (t > float(m.first_peak_time[k])) & (t < float(m.closing_time[k]))
+    assert np.all(v[after] < 0.05)  # straight from the peak into the return
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(supply_psi=-5, period_ms=100, duty=0.3, lag_ms=5), "supply_psi"),
+        (dict(supply_psi=30, period_ms=0, duty=0.3, lag_ms=5), "period_ms"),
+        (dict(supply_psi=30, period_ms=100, duty=1.2, lag_ms=5), "duty"),
+        (dict(supply_psi=30, period_ms=100, duty=30, lag_ms=5), "duty"),
+        (dict(supply_psi=30, period_ms=100, duty=0.3, lag_ms=-1), "lag_ms"),
+        (dict(supply_psi=30, period_ms=100, duty=0.3, lag_ms=30), "lag_ms"),
+        (dict(supply_psi=30, period_ms=100, duty=0.6, lag_ms=50), "lag_ms"),
+        (dict(supply_psi=float("nan"), period_ms=100, duty=0.3, lag_ms=5), "supply_psi"),
+        (dict(supply_psi=30, period_ms=100, duty=0.3, lag_ms=5, oil_psi=-1), "oil_psi"),
+        (dict(supply_psi="abc", period_ms=100, duty=0.3, lag_ms=5), "supply_psi"),
+    ],
+)
+def test_bad_operating_points(kwargs, field):
+    with pytest.raises(ValueError) as err:
+        e.OperatingPoint(**kwargs)
+    msg = str(err.value)
+    assert field in msg and "\n" not in msg
+
+
+def test_unknown_parameter_lists_valid_names():
+    with pytest.raises(ValueError, match="valid names: .*c_f"):
+        e.replace_params(P, c_ff=1.0)
+    with pytest.raises(ValueError, match="unknown preset"):
+        e.default_params("nope")
+    assert float(e.get_param(e.replace_params(P, c_f=12.5), "c_f")) == 12.5
+
+
+def test_every_parameter_documented():
+    for name in e.PARAM_NAMES:
+        unit, desc, source = e.PARAM_INFO[name]
+        assert unit and desc and source, name
+    for preset in e.PRESETS:
+        p = e.default_params(preset)
+        vals = np.array([float(getattr(p, n)) for n in e.PARAM_NAMES])
+        assert np.all(np.isfinite(vals)) and np.all(vals >= 0), preset
