@@ -1,0 +1,375 @@
+"""Model-based predictive lift control of the exhaust valve (Secs. 4.3.4, 4.4, 4.5, 5.4).
+
+Each cycle, from the solenoid-1 command (t = 0), at every 40 us sample:
+
+1. the sensor reads the lift plus white noise (sigma ``settings.noise``);
+2. the Kalman estimator (4.29)-(4.30) of the segment of the current estimate gives
+   (x_hat, v_hat) (or the plant's true state, for Fig 4.10's "known states");
+3. the ICP (Sec. 4.3.2) predicts the state ``dt2`` ahead with the pulse still on;
+4. the PDC (Sec. 4.3.1) gives the peak the valve would reach if the pulse ended there;
+5. solenoid 2 is commanded at the first sample where that peak reaches the reference
+   plus the PI trim (or at ``lag_max``), so the pulse ends ``dt2`` later.
+
+Between cycles a PI on the measured peak (the maximum of the estimate over the window)
+trims the reference: ``trim = kp e_n + ki sum e``, clamped to +-``trim_max`` with
+conditional integration (no wind-up).
+
+Everything is ``lax.scan``: samples within a cycle (the controlled window, then the rest
+of the period with the plant alone), cycles within a run; a run vmaps over keys or
+settings. Errors are measured against the plant's true, noise-free state: the Kalman
+error over each cycle's prediction window (from the arrival of the solenoid-1 force at
+``dt1``, when the estimator starts from the known rest state, to the solenoid-2 command),
+the prediction error between the state predicted at t and the true state at t + dt2 over
+the same window.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import EpvaError
+from .._operating import Drive
+from .._units import MS, PSI, P_ATM, rpm_to_period_s
+from ..level_two import LevelTwoParams, level_two_params
+from ._cylinder import (
+    KINDS,
+    CycleGas,
+    blowdown_gas,
+    chamber_gas,
+    draw_chamber_drop,
+    draw_p_evo,
+    gas_state,
+)
+from ._kalman import DiscreteObserver, design_observer, observer_step
+from ._piecewise import BREAKS, SegmentModel, fit_segments, icp, pdc
+from ._plant import PlantState, Timing, plant_step
+from ._settings import ExhaustSettings
+
+_EPS_T = 1e-9
+N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
+N_ICP = 4  # ICP substeps over dt2
+
+
+class ExhaustConfig(eqx.Module):
+    """Everything one run needs (a pytree; the static fields choose the variant)."""
+
+    params: object  # epvajax.Params
+    p2: LevelTwoParams
+    settings: ExhaustSettings
+    model: SegmentModel
+    observers: DiscreteObserver  # stacked over the three segments (leading axis 3)
+    period: jnp.ndarray
+    on_time: jnp.ndarray
+    omega: jnp.ndarray
+    p_fit: jnp.ndarray  # Pa gauge: mean back pressure at t = 0 of the fitting cycles
+    kind: str = eqx.field(static=True)
+    source: str = eqx.field(static=True)  # "kalman" | "true"
+    use_icp: bool = eqx.field(static=True)
+    closed: bool = eqx.field(static=True)  # predictive firing (False: fixed lag)
+    n_window: int = eqx.field(static=True)
+    n_cycle: int = eqx.field(static=True)
+    full_cycle: bool = eqx.field(static=True)
+    scale_pressure: bool = eqx.field(static=True)  # scale F_b fit by this cycle's pressure
+    n_dt1: int = eqx.field(static=True)  # samples to the first sample at or after dt1
+    n_dt2: int = eqx.field(static=True)  # dt2 in samples
+
+
+class CycleOut(eqx.Module):
+    """Per-cycle results (SI)."""
+
+    reference: jnp.ndarray
+    trim: jnp.ndarray
+    peak: jnp.ndarray  # true peak lift, m
+    measured_peak: jnp.ndarray  # peak of the estimate, m
+    lag: jnp.ndarray  # solenoid-2 command time from solenoid-1 command, s
+    back_pressure: jnp.ndarray  # gauge Pa at dt1
+    kalman_err_x: jnp.ndarray
+    kalman_err_v: jnp.ndarray
+    pred_err_x: jnp.ndarray
+    pred_err_v: jnp.ndarray
+    fired_by_prediction: jnp.ndarray
+    traces: dict
+
+
+def _select_observer(obs: DiscreteObserver, j):
+    return jax.tree_util.tree_map(lambda a: a[j], obs)
+
+
+def _noise_free_gas(cfg: ExhaustConfig, draw):
+    s, params = cfg.settings, cfg.params
+    if cfg.kind == "blowdown":
+        return blowdown_gas(draw, params.dt1, cfg.omega, params, s)
+    return chamber_gas(params, s, cfg.omega)
+
+
+def _cycle(cfg: ExhaustConfig, carry, inputs):
+    """One engine cycle. carry = (m_chamber, integ, trim); inputs = (ref, draw, lag_cmd, noise)."""
+    m_ch, integ, trim = carry
+    ref, draw, lag_cmd, noise = inputs
+    params, s, p2, model = cfg.params, cfg.settings, cfg.p2, cfg.model
+    dt = s.dt
+    gas: CycleGas = _noise_free_gas(cfg, draw)
+    if cfg.kind == "blowdown":
+        m0 = gas.m0
+    else:
+        m0 = m_ch - draw * s.chamber_volume / (params.gas_r * s.chamber_temp)
+    z = jnp.zeros(())
+    st0 = PlantState(x=z, v=z, m=m0, y_i=z, locked=jnp.asarray(False))
+    # the back pressure before opening, read by the pressure transducer (Sec. 5.2.1)
+    p_before = gas_state(cfg.kind, m0, z, gas, params, s)[0] - params.p_atm
+    if cfg.scale_pressure:
+        ratio = p_before / cfg.p_fit
+        model = eqx.tree_at(lambda m: (m.p, m.q), model, (model.p * ratio, model.q * ratio))
+        observers = _observers(model, s)
+    else:
+        observers = cfg.observers
+    release = cfg.on_time + s.dt_off
+    r_eff = ref + trim
+
+    def sample(c, k):
+        st, xhat, fired, t_fire = c
+        t = k * dt
+        y = st.x + noise[k]
+        active = t >= params.dt1 - _EPS_T
+        xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (st.x, st.v)
+        if cfg.use_icp:
+            xq, vq = icp(model, xs, vs, params.dt2, N_ICP)
+        else:
+            xq, vq = xs, vs
+        if cfg.closed:
+            xpk, _ = pdc(model, xq, vq)
+            hit = xpk >= r_eff
+        else:
+            hit = jnp.asarray(False)
+        fire = ~fired & active & (hit | (t >= lag_cmd - _EPS_T))
+        t_fire = jnp.where(fire, t, t_fire)
+        by_pred = fire & hit
+        fired = fired | fire
+        tm = Timing(pulse_on=params.dt1, pulse_off=t_fire + params.dt2, release=release)
+        st_new, p_gas = plant_step(cfg.kind, st, t, dt, N_SUB, tm, p2, gas, params, s)
+        # estimator: input force of the segment of the estimate over this sample
+        tmid = t + 0.5 * dt
+        pulse = (tmid >= tm.pulse_on) & (tmid < tm.pulse_off)
+        j = model.index(xhat[0])
+        _, q_j, _ = model.by_index(j)
+        u = jnp.where(pulse, p2.f_air, 0.0) + p2.f_oil - p2.k_p * p2.delta_p - q_j
+        xh_new = observer_step(_select_observer(observers, j), xhat, u, y)
+        active_next = t + dt >= params.dt1 - _EPS_T
+        xh_new = jnp.where(active_next, xh_new, jnp.zeros(2))
+        out = dict(x=st.x, v=st.v, xhat=xhat[0], vhat=xhat[1], xpred=xq, vpred=vq,
+                   p=p_gas, y=y, by_pred=by_pred)  # fmt: skip
+        return (st_new, xh_new, fired, t_fire), out
+
+    c0 = (st0, jnp.zeros(2), jnp.asarray(False), jnp.asarray(jnp.inf))
+    (st_w, _, fired, t_fire), w = jax.lax.scan(sample, c0, jnp.arange(cfg.n_window))
+    t_fire = jnp.where(fired, t_fire, jnp.inf)
+
+    traces = dict(window=w)
+    peak = jnp.max(w["x"])
+    m_end = st_w.m
+    if cfg.full_cycle:
+        tm = Timing(pulse_on=params.dt1, pulse_off=t_fire + params.dt2, release=release)
+
+        def rest(st, k):
+            t = k * dt
+            st2, p_gas = plant_step(cfg.kind, st, t, dt, N_SUB, tm, p2, gas, params, s)
+            return st2, dict(x=st.x, p=p_gas)
+
+        st_r, r = jax.lax.scan(rest, st_w, jnp.arange(cfg.n_window, cfg.n_cycle))
+        traces["rest"] = r
+        peak = jnp.maximum(peak, jnp.max(r["x"]))
+        m_end = st_r.m
+
+    # errors over the prediction window [dt1, t_fire]
+    tk = jnp.arange(cfg.n_window) * dt
+    mask = (tk >= params.dt1 - _EPS_T) & (tk <= t_fire + _EPS_T)
+    ex = jnp.max(jnp.where(mask, jnp.abs(w["xhat"] - w["x"]), 0.0))
+    ev = jnp.max(jnp.where(mask, jnp.abs(w["vhat"] - w["v"]), 0.0))
+    n2 = cfg.n_dt2 if cfg.use_icp else 0
+    if n2 > 0:
+        x_sh = jnp.concatenate([w["x"][n2:], jnp.full((n2,), jnp.nan)])
+        v_sh = jnp.concatenate([w["v"][n2:], jnp.full((n2,), jnp.nan)])
+        m2 = mask & (jnp.arange(cfg.n_window) + n2 < cfg.n_window)
+        px = jnp.max(jnp.where(m2, jnp.abs(w["xpred"] - x_sh), 0.0))
+        pv = jnp.max(jnp.where(m2, jnp.abs(w["vpred"] - v_sh), 0.0))
+    else:
+        px = jnp.max(jnp.where(mask, jnp.abs(w["xpred"] - w["x"]), 0.0))
+        pv = jnp.max(jnp.where(mask, jnp.abs(w["vpred"] - w["v"]), 0.0))
+    measured = jnp.max(w["xhat"]) if cfg.source == "kalman" else peak
+    bp = w["p"][min(cfg.n_dt1, cfg.n_window - 1)] - params.p_atm
+
+    # per-cycle PI on the measured peak (conditional integration)
+    e = ref - measured
+    integ_new = integ + e
+    raw = s.kp * e + s.ki * integ_new
+    sat = jnp.abs(raw) > s.trim_max
+    integ_new = jnp.where(sat, integ, integ_new)
+    trim_new = jnp.clip(s.kp * e + s.ki * integ_new, -s.trim_max, s.trim_max)
+    if not cfg.closed:
+        trim_new, integ_new = trim, integ
+
+    out = CycleOut(
+        reference=ref, trim=trim, peak=peak, measured_peak=measured, lag=t_fire,
+        back_pressure=bp, kalman_err_x=ex, kalman_err_v=ev, pred_err_x=px, pred_err_v=pv,
+        fired_by_prediction=jnp.any(w["by_pred"]), traces=traces,
+    )  # fmt: skip
+    return (m_end, integ_new, trim_new), out
+
+
+def run(cfg: ExhaustConfig, references, key, lags=None):
+    """Run len(references) cycles; returns a :class:`CycleOut` with a leading cycles axis.
+
+    **Arguments:** `references` (m, shape (n,)), `key` a PRNG key (back-pressure draws and
+    sensor noise), `lags` (s, shape (n,)) fixed solenoid-2 command times for the open-loop
+    configuration (ignored in closed loop, where ``settings.lag_max`` is the fallback).
+    """
+    s = cfg.settings
+    references = jnp.asarray(references, dtype=jnp.float64)
+    n = references.shape[0]
+    k1, k2 = jax.random.split(key)
+    if cfg.kind == "blowdown":
+        draws = draw_p_evo(k1, n, s)
+    else:
+        draws = draw_chamber_drop(k1, n, s)
+    noise = s.noise * jax.random.normal(k2, (n, cfg.n_window), dtype=jnp.float64)
+    if lags is None or cfg.closed:
+        lags = jnp.full((n,), 1.0) * s.lag_max
+    m_ch0 = (cfg.params.p_atm + s.chamber_supply - 5.0 * PSI) * s.chamber_volume / (
+        cfg.params.gas_r * s.chamber_temp
+    )
+    carry0 = (m_ch0, jnp.zeros(()), jnp.zeros(()))
+    _, out = jax.lax.scan(lambda c, i: _cycle(cfg, c, i), carry0, (references, draws, lags, noise))
+    return out
+
+
+run_jit = eqx.filter_jit(run)
+
+
+def run_with_draws(cfg: ExhaustConfig, references, draws, noise, lags, m_ch0):
+    """As :func:`run` with explicit back-pressure draws (n,), noise (n, n_window), lags (n,)."""
+    carry0 = (jnp.asarray(m_ch0), jnp.zeros(()), jnp.zeros(()))
+    _, out = jax.lax.scan(lambda c, i: _cycle(cfg, c, i), carry0, (references, draws, lags, noise))
+    return out
+
+
+def make_config(
+    params,
+    settings: ExhaustSettings,
+    *,
+    rpm: float = 600.0,
+    supply_psi: float = 120.0,
+    oil_psi: float | None = None,
+    kind: str = "blowdown",
+    source: str = "kalman",
+    use_icp: bool = True,
+    closed: bool = True,
+    full_cycle: bool = True,
+    scale_pressure: bool = True,
+    model: SegmentModel | None = None,
+    p_fit: float | None = None,
+) -> ExhaustConfig:
+    """Build a run configuration; fits the segment model (Fig 4.18) when none is given."""
+    if kind not in KINDS:
+        raise EpvaError(f"back pressure {kind!r} unknown; valid: {', '.join(KINDS)}")
+    if source not in ("kalman", "true"):
+        raise EpvaError(f"state source {source!r} unknown; valid: kalman, true")
+    if not (rpm > 0 and np.isfinite(rpm)):
+        raise EpvaError(f"rpm must be > 0, got {rpm}")
+    if not (0 < supply_psi <= 300):
+        raise EpvaError(f"supply_psi must be in (0, 300] psi, got {supply_psi}")
+    period = rpm_to_period_s(rpm)
+    s = settings
+    dt = float(s.dt)
+    on_time = float(s.duty) * period
+    n_window = int(round(float(s.window) / dt))
+    n_cycle = int(round(period / dt))
+    if n_window >= n_cycle:
+        raise EpvaError(f"rpm {rpm}: the period ({period / MS:g} ms) is shorter than the "
+                        f"controlled window ({float(s.window) / MS:g} ms)")  # fmt: skip
+    if float(s.lag_max) + float(params.dt2) + 2 * MS > float(s.window):
+        raise EpvaError("settings: window must exceed lag_max + dt2 + 2 ms")
+    if abs(float(params.dt2) / dt - round(float(params.dt2) / dt)) > 1e-6:
+        raise EpvaError(f"params.dt2 must be a multiple of the {dt * 1e6:g} us sample period")
+    for name in ("dt1", "dt2"):
+        val = float(getattr(params, name)) / (dt / N_SUB)
+        if abs(val - round(val)) > 1e-6:
+            raise EpvaError(f"params.{name} must be a multiple of {dt / N_SUB * 1e6:g} us")
+    oil = supply_psi if oil_psi is None else oil_psi
+    drive = Drive(
+        supply=jnp.asarray(P_ATM + supply_psi * PSI),
+        oil=jnp.asarray(P_ATM + oil * PSI),
+        period=jnp.asarray(period),
+        on_time=jnp.asarray(on_time),
+        lag=jnp.asarray(4.0 * MS),
+    )
+    p2 = level_two_params(params, drive, dt_off=s.dt_off)
+    omega = jnp.asarray(4.0 * np.pi / period)
+    if model is None:
+        model = _blank_model(p2, jnp.zeros(3), jnp.zeros(3))
+    cfg = ExhaustConfig(
+        params=params, p2=p2, settings=s, model=model,
+        observers=_observers(model, s), period=jnp.asarray(period),
+        on_time=jnp.asarray(on_time), omega=omega,
+        p_fit=jnp.asarray(1.0 if p_fit is None else p_fit), kind=kind, source=source,
+        use_icp=use_icp, closed=closed, n_window=n_window, n_cycle=n_cycle,
+        full_cycle=full_cycle, scale_pressure=scale_pressure,
+        n_dt1=int(np.ceil(float(params.dt1) / dt - 1e-9)),
+        n_dt2=int(round(float(params.dt2) / dt)),
+    )  # fmt: skip
+    if not np.any(np.asarray(model.q)):
+        fitted, p_mean = fit_model(cfg)
+        cfg = eqx.tree_at(lambda c: (c.model, c.p_fit), cfg, (fitted, p_mean))
+        cfg = eqx.tree_at(lambda c: c.observers, cfg, _observers(cfg.model, s))
+    return cfg
+
+
+def _blank_model(p2, p, q):
+    return SegmentModel(
+        mass=p2.mass, c_f=p2.c_f1, k_p=p2.k_p, delta_p=p2.delta_p, f_air=p2.f_air,
+        f_oil=p2.f_oil, p=p, q=q, breaks=jnp.asarray(BREAKS),
+    )  # fmt: skip
+
+
+def _observers(model: SegmentModel, s: ExhaustSettings) -> DiscreteObserver:
+    obs = [
+        design_observer(model.mass, model.c_f, model.k_p + model.p[j], s.noise, s.dt, s.kf_qx,
+                        s.kf_qv)
+        for j in range(3)
+    ]  # fmt: skip
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
+
+
+FIT_LAGS_MS = (3.6, 4.0, 4.4, 4.8, 5.2)  # open-loop lags of the 20 fitting cycles (4 each)
+
+
+def fit_model(cfg: ExhaustConfig, key=None, lags_ms=FIT_LAGS_MS, per_lag: int = 4):
+    """Fit F_b(x) = p x + q (three segments) from open-loop cycles of the plant (Fig 4.18).
+
+    Returns ``(model, p_mean)``: the fitted model and the mean gauge back pressure (Pa)
+    before opening over the fitting cycles (the reference of the per-cycle scaling).
+
+    Pools the (lift, force) samples of ``per_lag`` cycles at each of ``lags_ms`` (20 cycles
+    by default, as the thesis's 20), from the valve leaving the seat to its peak, with the
+    plant's own cycle-to-cycle back-pressure variation.
+    """
+    key = jax.random.PRNGKey(1234) if key is None else key
+    ol = ExhaustConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
+                          "closed": False, "use_icp": False, "source": "true",
+                          "scale_pressure": False,
+                          "full_cycle": cfg.kind == "chamber"})  # fmt: skip
+    lags = jnp.repeat(jnp.asarray(lags_ms) * MS, per_lag)
+    refs = jnp.zeros_like(lags)
+    out = run_jit(ol, refs, key, lags)
+    w = out.traces["window"]
+    x, p = w["x"], w["p"]
+    # samples from lift-off to the peak of each cycle
+    kpk = jnp.argmax(x, axis=1)
+    idx = jnp.arange(x.shape[1])[None, :]
+    use = (x > 0.0) & (idx <= kpk[:, None])
+    f = (p - cfg.params.p_atm) * jnp.pi * cfg.params.r_valve**2
+    pp, qq = fit_segments(x, f, weights=use.astype(jnp.float64))
+    p_mean = jnp.mean(p[:, 0]) - cfg.params.p_atm
+    return eqx.tree_at(lambda m: (m.p, m.q), cfg.model, (pp, qq)), p_mean

@@ -1,0 +1,133 @@
+"""The controller's model: the opening stage (4.10) with the piecewise-linear back-pressure
+force F_b(x) = p x + q of Sec. 4.3.1 (three segments, breaks at 2 mm and 8 mm, Fig 4.18).
+
+In segment j the motion obeys $M\\ddot x + C_f\\dot x + (K_p + p_j) x = F - q_j - K_p\\delta_p$
+with F the actuator force: ``f_air + f_oil`` while the pulse acts (ICP, Eq. 4.28:
+$W = q + K_p\\delta_p - F_a$) and ``f_oil`` after it (PDC, Eq. 4.12: $Q = K_p\\delta_p + q$;
+the oil on the cap stays, as in the level-two model, so Q here is $K_p\\delta_p + q - f_{oil}$).
+
+- :func:`pdc`: the peak after the pulse, followed exactly across the segment breaks: the
+  peak of the current segment is taken if it lies inside the segment; otherwise the time
+  the valve reaches the break (Newton from below on the concave, rising x(t), safeguarded
+  to [0, t_peak]) and the state there start the next segment.
+- :func:`icp`: the state after the solenoid-2 delay, in ``n_sub`` substeps each using the
+  segment of its starting state (the thesis uses one segment over the whole delay).
+- :func:`fit_segments`: continuous three-segment least-squares fit of (x, F_b) samples.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._units import MM
+from ._linear import peak_displacement, predict_state
+
+BREAKS = (2.0 * MM, 8.0 * MM)  # Sec. 4.3.1
+_NEWTON = 8
+
+
+class SegmentModel(eqx.Module):
+    """Opening-stage linear model with the piecewise F_b (SI; all scalars but p, q (3,))."""
+
+    mass: jnp.ndarray
+    c_f: jnp.ndarray
+    k_p: jnp.ndarray
+    delta_p: jnp.ndarray
+    f_air: jnp.ndarray
+    f_oil: jnp.ndarray
+    p: jnp.ndarray  # N/m, slopes p_1..p_3
+    q: jnp.ndarray  # N, intercepts q_1..q_3
+    breaks: jnp.ndarray  # m, (2,)
+
+    def index(self, x):
+        """Segment index 0, 1, 2 of lift x (x <= 2 mm, <= 8 mm, above)."""
+        return (x > self.breaks[0]).astype(jnp.int32) + (x > self.breaks[1]).astype(jnp.int32)
+
+    def by_index(self, j):
+        """(K = K_p + p_j, q_j, upper break of segment j) for index j (array)."""
+        p = jnp.where(j == 0, self.p[0], jnp.where(j == 1, self.p[1], self.p[2]))
+        q = jnp.where(j == 0, self.q[0], jnp.where(j == 1, self.q[1], self.q[2]))
+        up = jnp.where(j == 0, self.breaks[0], jnp.where(j == 1, self.breaks[1], jnp.inf))
+        return self.k_p + p, q, up
+
+    def select(self, x):
+        """(K, q) of the segment that contains x."""
+        k, q, _ = self.by_index(self.index(x))
+        return k, q
+
+    def force_fit(self, x):
+        """The fitted F_b(x) = p x + q, N."""
+        k, q = self.select(x)
+        return (k - self.k_p) * x + q
+
+
+def icp(model: SegmentModel, x0, v0, horizon, n_sub: int = 4):
+    """Predicted (x, v) after ``horizon`` s with the pulse on: the ICP of Sec. 4.3.2."""
+    h = horizon / n_sub
+    x, v = x0, v0
+    for _ in range(n_sub):
+        k, q = model.select(x)
+        w = q + model.k_p * model.delta_p - model.f_air - model.f_oil
+        x, v = predict_state(model.mass, model.c_f, k, w, x, v, h)
+    return x, v
+
+
+def pdc(model: SegmentModel, x0, v0):
+    """Predicted peak (x_peak, t_peak) after the pulse ends at state (x0, v0): Sec. 4.3.1."""
+    x, v = x0, v0
+    t_acc = jnp.zeros_like(x0)
+    done = jnp.zeros(jnp.shape(x0), dtype=bool)
+    xp = x0
+    tp = t_acc
+    seg = model.index(x0)
+    for _stage in range(3):
+        k, q, upper = model.by_index(seg)
+        big_q = model.k_p * model.delta_p + q - model.f_oil
+        xk, tk = peak_displacement(model.mass, model.c_f, k, big_q, x, v)
+        inside = xk <= upper
+        new = ~done & inside
+        xp = jnp.where(new, xk, xp)
+        tp = jnp.where(new, t_acc + tk, tp)
+        # time to reach the break: x(t) rises on [0, tk]; Newton from t = 0
+        t_hi = jnp.where(jnp.isfinite(tk), tk, 1.0)
+        ub = jnp.where(jnp.isfinite(upper), upper, x + 1.0)
+        tb = jnp.zeros_like(x)
+        for _ in range(_NEWTON):
+            xb, vb = predict_state(model.mass, model.c_f, k, big_q, x, v, tb)
+            step = (ub - xb) / jnp.where(vb > 0.0, vb, 1.0)
+            tb = jnp.clip(tb + jnp.where(vb > 0.0, step, t_hi - tb), 0.0, t_hi)
+        xb, vb = predict_state(model.mass, model.c_f, k, big_q, x, v, tb)
+        reached = xb >= ub - 1e-9
+        # a valve that never stops and never reaches the break (creeping to equilibrium)
+        stuck = ~done & ~inside & ~reached
+        xp = jnp.where(stuck, jnp.inf, xp)
+        tp = jnp.where(stuck, jnp.inf, tp)
+        done = done | inside | stuck
+        x = jnp.where(done, x, ub)
+        v = jnp.where(done, v, vb)
+        t_acc = jnp.where(done, t_acc, t_acc + tb)
+        seg = jnp.minimum(seg + 1, 2)
+    return xp, tp
+
+
+def fit_segments(x, f, weights=None, breaks=BREAKS):
+    """Continuous three-segment least-squares fit F_b ~ p x + q (Fig 4.18).
+
+    **Arguments:** `x` lifts (m), `f` forces (N), flat arrays; optional `weights`.
+
+    **Returns:** `(p, q)`, arrays of shape (3,) in N/m and N.
+    """
+    x = jnp.ravel(jnp.asarray(x, dtype=jnp.float64))
+    f = jnp.ravel(jnp.asarray(f, dtype=jnp.float64))
+    wts = jnp.ones_like(x) if weights is None else jnp.ravel(jnp.asarray(weights))
+    b1, b2 = breaks
+    basis = jnp.stack(
+        [jnp.ones_like(x), x, jnp.maximum(x - b1, 0.0), jnp.maximum(x - b2, 0.0)], axis=1
+    )
+    sw = jnp.sqrt(wts)
+    coef = jnp.linalg.lstsq(basis * sw[:, None], f * sw)[0]
+    c0, c1, c2, c3 = coef[0], coef[1], coef[2], coef[3]
+    p = jnp.stack([c1, c1 + c2, c1 + c2 + c3])
+    q = jnp.stack([c0, c0 - c2 * b1, c0 - c2 * b1 - c3 * b2])
+    return p, q
