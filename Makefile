@@ -20,7 +20,7 @@ demo: $(STAMP)
 
 # Whole suite, slow tests included (what CI runs).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "slow or not slow"
 
 # Default developer loop: everything but the slow marker.
 test-fast: $(STAMP)

@@ -171,6 +171,19 @@ def _as_drive(op) -> Drive:
     raise EpvaError(f"op must be an OperatingPoint or a Drive, got {type(op).__name__}")
 
 
+def _concrete_period(op) -> float:
+    """The period in seconds as a Python float (it sizes the output, so must be static)."""
+    if isinstance(op, OperatingPoint):
+        return op.period_ms * 1e-3
+    try:
+        return float(op.period)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        raise EpvaError(
+            "simulate needs a concrete period to size its output; under jit or vmap pass an "
+            "OperatingPoint, or use simulate_cycle with an explicit n_samples"
+        ) from None
+
+
 def _check_cycles(cycles):
     if isinstance(cycles, bool) or not isinstance(cycles, (int, np.integer)) or cycles < 1:
         raise EpvaError(f"cycles must be a whole number >= 1, got {cycles!r}")
@@ -209,13 +222,7 @@ def simulate(
     """
     cycles = _check_cycles(cycles)
     drive = _as_drive(op)
-    try:
-        duration = cycles * float(drive.period)
-    except (TypeError, jax.errors.ConcretizationTypeError):
-        raise EpvaError(
-            "simulate needs a concrete period to size its output; under jit or vmap use "
-            "simulate_cycle with an explicit n_samples"
-        ) from None
+    duration = cycles * _concrete_period(op)
     n = _sample_count(duration, dt)
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
     trace, _, _ = _simulate_drive(
@@ -270,7 +277,7 @@ def simulate_matrix(
     if not ops:
         raise EpvaError("simulate_matrix needs at least one operating point")
     drives = stack_drives([_as_drive(o) for o in ops])
-    n = _sample_count(cycles * float(jnp.max(drives.period)), dt)
+    n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
     return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
 
 
