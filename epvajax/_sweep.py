@@ -660,8 +660,8 @@ def _fmt(x) -> str:
     if isinstance(x, str):
         return x
     f = float(x)
-    if math.isnan(f):
-        return "nan"
+    if not math.isfinite(f):
+        return repr(f)  # nan, inf, -inf: float() reads them back
     if f == int(f) and abs(f) < 1e15:
         return str(int(f))
     return repr(f)
@@ -835,11 +835,7 @@ def sweep(
     fill = int(valid_idx[0]) if valid_idx.size else 0
 
     def compile_at(size):
-        ex = _drives_and_params(table, base, np.full(size, fill))
-        f = _sharding.sharded(batched, n_dev)
-        t0 = time.perf_counter()
-        c = f.lower(ex).compile()
-        return c, time.perf_counter() - t0
+        return _compile(batched, n_dev, _drives_and_params(table, base, np.full(size, fill)))
 
     n_chunks = math.ceil(n / chunk)
     mine = [c for c in range(n_chunks) if c % n_proc == pid]
@@ -991,6 +987,9 @@ def _barrier(name: str) -> None:
 
 
 _BATCHED: dict = {}
+#: Compiled chunk functions by (batched function, devices, chunk size): a second sweep of
+#: the same model and shapes does not compile again.
+_COMPILED: dict = {}
 
 
 def _batched_cache(point_fn):
@@ -1002,6 +1001,18 @@ def _batched_cache(point_fn):
     return f
 
 
+def _compile(batched, n_dev: int, example):
+    """The compiled chunk function for ``example``'s shapes (cached); ``(compiled, seconds)``."""
+    size = _sharding.batch_size(example)
+    key = (batched, n_dev, size)
+    if key in _COMPILED:
+        return _COMPILED[key], 0.0
+    t0 = time.perf_counter()
+    c = _sharding.sharded(batched, n_dev).lower(example).compile()
+    _COMPILED[key] = c
+    return c, time.perf_counter() - t0
+
+
 def _solve_chunk(compiled, batched, table, base, run_idx, n_dev):
     batch = _drives_and_params(table, base, run_idx)
     try:
@@ -1010,11 +1021,11 @@ def _solve_chunk(compiled, batched, table, base, run_idx, n_dev):
     except Exception as e:  # noqa: BLE001 - a raising member must not sink the chunk
         reason = _error_line(e)
     # Point by point, so that only the members that raise are marked.
-    single = _sharding.sharded(batched, 1)
     rows = []
     for i in run_idx:
         b = _drives_and_params(table, base, np.array([i]))
         try:
+            single, _ = _compile(batched, 1, b)
             rows.append({k: np.asarray(v) for k, v in single(b).items()})
         except Exception as e:  # noqa: BLE001
             rows.append({"__error__": _error_line(e) or reason})

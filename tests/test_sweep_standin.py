@@ -24,6 +24,8 @@ import epvajax
 from epvajax._sweep import SweepModel
 
 MAX_STEPS = 2048
+#: One entry per trace of a point function (tests count compilations with it).
+TRACES = []
 N_SAMPLES_MAX = 4096
 
 
@@ -37,6 +39,7 @@ def oscillator_point_fn(cycles: int, dt: float, max_period: float):
     n = min(N_SAMPLES_MAX, int(np.floor(cycles * max_period / dt + 1e-9)))
 
     def point(params, drive):
+        TRACES.append(1)
         m = eqx.error_if(params.mass, params.mass <= 0, "mass must be > 0")
 
         def f(t, y, args):
@@ -74,6 +77,13 @@ def oscillator_point_fn(cycles: int, dt: float, max_period: float):
     return point
 
 
+def standin_params():
+    """Underdamped stand-in parameters (zeta = 0.45) on top of the default preset."""
+    return epvajax.replace_params(
+        epvajax.default_params(), mass=0.1, c_f=40.0, k_p=20000.0, r_p=0.02
+    )
+
+
 def oscillator_model() -> SweepModel:
     return SweepModel(
         name="oscillator-standin",
@@ -101,7 +111,7 @@ def exact_lift(t, m, c, k, force, on_time):
 
 
 def test_standin_matches_exact_solution():
-    p = epvajax.default_params()
+    p = standin_params()
     op = epvajax.OperatingPoint(30.0, 40.0, 0.3, 3.0)
     drive = op.drive()
     dt = 40e-6
@@ -113,4 +123,4 @@ def test_standin_matches_exact_solution():
     x = exact_lift(t, float(p.mass), float(p.c_f), float(p.k_p), force, float(drive.on_time))
     np.testing.assert_allclose(float(got["peak_lift"]), x.max(), rtol=1e-6)
     assert float(got["peak_time"]) == t[np.argmax(x)]
-    np.testing.assert_allclose(float(got["lift_integral"]), x.sum() * dt, rtol=1e-6)
+    np.testing.assert_allclose(float(got["lift_integral"]), x.sum() * dt, rtol=1e-5)

@@ -1,0 +1,187 @@
+"""Sharded sweeps equal unsharded ones; two jax.distributed processes equal one.
+
+Both run in subprocesses: forced CPU devices need ``XLA_FLAGS`` before JAX starts, and a
+multi-process run needs processes. The distributed run talks over 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+N_DEVICES = 4
+TIMEOUT = 240
+
+_PRELUDE = f"""
+import json, os, sys
+sys.path.insert(0, {HERE!r})
+import jax
+jax.config.update("jax_numpy_rank_promotion", "raise")
+"""
+
+_GRID = """
+GRID = {
+    "axes": {"supply_psi": [30, 40], "period_ms": [24, 40], "duty": [0.25, 0.3],
+             "lag_ms": [3, 5, 8]},
+    "variations": [{"name": "base"}, {"name": "soft", "k_p": 12000.0},
+                   {"name": "stiff", "k_p": 1e10}],
+}
+"""
+
+
+def _env(n_devices):
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "")
+    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n_devices}".strip()
+    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(HERE), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _run(code, n_devices, *args):
+    p = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        env=_env(n_devices),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+SHARDED = _PRELUDE + _GRID + textwrap.dedent(
+    """
+    import numpy as np
+    import epvajax
+    from epvajax._sweep import grid_from_dict, sweep
+    from epvajax._sharding import shard_map_batch
+    from test_sweep_standin import oscillator_model, oscillator_point_fn, standin_params
+
+    assert len(jax.devices()) == 4, jax.devices()
+    g = grid_from_dict(GRID)
+    p = standin_params()
+    out = {}
+    for n_dev in (1, 3, 4):
+        r = sweep(p, g, model=oscillator_model(), chunk_size=8, n_devices=n_dev)
+        out[n_dev] = dict(
+            chunk=r.chunk_size,
+            peak=[None if np.isnan(x) else float(x) for x in r.table["peak_lift_mm"]],
+            status=list(r.table["status"]),
+        )
+    # the helper on its own: 5 points over 4 devices (padded to 8)
+    point = oscillator_point_fn(1, 40e-6, 40e-3)
+    fn = jax.vmap(lambda batch: point(*batch))
+    ops = [epvajax.OperatingPoint(30 + 2 * i, 40, 0.3, 3) for i in range(5)]
+    drives = epvajax.stack_drives(ops)
+    params = jax.tree_util.tree_map(lambda x: jax.numpy.full((5,), x), p)
+    a = shard_map_batch(fn, (params, drives), 4)
+    b = jax.jit(fn)((params, drives))
+    out["helper"] = dict(
+        shape=list(a["peak_lift"].shape),
+        sharded=[float(x) for x in a["peak_lift"]],
+        plain=[float(x) for x in b["peak_lift"]],
+        n_shards=len(a["peak_lift"].sharding.device_set) if hasattr(a["peak_lift"], "sharding") else 0,
+    )
+    print(json.dumps(out))
+    """
+)
+
+
+def test_sharded_sweep_equals_unsharded():
+    out = _run(SHARDED, N_DEVICES)
+    one, three, four = out["1"], out["3"], out["4"]
+    assert one["chunk"] == 8 and three["chunk"] == 9 and four["chunk"] == 8
+    assert one["status"] == three["status"] == four["status"]
+    assert [one["status"].count(s) for s in ("ok", "failed", "invalid")] == [40, 20, 12]
+    # independent points on identical CPU devices: bit-for-bit the same
+    assert one["peak"] == three["peak"] == four["peak"]
+    h = out["helper"]
+    assert h["shape"] == [5] and h["sharded"] == h["plain"]
+    assert len(set(h["plain"])) == 5  # five different points, not one repeated
+
+
+DISTRIBUTED = _PRELUDE + _GRID + textwrap.dedent(
+    """
+    port, pid, out_csv = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    # before importing epvajax: an import that creates an array initialises the backend
+    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
+                               process_id=pid, initialization_timeout=120)
+    import epvajax
+    from epvajax import _sweep
+    from test_sweep_standin import oscillator_model, standin_params
+
+    solved = []
+    real = _sweep._solve_chunk
+    def counting(compiled, batched, table, base, run_idx, n_dev):
+        solved.append(int(run_idx[0]) // 8)
+        return real(compiled, batched, table, base, run_idx, n_dev)
+    _sweep._solve_chunk = counting
+    r = _sweep.sweep(standin_params(), _sweep.grid_from_dict(GRID), model=oscillator_model(),
+                     chunk_size=8, out=out_csv, progress=False)
+    print(json.dumps(dict(pid=jax.process_index(), n=jax.process_count(), chunks=solved,
+                          total=r.chunks_total, points=r.n_points,
+                          ok=int((r.table["status"] == "ok").sum()))))
+    """
+)
+
+
+def _free_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_distributed_sweep(tmp_path):
+    out_csv = str(tmp_path / "dist.csv")
+    port = str(_free_port())
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", DISTRIBUTED, port, str(pid), out_csv],
+            env=_env(1),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for pid in (0, 1)
+    ]
+    results = []
+    for p in procs:
+        try:
+            so, se = p.communicate(timeout=TIMEOUT)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            pytest.fail("distributed sweep timed out")
+        assert p.returncode == 0, se[-3000:]
+        results.append(json.loads(so.strip().splitlines()[-1]))
+    r0, r1 = sorted(results, key=lambda r: r["pid"])
+    assert r0["n"] == r1["n"] == 2 and r0["total"] == 9
+    assert r0["chunks"] == [0, 2, 4, 6, 8] and r1["chunks"] == [1, 3, 5, 7]
+    assert r0["points"] == r1["points"] == 72 and r0["ok"] == r1["ok"] == 40
+    assert not os.path.exists(out_csv + ".parts")
+
+    # the assembled CSV equals a one-process sweep of the same grid
+    sys.path.insert(0, HERE)
+    from epvajax._sweep import grid_from_dict, sweep
+    from test_sweep_standin import oscillator_model, standin_params
+
+    ns = {}
+    exec(_GRID, ns)
+    ref = sweep(standin_params(), grid_from_dict(ns["GRID"]), model=oscillator_model(),
+                chunk_size=8)
+    with open(out_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["point"]) for r in rows] == list(range(72))
+    assert [r["status"] for r in rows] == list(ref.table["status"])
+    np.testing.assert_array_equal(
+        [float(r["peak_lift_mm"]) for r in rows], ref.table["peak_lift_mm"]
+    )
