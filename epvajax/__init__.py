@@ -44,3 +44,13 @@ from ._simulate import simulate as simulate  # noqa: E402
 from ._simulate import simulate_cycle as simulate_cycle  # noqa: E402
 from ._simulate import simulate_matrix as simulate_matrix  # noqa: E402
 from ._simulate import thesis_matrix as thesis_matrix  # noqa: E402
+
+# --- sweeps at scale (issue 6): grids, chunked vmapped solves, devices, hosts
+from ._sharding import shard_map_batch as shard_map_batch  # noqa: E402
+from ._sweep import Grid as Grid  # noqa: E402
+from ._sweep import SweepModel as SweepModel  # noqa: E402
+from ._sweep import SweepResult as SweepResult  # noqa: E402
+from ._sweep import grid_from_dict as grid_from_dict  # noqa: E402
+from ._sweep import load_grid as load_grid  # noqa: E402
+from ._sweep import plot_sweep as plot_sweep  # noqa: E402
+from ._sweep import sweep as sweep  # noqa: E402
