@@ -25,22 +25,11 @@ from scipy.optimize import least_squares
 import epvajax as e
 from epvajax._metrics import trace_metrics
 from epvajax._simulate import simulate_matrix, thesis_matrix
+from epvajax._thesis import CH2_REPORTED
 
 FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off")
 
-# (supply psi, period ms, duty, lag ms) -> (peak mm, rise ms or None), Sec. 2.4.2.
-CH2_TARGETS = {
-    (30.0, 100.0, 0.30, 5.0): (6.0, 6.0),
-    (30.0, 100.0, 0.30, 3.0): (3.8, 5.0),
-    (30.0, 40.0, 0.30, 5.0): (6.0, 6.0),
-    (30.0, 40.0, 0.30, 3.0): (4.0, 5.0),
-    (30.0, 24.0, 0.30, 5.0): (5.0, 6.0),
-    (30.0, 24.0, 0.30, 3.0): (4.0, 5.0),
-}
-for _duty in (0.30, 0.25):
-    for _per in (100.0, 40.0):
-        CH2_TARGETS[(40.0, _per, _duty, 5.0)] = (8.0, None)
-        CH2_TARGETS[(40.0, _per, _duty, 3.0)] = (6.0, None)
+CH2_TARGETS = CH2_REPORTED  # Sec. 2.4.2, see epvajax/_thesis.py
 
 # Bench (Tables 5.1, 5.3): 80 psi air, 90 psi oil, 100 ms, 25 % duty: 5 ms lag -> ~9 mm
 # (Table 5.1 means 8.8-9.7 mm), 3.4 ms lag -> ~3.2 mm (Table 5.3 means 2.7-3.5 mm); at

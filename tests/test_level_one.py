@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import epvajax as e
+from epvajax._thesis import CH2_REPORTED
 from epvajax._flow import mass_flow
 from epvajax._level_one import M_IN, M_P, P_L, P_P, W, Y, Z, commands
 from epvajax._simulate import _edges, _simulate_drive, _solve
@@ -109,11 +110,7 @@ def test_commands_timing():
 
 
 # ---- calibration targets of Sec. 2.4.2 (issue: lift within 10 %, rise time within 1 ms)
-TARGETS_30 = {  # (period, lag): (peak mm, rise ms)
-    (100.0, 5.0): (6.0, 6.0), (100.0, 3.0): (3.8, 5.0),
-    (40.0, 5.0): (6.0, 6.0), (40.0, 3.0): (4.0, 5.0),
-    (24.0, 5.0): (5.0, 6.0), (24.0, 3.0): (4.0, 5.0),
-}  # fmt: skip
+TARGETS_30 = {(k[1], k[3]): v for k, v in CH2_REPORTED.items() if k[0] == 30.0}
 
 
 def test_thesis_matrix_points():
