@@ -34,10 +34,12 @@ def run(args):
     plot_matrix(ops, trace, fig, {k: v[0] for k, v in CH2_REPORTED.items()})
     write_json_atomic(os.path.join(args.out, "ch2_matrix.json"), rows)
     print(f"wrote {fig} and {os.path.join(args.out, 'ch2_matrix.json')}")
-    try:
-        from . import _fit
-    except ModuleNotFoundError:
+    import importlib.util
+
+    if importlib.util.find_spec("epvajax.cli._fit") is None:
         return 0
+    from . import _fit
+
     if hasattr(_fit, "demo"):
         print("\n== fitting the shipped bench data (epvajax fit)")
         return _fit.demo(args.out, quiet=args.quiet)
