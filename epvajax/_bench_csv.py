@@ -490,6 +490,7 @@ def write_bench_csv(
     lift_unit: str = "mm",
     lift_decimals: int | None = None,
     pressure_decimals: int | None = None,
+    current_decimals: int | None = None,
 ) -> None:
     """Write a recording as a bench CSV (gzip-compressed when ``path`` ends ``.gz``).
 
@@ -503,8 +504,8 @@ def write_bench_csv(
     - `metadata`: extra ``# key: value`` lines (JSON-encoded values); the operating point,
       ``cycles`` and ``sample_rate_hz`` are always written from the recording.
     - `lift_unit`: ``"mm"`` (column ``lift_mm``) or ``"m"`` (``lift_m``).
-    - `lift_decimals`, `pressure_decimals`: round to this many decimals (in the column's
-      unit), e.g. to the sensor's resolution; ``None`` writes full precision.
+    - `lift_decimals`, `pressure_decimals`, `current_decimals`: round to this many decimals
+      (in the column's unit), e.g. to the sensor's resolution; ``None`` writes full precision.
     """
     path = os.fspath(path)
     if lift_unit not in ("mm", "m"):
@@ -524,7 +525,7 @@ def write_bench_csv(
     for col, (field, scale, offset) in _OPTIONAL_CHANNELS.items():
         x = getattr(recording, field)
         if x is not None:
-            dec = pressure_decimals if col.endswith("_pa") else None
+            dec = pressure_decimals if col.endswith("_pa") else current_decimals
             cols[col] = _fmt((np.asarray(x) - offset) / scale, dec)
     cols["cycle"] = [str(int(v)) for v in recording.cycle]
 

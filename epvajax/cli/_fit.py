@@ -1,0 +1,163 @@
+"""``epvajax fit``: identify level-one parameters from bench recordings (default: shipped data)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+from .._bench_csv import read_bench_csv
+from .._errors import EpvaError
+from .._paramfile import load_params_file
+from .._params import PRESETS, default_params
+
+#: The shipped recordings ``epvajax fit`` uses when given no file (data/README.md).
+DEFAULT_DATA = ("bench_1200rpm_80psi.csv.gz", "bench_5000rpm_80psi.csv.gz")
+
+
+def data_dir() -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(__file__))), "data")
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "fit",
+        help="fit model parameters to bench recordings (no file: the shipped data)",
+        description="Fit level-one parameters to one or more bench CSV recordings jointly, "
+        "with standard errors and 95%% intervals. With no file, fits the shipped synthetic "
+        "bench recordings (1200 and 5000 rpm at 80 psi).",
+    )
+    p.add_argument("files", nargs="*", metavar="FILE.csv")
+    p.add_argument("--free", default=None, help="comma-separated parameters to fit "
+                   "(default c_f,cd_in,cd_out,alpha_p)")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="parameters to start from and hold (default: the files' metadata, else bench)")
+    p.add_argument("--params", default=None, help="start from a fit result / flat JSON (SI)")
+    p.add_argument("--model", default="level_one", choices=["level_one"])
+    p.add_argument("--nuisance", default="offset",
+                   help="per-recording nuisance parameters: offset, supply, both "
+                   "(comma-separated) or none (default offset)")
+    p.add_argument("--method", default="lm", choices=["lm", "optimistix", "adam", "sgd"])
+    p.add_argument("--max-cycles", default="10",
+                   help="cycles per recording, evenly spaced (default 10; 'all')")
+    p.add_argument("--warmup", default="recording", choices=["recording", "cycle", "rest"])
+    p.add_argument("--loss", default="l2", choices=["l2", "huber"])
+    p.add_argument("--robust-scale-mm", type=float, default=0.05, help="Huber threshold, mm")
+    p.add_argument("--covariance", default="gauss-newton", choices=["gauss-newton", "cluster"])
+    p.add_argument("--max-iter", type=int, default=50)
+    p.add_argument("--out", default=None, help="write the result JSON here (atomically)")
+    p.add_argument("--plot", default=None, help="write the report figure here")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+def _progress(stream):
+    def cb(it, loss, values):
+        vals = "  ".join(f"{k}={v:.5g}" for k, v in values.items())
+        stream.write(f"\r\x1b[2Kiter {it:3d}  loss {loss:.4e}  {vals}")
+        stream.flush()
+
+    return cb
+
+
+def run(args):
+    import fitting
+
+    files = list(args.files)
+    if not files:
+        d = data_dir()
+        files = [os.path.join(d, f) for f in DEFAULT_DATA]
+        missing = [f for f in files if not os.path.isfile(f)]
+        if missing:
+            raise EpvaError(f"{missing[0]}: the shipped bench data is missing (run "
+                            "experiments/make_bench_data.py, or give FILE.csv)")
+    recs, metas = [], []
+    for f in files:
+        r, m = read_bench_csv(f)
+        recs.append(r)
+        metas.append(m)
+    preset = args.preset
+    if preset is None:
+        named = {m.get("preset") for m in metas if m.get("preset")}
+        if len(named) > 1:
+            raise EpvaError(f"the files name different presets ({', '.join(sorted(named))}); "
+                            "choose one with --preset")
+        preset = named.pop() if named else "bench"
+        if preset not in PRESETS:
+            raise EpvaError(f"{files[0]}: metadata preset {preset!r} is unknown; use --preset")
+    params = default_params(preset)
+    if args.params:
+        params = load_params_file(args.params, params)
+    free = tuple(x.strip() for x in args.free.split(",") if x.strip()) if args.free else fitting.DEFAULT_FREE
+    nuis = args.nuisance.strip()
+    if nuis in ("none", ""):
+        nuisance = ()
+    elif nuis == "both":
+        nuisance = ("offset", "supply")
+    else:
+        nuisance = tuple(x.strip() for x in nuis.split(",") if x.strip())
+    if args.max_cycles == "all":
+        max_cycles = None
+    else:
+        try:
+            max_cycles = int(args.max_cycles)
+        except ValueError:
+            raise EpvaError(f"--max-cycles must be a whole number or 'all', got {args.max_cycles!r}") from None
+    settings = fitting.FitSettings(
+        free=free, nuisance=nuisance, method=args.method, max_cycles=max_cycles,
+        warmup=args.warmup, loss=args.loss, robust_scale=args.robust_scale_mm * 1e-3,
+        covariance=args.covariance, max_iter=args.max_iter,
+    )
+    show = sys.stderr.isatty() and not args.quiet
+    cb = _progress(sys.stderr) if show else None
+    result = fitting.fit(recs, params, settings, callback=cb)
+    if show:
+        sys.stderr.write("\n")
+    doc = result.to_json()
+    doc["preset"] = preset
+    doc["files"] = files
+    if args.out:
+        from .._bench_csv import atomic_write_text
+
+        atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
+    if args.plot:
+        fitting.report_figure(result, args.plot)
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        _print_summary(result, files, preset)
+        if args.out:
+            print(f"wrote {args.out}")
+        if args.plot:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def _print_summary(result, files, preset):
+    print(f"fit of {len(files)} recording(s), preset {preset}: "
+          f"{'converged' if result.converged else 'NOT converged'} ({result.reason}), "
+          f"{result.iterations} iterations, {result.wall_time_s:.1f} s")
+    print(f"{'parameter':28s} {'value':>12s} {'std err':>10s}   95% interval")
+    for n, e in list(result.parameters.items()) + list(result.nuisance.items()):
+        print(f"{n:28s} {e.value:12.6g} {e.stderr:10.3g}   [{e.ci95[0]:.6g}, {e.ci95[1]:.6g}]")
+    st = result.residual_stats
+    print(f"residual RMSE {st['rmse_mm'] * 1e3:.2f} um (noise estimate {st['sigma_mm'] * 1e3:.2f} um) "
+          f"over {st['n_samples']} samples; lag-1 autocorrelation {st['lag1_autocorrelation']:.2f}")
+    for w in result.warnings:
+        print(f"warning: {w}")
+
+
+def demo(out_dir: str, quiet: bool = False) -> int:
+    """The fit step of ``epvajax demo``: the default fit, result JSON and report in out_dir."""
+    import argparse
+
+    os.makedirs(out_dir, exist_ok=True)
+    args = argparse.Namespace(
+        files=[], free=None, preset=None, params=None, model="level_one", nuisance="offset",
+        method="lm", max_cycles="10", warmup="recording", loss="l2", robust_scale_mm=0.05,
+        covariance="gauss-newton", max_iter=50, json=False, quiet=quiet,
+        out=os.path.join(out_dir, "fit_result.json"),
+        plot=os.path.join(out_dir, "fit_report.png"),
+    )
+    return run(args)

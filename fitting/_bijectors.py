@@ -1,0 +1,77 @@
+"""Bijectors from the unconstrained optimisation space to a parameter's valid range.
+
+The optimiser works on ``u`` in R; the model sees ``x = forward(u)``. Each bijector is an
+``eqx.Module`` (a pytree with static settings), as in dynamax's ``parameters.py``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+
+class Bijector(eqx.Module):
+    """Base class: ``forward(u) -> x`` and its inverse ``inverse(x) -> u``."""
+
+    def forward(self, u):
+        raise NotImplementedError
+
+    def inverse(self, x):
+        raise NotImplementedError
+
+    def contains(self, x) -> bool:
+        """Whether the (concrete) value ``x`` lies in the bijector's range."""
+        return bool(jnp.isfinite(self.inverse(jnp.asarray(x, dtype=jnp.float64))))
+
+    def describe(self) -> str:
+        raise NotImplementedError
+
+
+class Affine(Bijector):
+    """x = shift + scale * u (real line; ``scale`` sets the optimiser's unit)."""
+
+    scale: float = eqx.field(static=True, default=1.0)
+    shift: float = eqx.field(static=True, default=0.0)
+
+    def forward(self, u):
+        return self.shift + self.scale * u
+
+    def inverse(self, x):
+        return (x - self.shift) / self.scale
+
+    def describe(self):
+        return "real"
+
+
+class Log(Bijector):
+    """x = exp(u): positive values (x > 0)."""
+
+    def forward(self, u):
+        return jnp.exp(u)
+
+    def inverse(self, x):
+        safe = jnp.where(x > 0, x, 1.0)
+        return jnp.where(x > 0, jnp.log(safe), jnp.nan)
+
+    def describe(self):
+        return "(0, inf)"
+
+
+class Interval(Bijector):
+    """x = lo + (hi - lo) * sigmoid(u): values in the open interval (lo, hi)."""
+
+    lo: float = eqx.field(static=True)
+    hi: float = eqx.field(static=True)
+
+    def forward(self, u):
+        return self.lo + (self.hi - self.lo) * jax.nn.sigmoid(u)
+
+    def inverse(self, x):
+        s = (x - self.lo) / (self.hi - self.lo)
+        ok = (s > 0) & (s < 1)
+        s_safe = jnp.where(ok, s, 0.5)
+        return jnp.where(ok, jnp.log(s_safe) - jnp.log1p(-s_safe), jnp.nan)
+
+    def describe(self):
+        return f"({self.lo:g}, {self.hi:g})"

@@ -1,0 +1,414 @@
+"""Fit level-one parameters to bench recordings: the driver, covariance and diagnostics."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from epvajax import EpvaError, Params, default_params
+from epvajax._bench_csv import Recording
+from epvajax._units import MM, PSI
+
+from ._lm import lm_init, lm_propose, lm_update
+from ._problem import (
+    NUISANCE_KINDS,
+    NUISANCE_SCALE,
+    WARMUPS,
+    build_groups,
+    group_lift,
+    huber,
+    label_of,
+    select_cycles,
+)
+from ._properties import (
+    DEFAULT_FREE,
+    default_properties,
+    from_unconstrained,
+    to_unconstrained,
+    trainable_names,
+)
+from ._result import FitResult, ParamEstimate
+
+METHODS = ("lm", "optimistix", "adam", "sgd")
+Z95 = 1.959963984540054  # two-sided 95% point of the standard normal
+
+
+@dataclasses.dataclass
+class FitSettings:
+    """How to fit (all fields have working defaults)."""
+
+    free: tuple[str, ...] = DEFAULT_FREE
+    nuisance: tuple[str, ...] = ("offset",)
+    method: str = "lm"
+    max_cycles: int | None = 10
+    warmup: str = "recording"
+    loss: str = "l2"
+    robust_scale: float = 0.05e-3  # m, Huber threshold
+    covariance: str = "gauss-newton"
+    max_iter: int = 50
+    xtol: float = 1e-8
+    ftol: float = 1e-10
+    se_tol: float = 0.01  # stop when the step is below this many standard errors
+    learning_rate: float = 0.02  # optax methods, in unconstrained units
+
+
+def _validate(s: FitSettings):
+    if s.method not in METHODS:
+        raise EpvaError(f"unknown method {s.method!r}; choose one of {', '.join(METHODS)}")
+    if s.warmup not in WARMUPS:
+        raise EpvaError(f"unknown warmup {s.warmup!r}; choose one of {', '.join(WARMUPS)}")
+    if s.loss not in ("l2", "huber"):
+        raise EpvaError(f"unknown loss {s.loss!r}; choose 'l2' or 'huber'")
+    if s.covariance not in ("gauss-newton", "cluster"):
+        raise EpvaError(f"unknown covariance {s.covariance!r}; choose 'gauss-newton' or 'cluster'")
+    for k in s.nuisance:
+        if k not in NUISANCE_KINDS:
+            raise EpvaError(f"unknown nuisance parameter {k!r}; choose from {', '.join(NUISANCE_KINDS)}")
+    if s.max_cycles is not None and s.max_cycles < 1:
+        raise EpvaError(f"max_cycles must be >= 1, got {s.max_cycles}")
+    if not s.free:
+        raise EpvaError("nothing to fit: the free set is empty")
+
+
+class _Model(eqx.Module):
+    """Unconstrained vector -> residuals (mm), with everything else closed over."""
+
+    base: Params
+    props: Params
+    groups: tuple
+    n_rec: int = eqx.field(static=True)
+    n_phys: int = eqx.field(static=True)
+    nuis_index: tuple = eqx.field(static=True)  # ((kind, rec), ...) in u order
+    warmup: str = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    robust_scale_mm: float = eqx.field(static=True)
+
+    def split(self, u):
+        params = from_unconstrained(u[: self.n_phys], self.base, self.props)
+        off = jnp.zeros(self.n_rec)
+        dp = jnp.zeros(self.n_rec)
+        for j, (kind, r) in enumerate(self.nuis_index):
+            v = u[self.n_phys + j] * NUISANCE_SCALE[kind]
+            if kind == "offset":
+                off = off.at[r].set(v)
+            else:
+                dp = dp.at[r].set(v)
+        return params, off, dp
+
+    def raw(self, u, adjoint="forward"):
+        params, off, dp = self.split(u)
+        out, results = [], []
+        for g in self.groups:
+            lift, res = group_lift(params, g, off, dp, self.warmup, adjoint)
+            out.append(jnp.where(g.mask, (jnp.where(g.mask, lift, 0.0) - g.meas) / MM, 0.0))
+            results.append(res)
+        return out, results
+
+    def residuals(self, u, adjoint="forward"):
+        out, _ = self.raw(u, adjoint)
+        r = jnp.concatenate([o.reshape(-1) for o in out])
+        if self.loss == "huber":
+            r = huber(r, self.robust_scale_mm)
+        return r
+
+
+def _jit_fns(model: _Model):
+    res = eqx.filter_jit(lambda m, u: m.residuals(u))
+    jac = eqx.filter_jit(lambda m, u: jax.jacfwd(m.residuals)(u))
+    raw = eqx.filter_jit(lambda m, u: m.raw(u))
+    return res, jac, raw
+
+
+def fit(
+    recordings: list[Recording],
+    params: Params | None = None,
+    settings: FitSettings | None = None,
+    *,
+    labels: list[str] | None = None,
+    callback=None,
+) -> FitResult:
+    """Fit the free parameters (and nuisance parameters) to bench recordings jointly.
+
+    **Arguments:**
+
+    - `recordings`: one or more :class:`epvajax._bench_csv.Recording` (e.g. from
+      :func:`epvajax.read_bench_csv`), at any operating points.
+    - `params`: start values and the frozen parameters (default ``default_params("bench")``).
+    - `settings`: a :class:`FitSettings` (free set, nuisance set, method, cycles, ...).
+    - `labels`: a name per recording (default: the file names).
+    - `callback`: called after each iteration with ``(iteration, loss, values)``, ``values``
+      a dict of the current physical parameter values (for a progress display).
+
+    **Returns:** a :class:`FitResult` (values, standard errors, 95% intervals,
+    correlations, warnings, residual statistics, history).
+    """
+    s = settings or FitSettings()
+    _validate(s)
+    if not recordings:
+        raise EpvaError("fit needs at least one recording")
+    params = default_params("bench") if params is None else params
+    labels = labels or [label_of(r, k) for k, r in enumerate(recordings)]
+    if len(set(labels)) != len(labels):
+        labels = [f"{lab}#{k}" for k, lab in enumerate(labels)]
+    sels = [select_cycles(r, s.max_cycles, lab) for r, lab in zip(recordings, labels)]
+    groups = build_groups(sels)
+    props = default_properties(s.free)
+    phys_names = trainable_names(props)
+    nuis_index = tuple((kind, r) for r in range(len(sels)) for kind in s.nuisance)
+    model = _Model(
+        base=params,
+        props=props,
+        groups=groups,
+        n_rec=len(sels),
+        n_phys=len(phys_names),
+        nuis_index=nuis_index,
+        warmup=s.warmup,
+        loss=s.loss,
+        robust_scale_mm=s.robust_scale / MM,
+    )
+    u0 = jnp.concatenate([to_unconstrained(params, props), jnp.zeros(len(nuis_index))])
+    res_fn, jac_fn, raw_fn = _jit_fns(model)
+    t_start = time.perf_counter()
+
+    def values_of(u):
+        p, off, dp = model.split(u)
+        return {n: float(getattr(p, n)) for n in phys_names}
+
+    history = []
+
+    def record(it, loss, u, extra=None):
+        vals = values_of(u)
+        history.append(dict(iteration=it, loss=float(loss), values=vals, **(extra or {})))
+        if callback is not None:
+            callback(it, float(loss), vals)
+
+    t_compile = 0.0
+    if s.method == "lm":
+        t0 = time.perf_counter()
+        r0 = res_fn(model, u0)
+        jac0 = jac_fn(model, u0)
+        jax.block_until_ready(jac0)
+        t_compile = time.perf_counter() - t0  # includes the first evaluation
+        state = lm_init(u0, r0, jac0)
+        record(0, 0.5 * jnp.sum(r0**2), u0, dict(lam=float(state.lam)))
+        converged, reason, rejections = False, "max_iter", 0
+        it = 0
+        while it < s.max_iter:
+            it += 1
+            step, pred = lm_propose(state)
+            r_new = res_fn(model, state.u + step)
+            loss_old = float(0.5 * jnp.sum(state.r**2))
+            state, rho = lm_update(state, step, pred, r_new, state.jac)
+            accepted = bool(rho > 1e-4)
+            if accepted:
+                rejections = 0
+                state = state._replace(jac=jac_fn(model, state.u))
+                loss_new = float(0.5 * jnp.sum(state.r**2))
+                small_step = float(jnp.max(jnp.abs(step))) <= s.xtol * (float(jnp.max(jnp.abs(state.u))) + s.xtol)
+                small_f = (loss_old - loss_new) <= s.ftol * max(loss_old, 1e-300)
+                # the step, in units of the parameters' own standard errors
+                jtj = np.asarray(state.jac.T @ state.jac)
+                s2 = 2.0 * loss_new / max(state.r.shape[0] - state.u.shape[0], 1)
+                se_u = np.sqrt(np.maximum(s2 * np.diag(np.linalg.pinv(jtj)), 1e-300))
+                within_se = float(np.max(np.abs(np.asarray(step)) / se_u)) <= s.se_tol
+                record(it, loss_new, state.u, dict(lam=float(state.lam), rho=float(rho)))
+                if small_step or small_f or within_se:
+                    converged = True
+                    reason = ("small step" if small_step else "small loss change" if small_f
+                              else f"step below {s.se_tol:g} standard errors")
+                    break
+            else:
+                rejections += 1
+                # Predicted gain below the solver's own noise: the optimum is resolved as
+                # well as the adaptive ODE solve allows.
+                if float(pred) <= 1e-7 * max(loss_old, 1e-300) or rejections >= 3:
+                    # flat: the last accepted steps changed the loss by under 1 %
+                    losses = [h["loss"] for h in history[-3:]]
+                    flat = len(losses) == 3 and (losses[0] - losses[-1]) <= 0.01 * losses[-1]
+                    converged = flat or float(pred) <= 1e-3 * max(loss_old, 1e-300)
+                    reason = "at the ODE solver's resolution" if converged else "stalled"
+                    break
+        u = state.u
+        iterations = it
+    elif s.method == "optimistix":
+        import optimistix as optx
+
+        solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
+        t0 = time.perf_counter()
+        record(0, 0.5 * jnp.sum(res_fn(model, u0) ** 2), u0)
+        sol = optx.least_squares(
+            lambda u, m: m.residuals(u), solver, u0, args=model, throw=False, max_steps=s.max_iter
+        )
+        u = sol.value
+        iterations = int(sol.stats["num_steps"])
+        converged = bool(sol.result == optx.RESULTS.successful)
+        reason = "optimistix: " + ("converged" if converged else "did not converge")
+        record(iterations, 0.5 * jnp.sum(res_fn(model, u) ** 2), u)
+        t_compile = 0.0
+    else:
+        opt = optax.adam(s.learning_rate) if s.method == "adam" else optax.sgd(s.learning_rate)
+        vg = eqx.filter_jit(
+            lambda m, u: jax.value_and_grad(lambda v: 0.5 * jnp.sum(m.residuals(v, "reverse") ** 2))(u)
+        )
+        u = u0
+        ostate = opt.init(u)
+        t0 = time.perf_counter()
+        loss, g = vg(model, u)
+        t_compile = time.perf_counter() - t0
+        record(0, loss, u)
+        converged, reason, best = False, "max_iter", float(loss)
+        calm = 0
+        iterations = 0
+        for it in range(1, s.max_iter + 1):
+            upd, ostate = opt.update(g, ostate, u)
+            u = optax.apply_updates(u, upd)
+            loss, g = vg(model, u)
+            iterations = it
+            record(it, loss, u)
+            calm = calm + 1 if abs(best - float(loss)) <= 1e-6 * best else 0
+            best = min(best, float(loss))
+            if calm >= 10:
+                converged, reason = True, "loss settled"
+                break
+    wall = time.perf_counter() - t_start
+
+    # ---- statistics at the optimum
+    r = np.asarray(res_fn(model, u))
+    jac_u = np.asarray(jac_fn(model, u))
+    lifts_raw, results = raw_fn(model, u)
+    if any(np.any(np.asarray(x) != 0) for x in results):
+        raise EpvaError("the level-one solve failed at the fitted parameters")
+    mask = np.concatenate([np.asarray(g.mask).reshape(-1) for g in groups])
+    n_obs = int(mask.sum())
+    n_par = u.shape[0]
+    dof = max(n_obs - n_par, 1)
+    ssr = float(np.sum(r**2))
+    s2 = ssr / dof
+    # d(value)/d(u): physical leaves through their bijectors, nuisances by their units
+    dx = []
+    for i, n in enumerate(phys_names):
+        b = getattr(props, n).bijector
+        dx.append(float(jax.grad(b.forward)(u[i])))
+    for kind, _ in nuis_index:
+        dx.append(NUISANCE_SCALE[kind])
+    dxdu = np.asarray(dx)
+    jac_x = jac_u / dxdu[None, :]
+    a = jac_x.T @ jac_x
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(a), 1e-300))
+    c = a * scale[:, None] * scale[None, :]
+    evals, evecs = np.linalg.eigh(c)
+    cond = float(evals[-1] / max(evals[0], 1e-300))
+    inv_c = (evecs / np.maximum(evals, evals[-1] * 1e-14)) @ evecs.T
+    a_inv = inv_c * scale[:, None] * scale[None, :]
+    if s.covariance == "gauss-newton":
+        cov = s2 * a_inv
+    else:  # cluster-robust (sandwich) over cycles
+        meat = np.zeros_like(a)
+        ofs = 0
+        n_clusters = 0
+        for gr in groups:
+            cyc, n = gr.meas.shape
+            for k in range(cyc):
+                sl = slice(ofs + k * n, ofs + (k + 1) * n)
+                gk = jac_x[sl].T @ r[sl]
+                meat += np.outer(gk, gk)
+                n_clusters += 1
+            ofs += cyc * n
+        corr_f = n_clusters / max(n_clusters - 1, 1)
+        cov = corr_f * a_inv @ meat @ a_inv
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    corr = cov / np.maximum(np.outer(se, se), 1e-300)
+
+    values = np.asarray(
+        [float(getattr(model.split(u)[0], n)) for n in phys_names]
+        + [float(u[len(phys_names) + j]) * NUISANCE_SCALE[k] for j, (k, _) in enumerate(nuis_index)]
+    )
+    names = list(phys_names) + [f"nuisance.{sels[rr].label}.{k}" for k, rr in nuis_index]
+    estimates = {}
+    for i, n in enumerate(names):
+        estimates[n] = ParamEstimate(
+            value=float(values[i]), stderr=float(se[i]),
+            ci95=(float(values[i] - Z95 * se[i]), float(values[i] + Z95 * se[i])),
+        )
+
+    warnings = []
+    if cond > 1e10:
+        warnings.append(
+            f"J^T J is near-singular (condition number {cond:.3g} of its correlation form): "
+            "some combination of the free parameters is not identifiable from these data"
+        )
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if abs(corr[i, j]) > 0.95:
+                warnings.append(
+                    f"{names[i]} and {names[j]} are correlated {corr[i, j]:+.3f}: the data "
+                    "do not tell them apart (fix one, or add operating points)"
+                )
+    for i, n in enumerate(phys_names):
+        if se[i] > abs(values[i]):
+            warnings.append(f"{n} is not identifiable from these data (standard error "
+                            f"{se[i]:.3g} exceeds its value {values[i]:.3g})")
+    if not converged:
+        warnings.append(f"the fit did not converge ({reason}) in {iterations} iterations")
+
+    # residual statistics (mm), overall and per recording
+    rr_all = r[mask]
+    per_rec = {}
+    ofs = 0
+    rec_of_sample = []
+    for gr in groups:
+        cyc, n = gr.meas.shape
+        rec_of_sample.append(np.repeat(np.asarray(gr.rec), n))
+        ofs += cyc * n
+    rec_of_sample = np.concatenate(rec_of_sample)
+    for k, sel in enumerate(sels):
+        m = mask & (rec_of_sample == k)
+        per_rec[sel.label] = dict(
+            rmse_mm=float(np.sqrt(np.mean(r[m] ** 2))), cycles=len(sel.cycles),
+            samples=int(m.sum()), op=sel.recording.op.as_dict(), source=sel.recording.source,
+        )
+    lag1 = float(np.corrcoef(rr_all[:-1], rr_all[1:])[0, 1]) if rr_all.size > 2 else float("nan")
+    stats = dict(
+        rmse_mm=float(np.sqrt(np.mean(rr_all**2))),
+        mean_mm=float(np.mean(rr_all)),
+        max_abs_mm=float(np.max(np.abs(rr_all))),
+        sigma_mm=math.sqrt(s2),
+        n_samples=n_obs,
+        n_parameters=n_par,
+        dof=dof,
+        lag1_autocorrelation=lag1,
+        per_recording=per_rec,
+    )
+    return FitResult(
+        parameters={n: estimates[n] for n in phys_names},
+        nuisance={n: estimates[n] for n in names[len(phys_names):]},
+        correlation=corr,
+        names=names,
+        converged=converged,
+        reason=reason,
+        iterations=iterations,
+        history=history,
+        residual_stats=stats,
+        warnings=warnings,
+        condition_number=cond,
+        wall_time_s=wall,
+        compile_time_s=t_compile,
+        settings=dataclasses.asdict(s),
+        selections=sels,
+        params=model.split(u)[0],
+        _model=model,
+        _u=u,
+        _raw_fn=raw_fn,
+    )
+
+
+def nuisance_psi(result: FitResult) -> dict:
+    """Supply corrections in psi (for display)."""
+    return {k: v.value / PSI for k, v in result.nuisance.items() if k.endswith(".supply")}

@@ -1,0 +1,66 @@
+"""Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update.
+
+Written as an optax-style pair of pure functions over a NamedTuple state, so a fitting loop
+built on it is jit- and scan-ready; the driver in ``_fit.py`` steps it from Python to record
+the history and show progress. The Jacobian comes from forward-mode sensitivities
+(``jax.jacfwd``: one tangent per fitted parameter through the ODE solve).
+
+Why not ``optimistix.LevenbergMarquardt`` by default: on the level-one model it damps with
+a multiple of the identity, which is not invariant to the scale of the parameters; on a
+4-parameter, 4-cycle fit of noise-free data it took 39-48 steps where this scaled variant
+took 5 accepted steps to the same optimum (docs/FITTING.md). It stays selectable as
+``method="optimistix"``.
+
+References: D. W. Marquardt (1963), SIAM J. Appl. Math. 11(2) 431-441 (scaling by
+diag(J^T J)); H. B. Nielsen (1999), "Damping parameter in Marquardt's method", IMM-REP-1999-05
+(the update lambda *= max(1/3, 1 - (2 rho - 1)^3)).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class LMState(NamedTuple):
+    u: jnp.ndarray  # current (accepted) point
+    r: jnp.ndarray  # residuals at u
+    jac: jnp.ndarray  # Jacobian at u, (N, P)
+    lam: jnp.ndarray  # damping factor
+    nu: jnp.ndarray  # growth factor after a rejection
+
+
+def lm_init(u, r, jac, lam0=1e-3) -> LMState:
+    return LMState(u, r, jac, jnp.asarray(lam0), jnp.asarray(2.0))
+
+
+def lm_propose(state: LMState):
+    """The damped Gauss-Newton step and its predicted loss reduction."""
+    a = state.jac.T @ state.jac
+    g = state.jac.T @ state.r
+    d = jnp.diag(a)
+    d = jnp.maximum(d, 1e-12 * jnp.max(d))
+    step = jnp.linalg.solve(a + state.lam * jnp.diag(d), -g)
+    predicted = -(g @ step) - 0.5 * step @ (a @ step)
+    return step, predicted
+
+
+def lm_update(state: LMState, step, predicted, r_new, jac_new) -> tuple[LMState, jnp.ndarray]:
+    """Accept or reject the step given the residuals (and Jacobian) at ``u + step``.
+
+    Returns the new state and the gain ratio rho (actual / predicted reduction).
+    """
+    loss = 0.5 * jnp.sum(state.r**2)
+    loss_new = 0.5 * jnp.sum(r_new**2)
+    rho = (loss - loss_new) / jnp.maximum(predicted, 1e-300)
+    ok = (rho > 1e-4) & jnp.isfinite(loss_new)
+    lam_ok = state.lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    new = LMState(
+        u=jnp.where(ok, state.u + step, state.u),
+        r=jnp.where(ok, r_new, state.r),
+        jac=jnp.where(ok, jac_new, state.jac),
+        lam=jnp.where(ok, lam_ok, state.lam * state.nu),
+        nu=jnp.where(ok, 2.0, 2.0 * state.nu),
+    )
+    return new, jnp.where(jnp.isfinite(rho), rho, -jnp.inf)

@@ -1,0 +1,148 @@
+"""A fitting problem: bench recordings as batched experiments, and their residuals.
+
+Every cycle of every recording is its own experiment: it runs one solenoid period of the
+level-one model from its own initial state, at its own drive (the supply pressure of that
+cycle where the recording has a supply channel, else the stated one), and its samples are
+compared with the measured lift. Cycles of the same length and sample period form a
+*group*, simulated in one ``vmap``.
+
+Initial state of a cycle (``warmup``): ``"recording"`` (default) runs one period from rest
+at the recording's nominal drive and starts every cycle of that recording from its end
+state (the state a continuously running bench is in: the chamber gas is not back at rest
+after a period, see docs/FITTING.md); ``"cycle"`` does that warm-up per cycle at the cycle's
+own drive (twice the cost); ``"rest"`` starts every cycle from ``rest_state``.
+
+Nuisance parameters (per recording): ``offset`` (lift sensor offset, m, added to the model
+lift) and ``supply`` (a correction of the supply pressure, Pa, added to every cycle's
+supply). They describe the data, not the actuator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from epvajax import Drive, EpvaError
+from epvajax._bench_csv import Recording
+from epvajax._level_one import rest_state
+from epvajax._simulate import simulate_cycle
+from epvajax._units import MM, PSI
+
+NUISANCE_KINDS = ("offset", "supply")
+#: Optimiser units of the nuisance parameters: offset in mm, supply correction in psi.
+NUISANCE_SCALE = {"offset": MM, "supply": PSI}
+WARMUPS = ("recording", "cycle", "rest")
+
+
+class Group(eqx.Module):
+    """Cycles of one length ``n`` at one sample period ``dt`` (leading axis: cycles)."""
+
+    meas: jnp.ndarray  # (C, n) measured lift, m (0 where masked)
+    mask: jnp.ndarray  # (C, n) bool: sample exists
+    drive: Drive  # leaves (C,): each cycle's drive
+    rec: jnp.ndarray  # (C,) int: recording index of each cycle
+    warm_drive: Drive  # leaves (C,): the recording's nominal drive (for warm-up)
+    n: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """Which cycles of a recording enter the fit (indices into the recording's cycles)."""
+
+    label: str
+    recording: Recording
+    cycles: tuple[int, ...]
+
+
+def label_of(rec: Recording, k: int) -> str:
+    base = os.path.basename(rec.source)
+    for ext in (".csv.gz", ".csv"):
+        if base.endswith(ext):
+            base = base[: -len(ext)]
+    return base or f"recording{k}"
+
+
+def select_cycles(rec: Recording, max_cycles: int | None, label: str) -> Selection:
+    """Up to ``max_cycles`` complete cycles, evenly spaced over the recording."""
+    n_per = int(np.floor(rec.op.period_ms * 1e-3 / rec.dt + 1e-6))
+    slices = rec.cycle_slices()
+    complete = [k for k, s in enumerate(slices) if s.stop - s.start >= n_per - 1]
+    if not complete:
+        raise EpvaError(f"{rec.source}: no complete cycle to fit")
+    if max_cycles is not None and len(complete) > max_cycles:
+        pick = np.unique(np.round(np.linspace(0, len(complete) - 1, max_cycles)).astype(int))
+        complete = [complete[i] for i in pick]
+    return Selection(label, rec, tuple(complete))
+
+
+def build_groups(selections: list[Selection]) -> tuple[Group, ...]:
+    """Batch the selected cycles of all recordings into groups of equal shape."""
+    buckets: dict = {}
+    for r, sel in enumerate(selections):
+        rec = sel.recording
+        dt = round(rec.dt, 12)
+        n = int(np.floor(rec.op.period_ms * 1e-3 / dt + 1e-6))
+        nominal = rec.op.drive()
+        slices = rec.cycle_slices()
+        for k in sel.cycles:
+            s = slices[k]
+            seg = rec.lift[s][:n]
+            meas = np.zeros(n)
+            mask = np.zeros(n, dtype=bool)
+            meas[: seg.size] = seg
+            mask[: seg.size] = True
+            supply = float(np.mean(rec.supply[s])) if rec.supply is not None else float(nominal.supply)
+            oil = float(np.mean(rec.oil[s])) if rec.oil is not None else float(nominal.oil)
+            drive = (supply, oil, float(nominal.period), float(nominal.on_time), float(nominal.lag))
+            warm = tuple(float(getattr(nominal, f)) for f in Drive.__dataclass_fields__)
+            buckets.setdefault((n, dt), []).append((meas, mask, drive, r, warm))
+    groups = []
+    for (n, dt), items in buckets.items():
+        meas, mask, drive, rec, warm = zip(*items)
+        dr = np.asarray(drive)
+        wd = np.asarray(warm)
+        groups.append(Group(
+            meas=jnp.asarray(np.stack(meas)),
+            mask=jnp.asarray(np.stack(mask)),
+            drive=Drive(*(jnp.asarray(dr[:, j]) for j in range(5))),
+            rec=jnp.asarray(np.asarray(rec, dtype=np.int32)),
+            warm_drive=Drive(*(jnp.asarray(wd[:, j]) for j in range(5))),
+            n=n,
+            dt=dt,
+        ))
+    return tuple(groups)
+
+
+def _shift_supply(drive: Drive, dp):
+    return Drive(drive.supply + dp, drive.oil, drive.period, drive.on_time, drive.lag)
+
+
+def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: str):
+    """Model lift of every cycle of a group, (C, n), m, with the nuisance corrections."""
+    n, dt = group.n, group.dt
+
+    def one(drive, warm_drive, r):
+        drive = _shift_supply(drive, supply_dp[r])
+        if warmup == "rest":
+            y0 = rest_state(params, drive)
+        else:
+            wd = drive if warmup == "cycle" else _shift_supply(warm_drive, supply_dp[r])
+            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint)
+        trace, _ = simulate_cycle(params, drive, y0, n, dt, adjoint=adjoint)
+        return trace.lift + offsets[r], trace.result
+
+    return jax.vmap(one)(group.drive, group.warm_drive, group.rec)
+
+
+def huber(r, scale):
+    """Residual transform whose square is 2 x the Huber loss (C1 at |r| = scale)."""
+    a = jnp.abs(r)
+    big = a > scale
+    safe = jnp.where(big, 2.0 * scale * a - scale**2, 1.0)
+    return jnp.where(big, jnp.sign(r) * jnp.sqrt(safe), r)

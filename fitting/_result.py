@@ -1,0 +1,124 @@
+"""The result of a fit: estimates, uncertainty, diagnostics, and its JSON form."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from epvajax._bench_csv import atomic_write_text
+from epvajax._units import MM, PSI
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamEstimate:
+    """A fitted value (SI) with its standard error and 95% interval (value +- 1.96 se)."""
+
+    value: float
+    stderr: float
+    ci95: tuple[float, float]
+
+    def as_dict(self):
+        return {"value": self.value, "stderr": self.stderr, "ci95": list(self.ci95)}
+
+
+def _clean(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+@dataclasses.dataclass(eq=False)
+class FitResult:
+    """What :func:`fitting.fit` returns.
+
+    ``parameters`` (physical, SI) and ``nuisance`` (per recording: ``offset`` m, ``supply``
+    Pa) map names to :class:`ParamEstimate`; ``correlation`` is over ``names`` (physical
+    first, then nuisance); ``history`` lists each accepted iteration's loss and values;
+    ``residual_stats`` has the RMSE (mm), mean, max, the noise estimate ``sigma_mm``, the
+    lag-1 autocorrelation of the residuals and per-recording figures; ``params`` is the
+    full fitted :class:`epvajax.Params`.
+    """
+
+    parameters: dict
+    nuisance: dict
+    correlation: np.ndarray
+    names: list
+    converged: bool
+    reason: str
+    iterations: int
+    history: list
+    residual_stats: dict
+    warnings: list
+    condition_number: float
+    wall_time_s: float
+    compile_time_s: float
+    settings: dict
+    selections: list
+    params: Any
+    _model: Any = None
+    _u: Any = None
+    _raw_fn: Any = None
+
+    @property
+    def rmse_mm(self) -> float:
+        return self.residual_stats["rmse_mm"]
+
+    def values(self) -> dict[str, float]:
+        return {k: v.value for k, v in self.parameters.items()}
+
+    def to_json(self) -> dict:
+        """The JSON document of ``epvajax fit --json`` / ``--out`` (SI values)."""
+        nuis = {}
+        for k, v in self.nuisance.items():
+            d = v.as_dict()
+            if k.endswith(".offset"):
+                d["value_mm"] = v.value / MM
+                d["stderr_mm"] = v.stderr / MM
+            elif k.endswith(".supply"):
+                d["value_psi"] = v.value / PSI
+                d["stderr_psi"] = v.stderr / PSI
+            nuis[k] = d
+        doc = {
+            "parameters": {k: v.as_dict() for k, v in self.parameters.items()},
+            "nuisance": nuis,
+            "converged": self.converged,
+            "stop_reason": self.reason,
+            "iterations": self.iterations,
+            "rmse_mm": self.rmse_mm,
+            "residuals": self.residual_stats,
+            "correlation": {"names": self.names, "matrix": self.correlation.tolist()},
+            "condition_number": self.condition_number,
+            "warnings": self.warnings,
+            "history": self.history,
+            "wall_time_s": self.wall_time_s,
+            "first_evaluation_s": self.compile_time_s,
+            "settings": self.settings,
+            "data": [
+                {"label": s.label, "source": s.recording.source, "cycles_used": list(s.cycles),
+                 "cycles_in_file": s.recording.n_cycles}
+                for s in self.selections
+            ],
+            "units": "SI: c_f N s/m, cd_* and alpha_* dimensionless, offsets m, supply Pa",
+        }
+        return _clean(doc)
+
+    def write_json(self, path) -> None:
+        """Write :meth:`to_json` atomically."""
+        atomic_write_text(str(path), json.dumps(self.to_json(), indent=2) + "\n")
+
+    def predicted(self):
+        """Per group: (model lift (C, n) m, measured (C, n) m, mask, recording index, dt)."""
+        lifts, _ = self._raw_fn(self._model, self._u)
+        out = []
+        for g, r in zip(self._model.groups, lifts):
+            model_lift = np.asarray(r) * MM + np.asarray(g.meas)
+            out.append((model_lift, np.asarray(g.meas), np.asarray(g.mask), np.asarray(g.rec), g.dt))
+        return out
