@@ -271,6 +271,56 @@ def _first_crossing(ys, level):
     return jnp.where(jnp.any(below), idx, ys.shape[0])
 
 
+def closing_stage(p2: LevelTwoParams, y_r, v_r):
+    """Stage III from the return point ``(y_r, v_r)``: III-1 in closed form, III-2 by RK4.
+
+    **Returns:** ``(t5, v5, damper_y, damper_v, t_seat, v_seat)``: time from the return
+    point to the damper onset ``y = p_1`` and the velocity there, the III-2 trajectory on its
+    fixed grid, the time from the onset to the seat and the seating velocity.
+    """
+    m, k = p2.mass, p2.k_p
+    # Stage III-1: free return to the damper onset y = p_1 (grid search, then bisection).
+    p1 = p2.damper_p1
+    grid = jnp.linspace(0.0, _ONSET_SPAN, _ONSET_GRID)
+    ys, _ = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, grid)
+    i = jnp.clip(_first_crossing(ys, p1), 1, _ONSET_GRID - 1)
+    lo, hi = grid[i - 1], grid[i]
+
+    def bisect(_, bounds):
+        a, b = bounds
+        mid = 0.5 * (a + b)
+        ym, _ = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, mid)
+        above = ym > p1
+        return jnp.where(above, mid, a), jnp.where(above, b, mid)
+
+    lo, hi = jax.lax.fori_loop(0, _BISECT, bisect, (lo, hi))
+    t5_rel = jnp.where(y_r > p1, 0.5 * (lo + hi), 0.0)
+    y5, v5 = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, t5_rel)
+    y5 = jnp.where(y_r > p1, y5, y_r)
+    v5 = jnp.where(y_r > p1, v5, v_r)
+    # Stage III-2: damper, fixed-step RK4 to the seat.
+    dy, dv = _rk4_damper(p2, y5, v5)
+    j = _first_crossing(dy, 0.0)
+    j = jnp.clip(j, 1, DAMPER_STEPS)
+    ya, yb = dy[j - 1], dy[j]
+    frac = jnp.clip(ya / jnp.where(ya - yb > 0, ya - yb, 1.0), 0.0, 1.0)
+    t_seat_rel = (j - 1 + frac) * DAMPER_STEP
+    v_seat = dv[j - 1] + frac * (dv[j] - dv[j - 1])
+    return t5_rel, v5, dy, dv, t_seat_rel, v_seat
+
+
+def peak_after_pulse(p2: LevelTwoParams, width):
+    """Peak lift (m) and its time from the pulse start (s) for a pulse of ``width`` (s).
+
+    Stage I in closed form: the pulse from rest, then the coast to the first peak.
+    """
+    m, k = p2.mass, p2.k_p
+    y_pe, v_pe = stage_state(m, p2.c_f1, k, p2.f_pulse, 0.0, 0.0, width)
+    t_pk = time_to_peak(m, p2.c_f1, k, p2.f_free, y_pe, v_pe)
+    y_max, _ = stage_state(m, p2.c_f1, k, p2.f_free, y_pe, v_pe, t_pk)
+    return jnp.maximum(y_max, 0.0), width + t_pk
+
+
 def level_two_cycle(p2: LevelTwoParams, lag, on_time) -> LevelTwoCycle:
     """Solve one cycle of the level-two model in closed form (stage III-2 by RK4).
 
@@ -305,33 +355,7 @@ def level_two_cycle(p2: LevelTwoParams, lag, on_time) -> LevelTwoCycle:
     t_ret = jnp.maximum(t_peak, t_release)
     y_r = jnp.where(hold, y_d, y_max)
     v_r = jnp.where(hold, v_d, 0.0)
-    # Stage III-1: free return to the damper onset y = p_1 (grid search, then bisection).
-    p1 = p2.damper_p1
-    grid = jnp.linspace(0.0, _ONSET_SPAN, _ONSET_GRID)
-    ys, _ = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, grid)
-    i = jnp.clip(_first_crossing(ys, p1), 1, _ONSET_GRID - 1)
-    lo, hi = grid[i - 1], grid[i]
-
-    def bisect(_, bounds):
-        a, b = bounds
-        mid = 0.5 * (a + b)
-        ym, _ = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, mid)
-        above = ym > p1
-        return jnp.where(above, mid, a), jnp.where(above, b, mid)
-
-    lo, hi = jax.lax.fori_loop(0, _BISECT, bisect, (lo, hi))
-    t5_rel = jnp.where(y_r > p1, 0.5 * (lo + hi), 0.0)
-    y5, v5 = stage_state(m, p2.c_f2, k, p2.f_free, y_r, v_r, t5_rel)
-    y5 = jnp.where(y_r > p1, y5, y_r)
-    v5 = jnp.where(y_r > p1, v5, v_r)
-    # Stage III-2: damper, fixed-step RK4 to the seat.
-    dy, dv = _rk4_damper(p2, y5, v5)
-    j = _first_crossing(dy, 0.0)
-    j = jnp.clip(j, 1, DAMPER_STEPS)
-    ya, yb = dy[j - 1], dy[j]
-    frac = jnp.clip(ya / jnp.where(ya - yb > 0, ya - yb, 1.0), 0.0, 1.0)
-    t_seat_rel = (j - 1 + frac) * DAMPER_STEP
-    v_seat = dv[j - 1] + frac * (dv[j] - dv[j - 1])
+    t5_rel, v5, dy, dv, t_seat_rel, v_seat = closing_stage(p2, y_r, v_r)
     t_damper = t_ret + t5_rel
     t_seat = t_damper + t_seat_rel
     case = jnp.where(lag + p2.dt2 >= t_release, 3, jnp.where(hold, 1, 2))

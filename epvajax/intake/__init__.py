@@ -1,0 +1,25 @@
+"""Adaptive lift and timing control of the intake valve (thesis Secs. 3.3-3.5, 5.3)."""
+
+from ._current import CurrentShape as CurrentShape
+from ._current import solenoid_current as solenoid_current
+from ._detect import CyclePoints as CyclePoints
+from ._detect import detect_points as detect_points
+from ._detect import solenoid_delay as solenoid_delay
+from ._feedforward import delta1_exact as delta1_exact
+from ._feedforward import delta1_first_order as delta1_first_order
+from ._feedforward import delta1_hat as delta1_hat
+from ._feedforward import delta2_first_order as delta2_first_order
+from ._feedforward import free_return_exact as free_return_exact
+from ._feedforward import return_time_exact as return_time_exact
+from ._loop import ControllerState as ControllerState
+from ._loop import IntakeSettings as IntakeSettings
+from ._loop import Reference as Reference
+from ._loop import controller_update as controller_update
+from ._loop import run_loop as run_loop
+from ._mit import WindowResult as WindowResult
+from ._mit import mit_window as mit_window
+from ._plant import Command as Command
+from ._plant import LevelOnePlant as LevelOnePlant
+from ._plant import LevelTwoPlant as LevelTwoPlant
+from ._plant import Measurement as Measurement
+from ._plant import Variation as Variation

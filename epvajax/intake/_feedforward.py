@@ -1,0 +1,98 @@
+"""Feedforward of the lift and closing-timing loops (Sec. 3.3.3, Eqs. 3.18-3.21).
+
+First-order forms, as the thesis states them (with its misprints corrected):
+
+- (3.18) ``delta1_hat_o = delta_1 + (dt1 - dt2)``: solenoid 2 fires at delta1_hat and acts
+  dt2 later, the pulse starts dt1 after solenoid 1, so the pulse width is
+  ``delta_1 = delta1_hat + dt2 - dt1`` (Sec. 3.3.1); the print's minus sign contradicts it.
+- (3.19)-(3.20) ``delta_1 = (2/sigma) ln(a / (a - y_des))``, ``a = f_0/K_p - delta_p``,
+  ``f_0`` the pulse force (air and oil), sigma the decay rate of the three damping cases.
+- (3.21) ``delta_2o = (1/sigma) ln((y_max + d)/d)``: the free return of a first-order
+  system with the dominant rate sigma from ``y_max`` to the seat, ``d`` the distance from the
+  seat to the return's equilibrium (``delta_p - f_oil/K_p`` in our model, ``delta_p`` in the
+  thesis's, whose (3.5) has no oil force). The print's factor ``100/C_f2`` is stray and its
+  logarithm has the wrong sign.
+
+Exact forms, from the level-two model itself (closed form plus a scalar root find):
+:func:`delta1_exact` (the pulse width whose peak, after the coast, is ``y_des``),
+:func:`free_return_exact` (the second-order free return (3.5) to the seat) and
+:func:`return_time_exact` (stage III with the damper, the seat time the closing loop sees).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..level_two import LevelTwoParams, closing_stage, dominant_rate, peak_after_pulse, stage_state
+
+_BISECT = 50
+#: Longest pulse searched by the exact lift feedforward, s.
+MAX_PULSE = 20e-3
+
+
+def delta1_hat(delta_1, dt1, dt2):
+    """Eq. (3.18), sign corrected: the solenoid lag ``delta1_hat = delta_1 + dt1 - dt2``."""
+    return delta_1 + dt1 - dt2
+
+
+def delta1_first_order(p2: LevelTwoParams, c_f1, y_des):
+    """Pulse width for the desired lift, first-order form (3.19)-(3.20), s."""
+    sigma = dominant_rate(p2.mass, c_f1, p2.k_p)
+    a = (p2.f_air + p2.f_oil) / p2.k_p - p2.delta_p
+    y = jnp.clip(y_des, 0.0, a * (1.0 - 1e-9))
+    return 2.0 / sigma * jnp.log(a / (a - y))
+
+
+def delta1_exact(p2: LevelTwoParams, c_f1, y_des):
+    """Pulse width (s) whose level-two peak lift (pulse plus coast) equals ``y_des`` (m).
+
+    Bisection on (0, MAX_PULSE]: the peak rises monotonically with the width there.
+    """
+    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.asarray(c_f1, dtype=jnp.float64))
+
+    def body(_, b):
+        lo, hi = b
+        mid = 0.5 * (lo + hi)
+        low = peak_after_pulse(q, mid)[0] < y_des
+        return jnp.where(low, mid, lo), jnp.where(low, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, _BISECT, body, (jnp.float64(0.0), jnp.float64(MAX_PULSE)))
+    return 0.5 * (lo + hi)
+
+
+def delta2_first_order(p2: LevelTwoParams, c_f2, y_max):
+    """Free-return time, first-order form (3.21) corrected, s."""
+    sigma = dominant_rate(p2.mass, c_f2, p2.k_p)
+    d = -p2.f_free / p2.k_p
+    return jnp.log((y_max + d) / d) / sigma
+
+
+def free_return_exact(p2: LevelTwoParams, c_f2, y_max):
+    """Time of the second-order free return (3.5) from ``(y_max, 0)`` to the seat, s."""
+    m, k, f = p2.mass, p2.k_p, p2.f_free
+
+    def y_at(t):
+        return stage_state(m, c_f2, k, f, y_max, 0.0, t)[0]
+
+    # the free return falls monotonically to its equilibrium below the seat; bracket first
+    grid = jnp.linspace(0.0, 40e-3, 401)
+    ys = y_at(grid)
+    i = jnp.clip(jnp.argmax(ys <= 0.0), 1, 400)
+
+    def body(_, b):
+        lo, hi = b
+        mid = 0.5 * (lo + hi)
+        above = y_at(mid) > 0.0
+        return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, _BISECT, body, (grid[i - 1], grid[i]))
+    return 0.5 * (lo + hi)
+
+
+def return_time_exact(p2: LevelTwoParams, c_f2, y_return):
+    """Stage III from ``(y_return, 0)`` to the seat, with the damper (3.6), s."""
+    q = eqx.tree_at(lambda q: q.c_f2, p2, jnp.asarray(c_f2, dtype=jnp.float64))
+    t5, _, _, _, t_seat, _ = closing_stage(q, y_return, jnp.float64(0.0))
+    return t5 + t_seat

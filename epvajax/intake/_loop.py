@@ -1,0 +1,316 @@
+"""The intake valve's adaptive lift and timing loop, cycle by cycle (Secs. 3.3.3, 3.5).
+
+Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable):
+
+1. **Detect** the solenoid delays from the coil currents and the start, peak, return and
+   window points from the measured lift (:mod:`._detect`).
+2. **Identify**: the MIT rule over the opening window updates ``C_f1``, over the closing
+   window ``C_f2`` (:mod:`._mit`): high gains in the open-loop period, low in closed loop.
+3. **Convergence detector**: when both windows' RMS model error stay under ``conv_tol`` for
+   ``conv_cycles`` cycles in a row, the loop switches to closed loop (once).
+4. **Command the next cycle.** Open loop: the fixed lag ``lag_init`` and the default
+   release. Closed loop:
+
+   - lift: ``delta1_hat = delta1_hat_o(C_f1, y_ref) + K_p e + K_i sum(e)``, ``e = y_ref -
+     y_measured`` of the cycle just run, with the exact (default) or first-order
+     feedforward and ``dt1 - dt2`` from the detected delays (Eq. 3.18 corrected);
+   - closing timing (when a closing reference is given): solenoid 1 off at
+     ``t_close_ref - delta_2``, ``delta_2 = delta_2o(C_f2, y_ref) + dt_off + PI(e_close)``;
+   - opening timing (when an opening reference is given): solenoid 1 on at
+     ``t_open_ref - dt1_current - PI(e_open)`` (compensating the detected dt1, Sec. 3.5).
+
+   Anti-windup: each integrator is clamped to ``+- windup`` of its output and stops
+   integrating while the command it feeds is at a limit (conditional integration).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..level_two import LevelTwoParams
+from ._detect import detect_points, solenoid_delay
+from ._feedforward import (
+    delta1_exact,
+    delta1_first_order,
+    delta1_hat,
+    delta2_first_order,
+    return_time_exact,
+)
+from ._mit import mit_window
+from ._plant import Command
+
+
+class IntakeSettings(eqx.Module):
+    """Gains, limits and windows of the intake loop (SI). Defaults: see docs/CONTROL.md."""
+
+    # MIT rule (N s/m per s, per m^2 of p e); high in open loop, low in closed loop
+    gamma1_open: float = 1e11
+    gamma2_open: float = 1.5e12
+    gamma1_closed: float = 1e10
+    gamma2_closed: float = 1e11
+    c1_init: float = 60.0  # N s/m
+    c2_init: float = 60.0
+    c_min: float = 5.0  # estimates are kept in [c_min, c_max]
+    c_max: float = 400.0
+    # convergence detector
+    conv_tol: float = 10e-6  # m, RMS model error over the sensor noise, both windows
+    conv_cycles: int = 3
+    min_open_cycles: int = 5
+    # lift PI on delta1_hat (s per m of lift error)
+    kp_lift: float = 0.0
+    ki_lift: float = 0.25
+    windup_lift: float = 2e-3  # s
+    # closing-timing PI on delta_2 (s per s)
+    kp_close: float = 0.0
+    ki_close: float = 0.5
+    windup_close: float = 3e-3
+    # opening-timing PI on the S1 command (s per s)
+    kp_open: float = 0.0
+    ki_open: float = 0.5
+    windup_open: float = 2e-3
+    # actuator limits
+    lag_min: float = 0.5e-3
+    lag_max: float = 12e-3
+    # smoothing of the detected delays over cycles (EMA weight of the newest)
+    delay_weight: float = 0.3
+    # open-loop commands
+    lag_init: float = 5e-3
+    # detection (step None: from the sensor noise, see detect_points)
+    step: float | None = None
+    window_fraction: float = 0.5
+    damper_margin: float = 1.0e-3
+    # static
+    feedforward: str = eqx.field(static=True, default="exact")
+    n_open_window: int = eqx.field(static=True, default=400)
+    n_close_window: int = eqx.field(static=True, default=250)
+
+
+class ControllerState(eqx.Module):
+    c1: jnp.ndarray
+    c2: jnp.ndarray
+    closed: jnp.ndarray  # bool
+    good: jnp.ndarray  # consecutive converged cycles
+    n_cycles: jnp.ndarray
+    i_lift: jnp.ndarray  # integrator outputs, s
+    i_close: jnp.ndarray
+    i_open: jnp.ndarray
+    dt1: jnp.ndarray  # smoothed detected delays, s
+    dt2: jnp.ndarray
+    dt1_lift: jnp.ndarray  # start point - S1 command
+    dt_off: jnp.ndarray  # return point - S1 off command
+    cmd_lag: jnp.ndarray
+    cmd_on1: jnp.ndarray
+    cmd_off1: jnp.ndarray
+
+
+class Reference(eqx.Module):
+    """Per-cycle references (SI); NaN opening/closing means no timing control."""
+
+    lift: jnp.ndarray  # m
+    opening: jnp.ndarray  # s from the cycle start
+    closing: jnp.ndarray  # s from the cycle start
+
+
+def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) -> ControllerState:
+    f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+    return ControllerState(
+        c1=f(settings.c1_init),
+        c2=f(settings.c2_init),
+        closed=jnp.asarray(False),
+        good=jnp.asarray(0),
+        n_cycles=jnp.asarray(0),
+        i_lift=f(0.0),
+        i_close=f(0.0),
+        i_open=f(0.0),
+        dt1=f(p2.dt1),
+        dt2=f(p2.dt2),
+        dt1_lift=f(p2.dt1),
+        dt_off=f(p2.dt_off),
+        cmd_lag=f(settings.lag_init),
+        cmd_on1=f(0.0),
+        cmd_off1=f(on_time),
+    )
+
+
+def _pi(integ, err, kp, ki, windup, frozen):
+    new = jnp.clip(integ + ki * err, -windup, windup)
+    new = jnp.where(frozen, integ, new)
+    return new, kp * err + new
+
+
+def controller_update(
+    settings: IntakeSettings,
+    model: LevelTwoParams,
+    state: ControllerState,
+    t,
+    meas,
+    ref_now: Reference,
+    ref_next: Reference,
+    on_time_default,
+):
+    """One cycle of the controller: detect, identify, decide, command the next cycle.
+
+    **Arguments:** `model` the estimator's level-two model (its ``c_f1``, ``c_f2`` are
+    replaced by the estimates), `t` the cycle's sample times, `meas` a
+    :class:`~epvajax.intake._plant.Measurement`, the references of the cycle just run and
+    of the next, the default solenoid-1 off time.
+
+    **Returns:** ``(state, record)``, the record a dict of per-cycle scalars (SI).
+    """
+    s = settings
+    w = s.delay_weight
+    t_on1, lag, t_off1 = state.cmd_on1, state.cmd_lag, state.cmd_off1
+    # 1. detection
+    d1, _ = solenoid_delay(t, meas.i1, t_on1)
+    d2, _ = solenoid_delay(t, meas.i2, t_on1 + lag)
+    pts = detect_points(
+        t, meas.lift, t_off1, model.damper_p1, step=s.step,
+        window_fraction=s.window_fraction, damper_margin=s.damper_margin,
+    )
+    # 2. identification (windows located by the detection only)
+    g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
+    g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
+    common = dict(mass=model.mass, k_p=model.k_p)
+    w1 = mit_window(
+        t, meas.lift, t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + d2,
+        y0=jnp.float64(0.0), c0=state.c1, gamma=g1, f_pulse=model.f_pulse,
+        f_free=model.f_free, n_window=s.n_open_window, **common,
+    )
+    w2 = mit_window(
+        t, meas.lift, t0=pts.t_return, t_end=pts.t_point4, t_pulse_end=pts.t_return,
+        y0=pts.y_return, c0=state.c2, gamma=g2, f_pulse=model.f_free, f_free=model.f_free,
+        n_window=s.n_close_window, **common,
+    )
+    ok = meas.ok & jnp.isfinite(w1.c) & jnp.isfinite(w2.c)
+    c1 = jnp.where(ok, jnp.clip(w1.c, s.c_min, s.c_max), state.c1)
+    c2 = jnp.where(ok, jnp.clip(w2.c, s.c_min, s.c_max), state.c2)
+    # 3. convergence detector
+    # the error's excess over the sensor noise (estimated where the valve is seated)
+    noise2 = jnp.var(meas.lift[-50:])
+    ex1 = jnp.sqrt(jnp.maximum(w1.rms_error**2 - noise2, 0.0))
+    ex2 = jnp.sqrt(jnp.maximum(w2.rms_error**2 - noise2, 0.0))
+    conv = (ex1 < s.conv_tol) & (ex2 < s.conv_tol) & ok
+    good = jnp.where(conv, state.good + 1, 0)
+    n_cycles = state.n_cycles + 1
+    closed = state.closed | ((good >= s.conv_cycles) & (n_cycles >= s.min_open_cycles))
+    # smoothed delays (the first cycle replaces the prior)
+    first = state.n_cycles == 0
+    ema = lambda old, new: jnp.where(first, new, (1.0 - w) * old + w * new)  # noqa: E731
+    dt1 = ema(state.dt1, d1)
+    dt2 = ema(state.dt2, d2)
+    dt1_lift = ema(state.dt1_lift, pts.t_start - t_on1)
+    dt_off = ema(state.dt_off, pts.t_return - t_off1)
+    # feedforward at the next reference, and at the measured lift (the Fig. 3.9 quantity)
+    m1 = eqx.tree_at(lambda q: q.c_f1, model, c1)
+    if s.feedforward == "exact":
+        ff1 = lambda y: delta1_exact(m1, c1, y)  # noqa: E731
+        ff2 = lambda y: return_time_exact(model, c2, y)  # noqa: E731
+    elif s.feedforward == "first_order":
+        ff1 = lambda y: delta1_first_order(m1, c1, y)  # noqa: E731
+        ff2 = lambda y: delta2_first_order(model, c2, y)  # noqa: E731
+    else:
+        raise ValueError(f"feedforward must be 'exact' or 'first_order', got {s.feedforward!r}")
+    d1o_next = delta1_hat(ff1(ref_next.lift), dt1_lift, dt2)
+    d1o_meas = delta1_hat(ff1(pts.y_peak), dt1_lift, dt2)
+    d2o_next = ff2(ref_next.lift)
+    d2o_meas = ff2(pts.y_return)
+    d1o_first = delta1_hat(delta1_first_order(m1, c1, ref_next.lift), dt1_lift, dt2)
+    d2o_first = delta2_first_order(model, c2, ref_next.lift)
+    # 4. closed-loop commands (PI integrates only in closed loop)
+    e_lift = ref_now.lift - pts.y_peak
+    lag_ff = d1o_next
+    at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
+    i_lift, u_lift = _pi(
+        state.i_lift, e_lift, s.kp_lift, s.ki_lift, s.windup_lift,
+        ~state.closed | (at_limit & (jnp.sign(e_lift) == jnp.sign(state.i_lift))),
+    )
+    lag_closed = jnp.clip(lag_ff + u_lift, s.lag_min, s.lag_max)
+    has_close = jnp.isfinite(ref_next.closing)
+    e_close = jnp.where(jnp.isfinite(ref_now.closing), pts.closing_time - ref_now.closing, 0.0)
+    i_close, u_close = _pi(
+        state.i_close, e_close, s.kp_close, s.ki_close, s.windup_close, ~state.closed
+    )
+    delta2 = d2o_next + dt_off + u_close
+    has_open = jnp.isfinite(ref_next.opening)
+    e_open = jnp.where(jnp.isfinite(ref_now.opening), pts.opening_time - ref_now.opening, 0.0)
+    i_open, u_open = _pi(state.i_open, e_open, s.kp_open, s.ki_open, s.windup_open, ~state.closed)
+    on_closed = jnp.where(has_open, jnp.maximum(ref_next.opening - dt1 - u_open, 0.0), 0.0)
+    # without a closing reference solenoid 1 stays on for the default on-time
+    off_closed = jnp.where(has_close, ref_next.closing - delta2, on_closed + on_time_default)
+    off_closed = jnp.maximum(off_closed, on_closed + lag_closed + s.lag_min)
+    # the switch: the first closed-loop cycle is the one after the detector fires
+    lag_next = jnp.where(closed, lag_closed, s.lag_init)
+    on_next = jnp.where(closed, on_closed, 0.0)
+    off_next = jnp.where(closed, off_closed, on_time_default)
+    new = ControllerState(
+        c1=c1, c2=c2, closed=closed, good=good, n_cycles=n_cycles, i_lift=i_lift,
+        i_close=i_close, i_open=i_open, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift, dt_off=dt_off,
+        cmd_lag=lag_next, cmd_on1=on_next, cmd_off1=off_next,
+    )
+    record = dict(
+        closed=state.closed,
+        lag=lag,
+        t_on1=t_on1,
+        t_off1=t_off1,
+        reference=ref_now.lift,
+        peak=meas.true_peak,
+        measured_peak=pts.y_peak,
+        opening=meas.true_opening,
+        closing=meas.true_closing,
+        measured_opening=pts.opening_time,
+        measured_closing=pts.closing_time,
+        lift_integral=meas.true_integral,
+        c_f1=c1,
+        c_f2=c2,
+        rms_open=w1.rms_error,
+        rms_close=w2.rms_error,
+        dt1_detected=d1,
+        dt2_detected=d2,
+        dt1_lift=pts.t_start - t_on1,
+        dt_off=pts.t_return - t_off1,
+        delta1o_next=d1o_next,
+        delta1o_measured=d1o_meas,
+        delta1o_first_order=d1o_first,
+        delta2o_next=d2o_next,
+        delta2o_measured=d2o_meas,
+        delta2o_first_order=d2o_first,
+        delta2_next=jnp.where(has_close, delta2, jnp.nan),
+        delta2_measured=meas.true_closing - t_off1,
+        supply_dev=meas.supply_dev,
+        ok=ok,
+    )
+    return new, record
+
+
+def run_loop(plant, model: LevelTwoParams, settings: IntakeSettings, refs: Reference, key,
+             on_time_default):
+    """Run the whole loop for ``refs.lift.shape[0]`` cycles under ``jax.lax.scan``.
+
+    **Arguments:** a plant (:class:`~epvajax.intake.LevelTwoPlant` or
+    :class:`~epvajax.intake.LevelOnePlant`), the estimator's level-two `model`, the
+    settings, per-cycle references (the lift reference of the open-loop cycles is used only
+    for their error record), a PRNG `key`, the default solenoid-1 off time (s).
+
+    **Returns:** a dict of per-cycle arrays (SI). vmap over `key` (or the plant) for
+    Monte-Carlo runs.
+    """
+    n = refs.lift.shape[0]
+    t = jnp.arange(plant.n_samples) * plant.dt
+    k_init, k_run = jax.random.split(key)
+    pstate = plant.init(k_init)
+    cstate = initial_controller(settings, model, on_time_default)
+    nxt = jax.tree_util.tree_map(lambda x: jnp.concatenate([x[1:], x[-1:]]), refs)
+    keys = jax.random.split(k_run, n)
+
+    def body(carry, xs):
+        ps, cs = carry
+        r_now, r_next, k = xs
+        cmd = Command(t_on1=cs.cmd_on1, lag=cs.cmd_lag, t_off1=cs.cmd_off1)
+        ps, meas = plant.step(ps, cmd, k)
+        cs, rec = controller_update(settings, model, cs, t, meas, r_now, r_next, on_time_default)
+        return (ps, cs), rec
+
+    _, records = jax.lax.scan(body, (pstate, cstate), (refs, nxt, keys))
+    return records

@@ -1,0 +1,188 @@
+"""Plants for the intake loop: the level-two model or the level-one model, with variation.
+
+A plant takes one cycle's solenoid commands and returns what the bench measures (lift with
+sensor noise, both coil currents at the 40 us sample rate) and the true per-cycle figures.
+
+Cycle-to-cycle variation (:class:`Variation`), the same mechanism for both plants:
+
+- a **slow, correlated** part: the supply pressure's drift and ripple over many cycles, an
+  AR(1) process per cycle ``s_{k+1} = rho s_k + sqrt(1 - rho^2) sigma w_k`` (a regulator
+  hunting, the supply line's plenum emptying and refilling, oil temperature);
+- an **independent** part: each solenoid's delay jitter (per cycle, Gaussian) and the
+  sensor noise (per sample).
+
+A per-cycle integrator can only remove the first (the second is new every cycle); the
+calibration of the mix is in ``experiments/ch5_intake.py`` and ``docs/CONTROL.md``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .. import _metrics
+from .._operating import Drive
+from ..level_two import LevelTwoParams, cycle_trace, level_two_cycle
+from ._current import CurrentShape, solenoid_current
+
+
+class Variation(eqx.Module):
+    """Cycle-to-cycle variation of a plant (SI). All zero: a noise-free plant."""
+
+    supply_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # Pa
+    supply_rho: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.95))  # per cycle
+    dt1_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # s
+    dt2_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # s
+    noise: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # m, sensor
+    current_noise: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # A
+
+
+class Command(eqx.Module):
+    """One cycle's solenoid commands, s from the cycle's start."""
+
+    t_on1: jnp.ndarray  # solenoid 1 on
+    lag: jnp.ndarray  # solenoid 2 on, after solenoid 1 (delta1 hat)
+    t_off1: jnp.ndarray  # solenoid 1 off
+
+
+class Measurement(eqx.Module):
+    """What the bench records in one cycle, and the plant's true figures."""
+
+    lift: jnp.ndarray  # measured lift at the samples, m
+    i1: jnp.ndarray  # coil currents, A
+    i2: jnp.ndarray
+    true_peak: jnp.ndarray  # m
+    true_opening: jnp.ndarray  # s
+    true_closing: jnp.ndarray  # s
+    true_integral: jnp.ndarray  # m s
+    supply_dev: jnp.ndarray  # the cycle's supply deviation from nominal, Pa
+    ok: jnp.ndarray  # bool: the plant's solve succeeded
+
+
+class _Noise(eqx.Module):
+    supply: jnp.ndarray  # correlated supply deviation, Pa (the AR(1) state)
+
+
+def _draws(key, var: Variation, state: _Noise, n):
+    k1, k2, k3, k4, k5, k6 = jax.random.split(key, 6)
+    w = jax.random.normal(k1)
+    supply = var.supply_rho * state.supply + jnp.sqrt(1.0 - var.supply_rho**2) * var.supply_sigma * w
+    j1 = var.dt1_sigma * jax.random.normal(k2)
+    j2 = var.dt2_sigma * jax.random.normal(k3)
+    sensor = var.noise * jax.random.normal(k4, (n,))
+    ci1 = var.current_noise * jax.random.normal(k5, (n,))
+    ci2 = var.current_noise * jax.random.normal(k6, (n,))
+    return _Noise(supply), j1, j2, sensor, ci1, ci2
+
+
+def initial_noise_state(key, var: Variation):
+    """Stationary start of the AR(1) supply deviation."""
+    return _Noise(var.supply_sigma * jax.random.normal(key))
+
+
+def _true_metrics(t, lift, vel):
+    m = _metrics.cycle_metrics(t, lift, vel)
+    return m.peak_lift, m.opening_time, m.closing_time, m.lift_integral
+
+
+class LevelTwoPlant(eqx.Module):
+    """The level-two model as the plant (noise-free unless ``variation`` asks)."""
+
+    p2: LevelTwoParams
+    a_p: jnp.ndarray  # m^2, to turn a supply deviation into an air-force deviation
+    air_fraction: jnp.ndarray
+    variation: Variation
+    shape: CurrentShape
+    n_samples: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+    def init(self, key):
+        return initial_noise_state(key, self.variation)
+
+    def step(self, state, cmd: Command, key):
+        t = jnp.arange(self.n_samples) * self.dt
+        state, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, state, self.n_samples)
+        p2 = self.p2
+        dt1 = p2.dt1 + j1
+        dt2 = p2.dt2 + j2
+        f_air = p2.f_air + self.air_fraction * self.a_p * state.supply
+        pk = eqx.tree_at(lambda q: (q.dt1, q.dt2, q.f_air), p2, (dt1, dt2, f_air))
+        on_time = cmd.t_off1 - cmd.t_on1
+        cyc = level_two_cycle(pk, cmd.lag, on_time)
+        lift, vel = cycle_trace(pk, cyc, t - cmd.t_on1)
+        i1 = solenoid_current(t, cmd.t_on1, cmd.t_off1, dt1, self.shape) + ci1
+        t_on2 = cmd.t_on1 + cmd.lag
+        i2 = solenoid_current(t, t_on2, t_on2 + on_time, dt2, self.shape) + ci2
+        peak, opening, closing, integral = _true_metrics(t, lift, vel)
+        return state, Measurement(
+            lift=lift + sensor,
+            i1=i1,
+            i2=i2,
+            true_peak=peak,
+            true_opening=opening,
+            true_closing=closing,
+            true_integral=integral,
+            supply_dev=state.supply,
+            ok=jnp.isfinite(peak),
+        )
+
+
+class LevelOnePlant(eqx.Module):
+    """The level-one model (``epvajax.simulate_cycle``) as the plant.
+
+    Solenoid delay jitter enters as a shift of each solenoid's command edge as the coil
+    sees it (a driver's timing jitter), the supply drift as the cycle's supply pressure.
+    The level-one state is carried from cycle to cycle; each cycle is simulated over one
+    period from the solenoid-1 edge and placed on the cycle's sample grid by interpolation
+    (the valve is at rest around the edge, so a shift of the edge by the opening-timing
+    loop does not change the physics).
+    """
+
+    params: object  # epvajax.Params
+    drive: Drive  # nominal drive (supply, oil, period); on_time and lag come per cycle
+    variation: Variation
+    n_samples: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+    def init(self, key):
+        from .. import rest_state
+
+        return (initial_noise_state(key, self.variation), rest_state(self.params, self.drive))
+
+    def step(self, state, cmd: Command, key):
+        from .. import simulate_cycle
+
+        noise, y = state
+        noise, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, noise, self.n_samples)
+        t = jnp.arange(self.n_samples) * self.dt
+        on_time = cmd.t_off1 - cmd.t_on1
+        drive = Drive(
+            supply=self.drive.supply + noise.supply,
+            oil=self.drive.oil,
+            period=self.drive.period,
+            on_time=on_time - j1,
+            lag=cmd.lag + j2 - j1,
+        )
+        tr, y_end = simulate_cycle(self.params, drive, y, self.n_samples, self.dt)
+        shift = cmd.t_on1 + j1
+
+        def place(x):
+            x = jnp.where(jnp.isfinite(x), x, x[0])
+            return jnp.interp(t - shift, tr.t, x, left=x[0], right=x[-1])
+
+        lift = jnp.maximum(place(tr.lift), 0.0)
+        vel = place(tr.velocity)
+        peak, opening, closing, integral = _true_metrics(t, lift, vel)
+        ok = (tr.result == 0) & jnp.isfinite(peak)
+        return (noise, y_end), Measurement(
+            lift=lift + sensor,
+            i1=place(tr.sol1_current) + ci1,
+            i2=place(tr.sol2_current) + ci2,
+            true_peak=peak,
+            true_opening=opening,
+            true_closing=closing,
+            true_integral=integral,
+            supply_dev=noise.supply,
+            ok=ok,
+        )
