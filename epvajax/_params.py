@@ -270,7 +270,17 @@ def _bench() -> dict[str, float]:
 def _exhaust() -> dict[str, float]:
     """The exhaust valve of chapter 4 (120 psi supply, back pressure on a 37.5 mm head)."""
     v = _bench()
-    v.update(r_valve=18.75e-3)
+    v.update(
+        r_valve=18.75e-3,  # m: 37.5 mm exhaust head (Ford 5.4 L 3V)
+        # Calibrated (experiments/ch4_calibrate.py, least squares) to the Fig 4.19 lags
+        # 3.8/4.1/4.8 ms for 6/8/10 mm at 120 psi supply, 60 psi chamber back pressure;
+        # the level-two plant reaches 3.60/4.25/4.86 ms (see docs/EXHAUST.md).
+        r_p=17.044e-3,  # m: actuator piston radius (air force A_p P_supply)
+        k_p=16195.4,  # N/m: exhaust valve spring rate
+        delta_p=4.6859e-3,  # m: spring preload compression (76 N installed)
+        c_f1=74.245,  # N s/m: opening damping (thesis identified it from Fig 4.17 responses)
+        c_f=74.245,  # N s/m: level-one piston damping, the same physical quantity as c_f1
+    )
     return v
 
 

@@ -270,8 +270,14 @@ def make_config(
     scale_pressure: bool = True,
     model: SegmentModel | None = None,
     p_fit: float | None = None,
+    fit: bool = True,
 ) -> ExhaustConfig:
-    """Build a run configuration; fits the segment model (Fig 4.18) when none is given."""
+    """Build a run configuration.
+
+    When ``model`` is None and ``fit`` is true, the segment model (Fig 4.18) is fitted from
+    20 open-loop cycles of the same plant (:func:`fit_model`); ``p_fit`` is the gauge back
+    pressure (Pa) the given model belongs to (the reference of the per-cycle scaling).
+    """
     if kind not in KINDS:
         raise EpvaError(f"back pressure {kind!r} unknown; valid: {', '.join(KINDS)}")
     if source not in ("kalman", "true"):
@@ -319,7 +325,7 @@ def make_config(
         n_dt1=int(np.ceil(float(params.dt1) / dt - 1e-9)),
         n_dt2=int(round(float(params.dt2) / dt)),
     )  # fmt: skip
-    if not np.any(np.asarray(model.q)):
+    if fit and not np.any(np.asarray(model.q)):
         fitted, p_mean = fit_model(cfg)
         cfg = eqx.tree_at(lambda c: (c.model, c.p_fit), cfg, (fitted, p_mean))
         cfg = eqx.tree_at(lambda c: c.observers, cfg, _observers(cfg.model, s))

@@ -46,6 +46,7 @@ def _sign(h):
     return jax.lax.fori_loop(0, _SIGN_ITERS, body, h)
 
 
+@jax.jit
 def solve_filter_are(a, c, w, v):
     """Stabilising solution P of A P + P A^T + W - P C^T V^-1 C P = 0 (Eq. 4.29), in JAX.
 
@@ -101,6 +102,7 @@ def valve_matrices(mass, damping, stiffness):
     return a, b, c
 
 
+@jax.jit
 def design_observer(mass, damping, stiffness, sigma, dt, qx, qv) -> DiscreteObserver:
     """Kalman observer of Eqs. (4.29)-(4.30) for one linear segment, discretised at dt.
 

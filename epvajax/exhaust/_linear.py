@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 _DELTA_C = 1e-2  # |delta| below which the near-critical series is used
 _N_SERIES = 6  # terms n = 0..5 of the series in delta (truncation ~ 1e-19 relative)
@@ -69,24 +70,23 @@ def _gammas(alpha, ms):
     small = alpha < _ALPHA_REC
     a_s = jnp.where(small, alpha, 1.0)
     a_l = jnp.where(small, _ALPHA_REC, alpha)
-    e_s = jnp.exp(-a_s)
     e_l = jnp.exp(-a_l)
-    out = []
-    # recurrence for large alpha
     rec = {}
     g = -jnp.expm1(-a_l) / a_l
     rec[0] = g
     for m in range(1, max(ms) + 1):
         g = (m * g - e_l) / a_l
         rec[m] = g
-    for m in ms:
-        term = 1.0 / (m + 1.0) + 0.0 * a_s
-        total = term
-        for k in range(1, _K_GAMMA):
-            term = term * a_s / (m + k + 1.0)
-            total = total + term
-        out.append(jnp.where(small, e_s * total, rec[m]))
-    return out
+    # positive series, vectorised over (m, k)
+    mv = np.asarray(ms, dtype=np.float64)
+    kv = np.arange(1, _K_GAMMA, dtype=np.float64)
+    inv_den = 1.0 / (mv[:, None] + kv[None, :] + 1.0)  # (n_m, K-1)
+    shape = (1,) * a_s.ndim + inv_den.shape
+    ratios = jnp.reshape(a_s, a_s.shape + (1, 1)) * jnp.reshape(inv_den, shape)
+    terms = jnp.cumprod(ratios, axis=-1)
+    total = (1.0 + jnp.sum(terms, axis=-1)) * jnp.reshape(1.0 / (mv + 1.0), shape[:-1])
+    series = jnp.exp(-jnp.reshape(a_s, a_s.shape + (1,))) * total
+    return [jnp.where(small, series[..., i], rec[m]) for i, m in enumerate(ms)]
 
 
 def _kernels(alpha, delta):

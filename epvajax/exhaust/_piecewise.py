@@ -18,6 +18,7 @@ the oil on the cap stays, as in the level-two model, so Q here is $K_p\\delta_p 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from .._units import MM
@@ -65,23 +66,21 @@ class SegmentModel(eqx.Module):
 def icp(model: SegmentModel, x0, v0, horizon, n_sub: int = 4):
     """Predicted (x, v) after ``horizon`` s with the pulse on: the ICP of Sec. 4.3.2."""
     h = horizon / n_sub
-    x, v = x0, v0
-    for _ in range(n_sub):
+
+    def body(_, xv):
+        x, v = xv
         k, q = model.select(x)
         w = q + model.k_p * model.delta_p - model.f_air - model.f_oil
-        x, v = predict_state(model.mass, model.c_f, k, w, x, v, h)
-    return x, v
+        return predict_state(model.mass, model.c_f, k, w, x, v, h)
+
+    return jax.lax.fori_loop(0, n_sub, body, (x0, v0))
 
 
 def pdc(model: SegmentModel, x0, v0):
     """Predicted peak (x_peak, t_peak) after the pulse ends at state (x0, v0): Sec. 4.3.1."""
-    x, v = x0, v0
-    t_acc = jnp.zeros_like(x0)
-    done = jnp.zeros(jnp.shape(x0), dtype=bool)
-    xp = x0
-    tp = t_acc
-    seg = model.index(x0)
-    for _stage in range(3):
+
+    def stage(_, c):
+        x, v, t_acc, done, xp, tp, seg = c
         k, q, upper = model.by_index(seg)
         big_q = model.k_p * model.delta_p + q - model.f_oil
         xk, tk = peak_displacement(model.mass, model.c_f, k, big_q, x, v)
@@ -92,11 +91,13 @@ def pdc(model: SegmentModel, x0, v0):
         # time to reach the break: x(t) rises on [0, tk]; Newton from t = 0
         t_hi = jnp.where(jnp.isfinite(tk), tk, 1.0)
         ub = jnp.where(jnp.isfinite(upper), upper, x + 1.0)
-        tb = jnp.zeros_like(x)
-        for _ in range(_NEWTON):
+
+        def newton(_, tb):
             xb, vb = predict_state(model.mass, model.c_f, k, big_q, x, v, tb)
             step = (ub - xb) / jnp.where(vb > 0.0, vb, 1.0)
-            tb = jnp.clip(tb + jnp.where(vb > 0.0, step, t_hi - tb), 0.0, t_hi)
+            return jnp.clip(tb + jnp.where(vb > 0.0, step, t_hi - tb), 0.0, t_hi)
+
+        tb = jax.lax.fori_loop(0, _NEWTON, newton, jnp.zeros_like(x))
         xb, vb = predict_state(model.mass, model.c_f, k, big_q, x, v, tb)
         reached = xb >= ub - 1e-9
         # a valve that never stops and never reaches the break (creeping to equilibrium)
@@ -107,8 +108,13 @@ def pdc(model: SegmentModel, x0, v0):
         x = jnp.where(done, x, ub)
         v = jnp.where(done, v, vb)
         t_acc = jnp.where(done, t_acc, t_acc + tb)
-        seg = jnp.minimum(seg + 1, 2)
-    return xp, tp
+        return x, v, t_acc, done, xp, tp, jnp.minimum(seg + 1, 2)
+
+    x0, v0 = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
+    z = jnp.zeros_like(x0)
+    c0 = (x0, v0, z, jnp.zeros(x0.shape, dtype=bool), x0, z, model.index(x0))
+    out = jax.lax.fori_loop(0, 3, stage, c0)
+    return out[4], out[5]
 
 
 def fit_segments(x, f, weights=None, breaks=BREAKS):

@@ -32,8 +32,8 @@ SETTINGS_INFO: dict[str, tuple[float, str, str]] = {
     "cd_ex": (0.65, "-", "exhaust valve curtain-area discharge coefficient at low and mid lift, 0.6-0.7 (Heywood Sec. 6.3)"),
     # --- the bench's pressurised chamber (Sec. 5.2.1)
     "chamber_supply": (65.0 * PSI, "Pa gauge", "thesis Sec. 5.2.1: chamber supplied at 65 psi"),
-    "chamber_volume": (1.0e-3, "m^3", "chosen: a 1 litre chamber under the head (Fig 5.3 gives no size)"),
-    "chamber_cd_area": (2.0e-6, "m^2", "supply restriction C_d A, calibrated: recovers to ~60 psi by the next opening at 600 rpm (Sec. 5.2.1); see docs/EXHAUST.md"),
+    "chamber_volume": (0.5e-3, "m^3", "chosen: 0.5 litre, near the cylinder volume at EVO (0.6 l), so the pressure drops quickly when the valve opens (Sec. 5.2.1); Fig 5.3 gives no size"),
+    "chamber_cd_area": (1.4e-5, "m^2", "supply restriction C_d A, calibrated: recovers to ~60 psi by the next opening at 600 rpm (Sec. 5.2.1); see docs/EXHAUST.md"),
     "chamber_temp": (295.0, "K", "supply air temperature, isothermal chamber (thesis T_atm = 295 K)"),
     "chamber_var": (14.5 * PSI, "Pa", "thesis Sec. 4.5: cycle-to-cycle variation as large as 14.5 psi; uniform draw in [0, 14.5] psi below the recovered pressure"),
     # --- actuator timing not in Params
