@@ -341,8 +341,9 @@ def _blank_model(p2, p, q):
 
 def _observers(model: SegmentModel, s: ExhaustSettings) -> DiscreteObserver:
     obs = [
-        design_observer(model.mass, model.c_f, model.k_p + model.p[j], s.noise, s.dt, s.kf_qx,
-                        s.kf_qv)
+        # designed for at least 1 um of sensor noise, so a noise-free run stays well posed
+        design_observer(model.mass, model.c_f, model.k_p + model.p[j],
+                        jnp.maximum(s.noise, 1e-6), s.dt, s.kf_qx, s.kf_qv)
         for j in range(3)
     ]  # fmt: skip
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
