@@ -106,11 +106,13 @@ def both(plant):
     return p2, closed, numeric
 
 
+@pytest.mark.slow
 def test_three_cases(both):
     _, closed, _ = both
     assert [int(c) for c in closed.case] == [c[2] for c in CASES]
 
 
+@pytest.mark.slow
 def test_closed_form_events_match_diffrax(both):
     _, c, n = both
     np.testing.assert_allclose(c.t_peak, n.t_peak, atol=1e-10)
@@ -122,6 +124,7 @@ def test_closed_form_events_match_diffrax(both):
     np.testing.assert_allclose(c.v_seat, n.v_seat, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_closed_form_trace_matches_diffrax(both):
     p2, c, n = both
     t = jnp.arange(0.0, 0.045, 40e-6)
@@ -158,6 +161,7 @@ def test_peak_lift_gradient_matches_finite_difference(plant):
     assert float(g[0]) < 0 < float(g[1])
 
 
+@pytest.mark.slow
 def test_return_time_gradient_matches_finite_difference(plant):
     _, d, p2 = plant
 

@@ -37,6 +37,7 @@ class WindowResult(eqx.Module):
     model_lift: jnp.ndarray  # y_m on the window's samples (NaN outside), m
     error: jnp.ndarray  # e on the window's samples (NaN outside), m
     c_trace: jnp.ndarray  # C_m after each sample
+    sensitivity: jnp.ndarray  # p (or q) = de/dC_m on the window's samples, m/(N s/m)
     t: jnp.ndarray  # the window's sample times, s
 
 
@@ -102,9 +103,9 @@ def mit_window(
         s2 = _rk4(s1, tj - split, c, mass, k_p, f_free, y0)
         e = yj - s2[0]
         c_new = jnp.where(inj & adapt, c - gamma * s2[3] * e * dt, c)
-        return (s2, c_new, tj), (s2[0], e, c_new)
+        return (s2, c_new, tj), (s2[0], e, c_new, s2[3])
 
-    (_, c_end, _), (ym, e, c_tr) = jax.lax.scan(step, (s0, c0, t0), (t_w, y_w, inside))
+    (_, c_end, _), (ym, e, c_tr, sens) = jax.lax.scan(step, (s0, c0, t0), (t_w, y_w, inside))
     n = jnp.sum(inside)
     rms = jnp.sqrt(jnp.sum(jnp.where(inside, e * e, 0.0)) / jnp.maximum(n, 1))
     nan = jnp.nan
@@ -115,5 +116,6 @@ def mit_window(
         model_lift=jnp.where(inside, ym, nan),
         error=jnp.where(inside, e, nan),
         c_trace=c_tr,
+        sensitivity=jnp.where(inside, sens, nan),
         t=t_w,
     )

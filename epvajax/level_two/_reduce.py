@@ -1,0 +1,112 @@
+"""Model reduction: the level-two parameters that best reproduce a level-one lift trace.
+
+The two models share mass, spring, areas, oil and damper geometry (taken from one
+:class:`epvajax.Params`); the level-two model's own parameters are fitted to the
+level-one (or a measured) lift by least squares on the closed-form trace:
+``c_f1``, ``c_f2``, ``air_fraction`` (the effective share of the supply pressure over the
+pulse) and the delays ``dt1``, ``dt2``, ``dt_off``. Levenberg-Marquardt (optimistix) on
+forward-mode sensitivities, in an unconstrained space (logs for the positive parameters).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._model import DEFAULT_DT_OFF, cycle_trace, level_two_cycle, level_two_params
+
+FIT_NAMES = ("c_f1", "c_f2", "air_fraction", "dt1", "dt2", "dt_off")
+_MS = 1e-3
+
+
+class Reduction(eqx.Module):
+    """Result of :func:`reduce_level_one`: fitted values (SI) and the fit's RMS error."""
+
+    c_f1: jnp.ndarray
+    c_f2: jnp.ndarray
+    air_fraction: jnp.ndarray
+    dt1: jnp.ndarray
+    dt2: jnp.ndarray
+    dt_off: jnp.ndarray
+    rms: jnp.ndarray  # m
+    peak_error: jnp.ndarray  # level-two peak minus the trace's peak, m
+    steps: jnp.ndarray
+
+    def params(self, params, drive):
+        """The :class:`LevelTwoParams` of this reduction for ``params`` and ``drive``."""
+        return level_two_params(
+            params, drive, dt_off=self.dt_off, air_fraction=self.air_fraction,
+            c_f1=self.c_f1, c_f2=self.c_f2, dt1=self.dt1, dt2=self.dt2,
+        )
+
+
+def _unpack(x):
+    return dict(
+        c_f1=jnp.exp(x[0]),
+        c_f2=jnp.exp(x[1]),
+        air_fraction=jnp.exp(x[2]),
+        dt1=x[3] * _MS,
+        dt2=x[4] * _MS,
+        dt_off=x[5] * _MS,
+    )
+
+
+@eqx.filter_jit
+def reduce_level_one(params, drive, t, lift, *, init=None, max_steps: int = 200):
+    """Fit the level-two parameters to one cycle's lift trace (model reduction).
+
+    **Arguments:** level-one `params`, the `drive` the trace was made with, sample times
+    `t` (s, from the solenoid-1 command) and `lift` (m, NaN samples ignored); `init` a
+    dict of starting values (SI) for any of ``FIT_NAMES``.
+
+    **Returns:** a :class:`Reduction`.
+    """
+    start = dict(
+        c_f1=params.c_f1, c_f2=params.c_f2, air_fraction=0.6, dt1=params.dt1,
+        dt2=params.dt2, dt_off=DEFAULT_DT_OFF,
+    )
+    if init:
+        start.update(init)
+    x0 = jnp.stack([
+        jnp.log(jnp.asarray(start["c_f1"], dtype=jnp.float64)),
+        jnp.log(jnp.asarray(start["c_f2"], dtype=jnp.float64)),
+        jnp.log(jnp.asarray(start["air_fraction"], dtype=jnp.float64)),
+        jnp.asarray(start["dt1"], dtype=jnp.float64) / _MS,
+        jnp.asarray(start["dt2"], dtype=jnp.float64) / _MS,
+        jnp.asarray(start["dt_off"], dtype=jnp.float64) / _MS,
+    ])
+    valid = jnp.isfinite(lift)
+    y_obs = jnp.where(valid, lift, 0.0)
+
+    def model(x):
+        v = _unpack(x)
+        p2 = level_two_params(
+            params, drive, dt_off=v["dt_off"], air_fraction=v["air_fraction"],
+            c_f1=v["c_f1"], c_f2=v["c_f2"], dt1=v["dt1"], dt2=v["dt2"],
+        )
+        cyc = level_two_cycle(p2, drive.lag, drive.on_time)
+        y, _ = cycle_trace(p2, cyc, t)
+        return y, cyc
+
+    def residuals(x, _):
+        y, _ = model(x)
+        return jnp.where(valid, (y - y_obs) / 1e-3, 0.0)
+
+    solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)
+    sol = optx.least_squares(
+        residuals, solver, x0, max_steps=max_steps, throw=False,
+        options=dict(jac="fwd"),
+    )
+    x = sol.value
+    y, cyc = model(x)
+    n = jnp.maximum(jnp.sum(valid), 1)
+    rms = jnp.sqrt(jnp.sum(jnp.where(valid, (y - y_obs) ** 2, 0.0)) / n)
+    v = _unpack(x)
+    return Reduction(
+        rms=rms,
+        peak_error=cyc.y_max - jnp.max(jnp.where(valid, lift, -jnp.inf)),
+        steps=sol.stats["num_steps"],
+        **v,
+    )

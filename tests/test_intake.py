@@ -1,0 +1,175 @@
+"""Intake control: detection, MIT rule, feedforward, and the loop on the level-two plant."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import epvajax as ej
+from epvajax.intake import (
+    CurrentShape,
+    IntakeSettings,
+    LevelTwoPlant,
+    Reference,
+    Variation,
+    delta1_exact,
+    delta1_first_order,
+    delta1_hat,
+    delta2_first_order,
+    detect_points,
+    free_return_exact,
+    mit_window,
+    return_time_exact,
+    run_loop,
+    solenoid_current,
+    solenoid_delay,
+)
+from epvajax.level_two import (
+    air_fraction_for_lift,
+    dominant_rate,
+    level_two_cycle,
+    level_two_params,
+    peak_after_pulse,
+    simulate_level_two,
+)
+
+DT = 40e-6
+N = 2500
+T = jnp.arange(N) * DT
+
+
+@pytest.fixture(scope="module")
+def setup():
+    p = ej.default_params("bench")
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    fr = air_fraction_for_lift(p, d, 9e-3)
+    return p, d, fr, level_two_params(p, d, air_fraction=fr)
+
+
+_delay = jax.jit(solenoid_delay)
+_sim = jax.jit(simulate_level_two)
+
+
+def test_solenoid_delay_from_two_step_current():
+    for delay in (1.8e-3, 2.5e-3, 3.3e-3):
+        i = solenoid_current(T, 1e-3, 26e-3, delay)
+        d, de = _delay(T, i, 1e-3)
+        assert float(d) == pytest.approx(delay, abs=5e-6)
+        assert float(de) == pytest.approx(0.58 * delay, abs=60e-6)  # a flat-topped peak
+    # with 10 mA of current-sensor noise: within one sample on average
+    rng = np.random.default_rng(1)
+    i = solenoid_current(T, 0.0, 25e-3, 2.5e-3)
+    ds = [float(_delay(T, i + 0.01 * rng.standard_normal(N), 0.0)[0]) for _ in range(10)]
+    assert abs(np.mean(ds) - 2.5e-3) < 40e-6
+    assert np.std(ds) < 60e-6
+
+
+_detect = jax.jit(lambda y, t_off: detect_points(T, y, t_off, 2e-3))
+
+
+@pytest.mark.parametrize("lag", [2.7e-3, 5e-3])
+def test_detected_points_match_the_model(setup, lag):
+    _, d, _, p2 = setup
+    cyc, y, _ = _sim(p2, lag, d.on_time, T)
+    pts = _detect(y, d.on_time)
+    assert float(pts.t_start) == pytest.approx(float(cyc.t_start), abs=2e-6)
+    assert float(pts.t_peak) == pytest.approx(float(cyc.t_peak), abs=DT)
+    assert float(pts.y_peak) == pytest.approx(float(cyc.y_max), abs=10e-6)
+    assert float(pts.t_return) == pytest.approx(float(cyc.t_return), abs=10e-6)
+    assert float(pts.y_return) == pytest.approx(float(cyc.y_return), abs=2e-6)
+    assert float(cyc.t_return) < float(pts.t_point4) < float(cyc.t_damper)
+    # with 15 um sensor noise the start point stays unbiased to well under a sample
+    rng = np.random.default_rng(2)
+    starts = [float(_detect(y + 15e-6 * rng.standard_normal(N), d.on_time).t_start) for _ in range(12)]
+    assert abs(np.mean(starts) - float(cyc.t_start)) < 25e-6
+
+
+def _window(p2, lift, pts, c0, gamma, adapt=True):
+    return mit_window(
+        T, lift, t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=5e-3 + p2.dt2, y0=0.0, c0=c0,
+        gamma=gamma, mass=p2.mass, k_p=p2.k_p, f_pulse=p2.f_pulse, f_free=p2.f_free,
+        n_window=400, adapt=adapt,
+    )
+
+
+def test_mit_sensitivity_filter_is_the_error_gradient(setup):
+    """p(t) of Eq. (3.17) is de/dC_m: compare with central differences of the model."""
+    _, d, _, p2 = setup
+    _, y, _ = _sim(p2, d.lag, d.on_time, T)
+    pts = _detect(y, d.on_time)
+    f = jax.jit(lambda c: _window(p2, y, pts, c, 0.0, adapt=False))
+    c, h = 70.0, 1e-3
+    w = f(c)
+    fd = (f(c + h).error - f(c - h).error) / (2 * h)
+    m = np.isfinite(np.asarray(w.sensitivity))
+    np.testing.assert_allclose(np.asarray(w.sensitivity)[m], np.asarray(fd)[m], rtol=1e-5,
+                               atol=1e-12)
+    assert np.nanmax(np.abs(np.asarray(w.sensitivity))) > 1e-5
+
+
+def test_mit_rule_converges_to_the_plant_damping(setup):
+    _, d, _, p2 = setup
+    _, y, _ = _sim(p2, d.lag, d.on_time, T)
+    pts = _detect(y, d.on_time)
+    f = jax.jit(lambda c: _window(p2, y, pts, c, 1e11).c)
+    c = 50.0
+    for _ in range(8):
+        c = f(c)
+    assert float(c) == pytest.approx(80.0, rel=2e-3)
+
+
+def test_feedforward_exact_inverts_the_model(setup):
+    _, d, _, p2 = setup
+    for y in (5e-3, 9e-3):
+        w = jax.jit(delta1_exact)(p2, 80.0, y)
+        assert float(peak_after_pulse(p2, w)[0]) == pytest.approx(y, abs=1e-9)
+    # Table 5.1 operating point: 9 mm at a 5 ms lag, recovered through (3.18) corrected
+    w9 = jax.jit(delta1_exact)(p2, 80.0, 9e-3)
+    assert float(delta1_hat(w9, p2.dt1, p2.dt2)) == pytest.approx(5e-3, abs=2e-6)
+    # the seat time of stage III agrees with the full cycle's
+    cyc = jax.jit(level_two_cycle)(p2, d.lag, d.on_time)
+    rt = jax.jit(return_time_exact)(p2, 85.0, cyc.y_return)
+    assert float(rt) == pytest.approx(float(cyc.return_time), abs=2e-5)  # v_return ~ 0
+
+
+def test_first_order_forms(setup):
+    _, _, _, p2 = setup
+    sigma = float(dominant_rate(p2.mass, 80.0, p2.k_p))
+    a = float((p2.f_air + p2.f_oil) / p2.k_p - p2.delta_p)
+    assert float(delta1_first_order(p2, 80.0, 5e-3)) == pytest.approx(
+        2 / sigma * np.log(a / (a - 5e-3)), rel=1e-12)
+    s2 = float(dominant_rate(p2.mass, 85.0, p2.k_p))
+    dd = float(-p2.f_free / p2.k_p)
+    assert float(delta2_first_order(p2, 85.0, 9e-3)) == pytest.approx(
+        np.log((9e-3 + dd) / dd) / s2, rel=1e-12)
+    # near critical damping the first-order return is far shorter than the true one
+    assert float(delta2_first_order(p2, 85.0, 9e-3)) < 0.85 * float(
+        jax.jit(free_return_exact)(p2, 85.0, 9e-3))
+
+
+@pytest.fixture(scope="module")
+def loop(setup):
+    p, d, fr, p2 = setup
+    plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=fr, variation=Variation(),
+                          shape=CurrentShape(), n_samples=N, dt=DT)
+    n = 20
+    refs = Reference(lift=jnp.full(n, 5e-3), opening=jnp.full(n, jnp.nan),
+                     closing=jnp.full(n, jnp.nan))
+    rec = eqx.filter_jit(run_loop)(plant, p2, IntakeSettings(), refs, jax.random.PRNGKey(0),
+                                   d.on_time)
+    return {k: np.asarray(v) for k, v in rec.items()}
+
+
+@pytest.mark.slow
+def test_loop_identifies_switches_and_tracks(loop):
+    closed = loop["closed"]
+    first = int(np.argmax(closed))
+    assert 4 <= first < 12  # switched by the convergence detector, in under ten cycles
+    assert loop["c_f1"][first - 1] == pytest.approx(80.0, rel=5e-3)
+    assert loop["c_f2"][first - 1] == pytest.approx(85.0, rel=1e-2)
+    # open loop: the 5 ms lag gives the 9 mm of Table 5.1; closed loop: 5 mm in one cycle
+    assert np.all(np.abs(loop["peak"][:first] - 9e-3) < 1e-5)
+    assert np.all(np.abs(loop["peak"][first:] - 5e-3) < 2e-5)
+    # the feedforward at the measured lift recovers the open-loop lag (Fig. 3.9)
+    assert loop["delta1o_measured"][first - 1] == pytest.approx(5e-3, abs=20e-6)
