@@ -3,7 +3,8 @@
 Solver: explicit Tsit5 with a PID step-size controller on the state scaled by
 ``STATE_SCALE`` (one relative and absolute tolerance for every component), and the solenoid
 edges handed to the controller as jump times so that no step straddles a discontinuity.
-Chosen by measurement (``benchmarks/level_one.py``; README table).
+Chosen by measurement (``benchmarks/level_one.py``; README table): the PI coefficients
+(pcoeff 0.4, icoeff 0.3) halve the rejected steps of the default integral controller.
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ def _edges(drive: Drive, cycles: int):
 def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps):
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1."""
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jump_ts
+        diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
     )
     saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
     sol = diffrax.diffeqsolve(

@@ -27,7 +27,7 @@ from epvajax._metrics import trace_metrics
 from epvajax._simulate import simulate_matrix, thesis_matrix
 from epvajax._thesis import CH2_REPORTED
 
-FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off")
+FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off", "v_dead_p", "mass")
 
 CH2_TARGETS = CH2_REPORTED  # Sec. 2.4.2, see epvajax/_thesis.py
 
@@ -39,6 +39,10 @@ BENCH_TARGETS = {
     (80.0, 100.0, 0.25, 3.4, 90.0): (3.2, None),
     (80.0, 24.0, 0.25, 5.0, 90.0): (8.9, None),
 }
+
+
+#: Search range of each free parameter: a factor e^BOUND either side of the preset (log space).
+BOUND = 1.0
 
 
 def _ops(targets):
@@ -85,7 +89,7 @@ def main():
     t0 = time.time()
     sol = least_squares(
         residuals, x0, args=(base, ops, targets, free), diff_step=1e-3, max_nfev=args.max_nfev,
-        bounds=(x0 - 1.5, x0 + 1.5),
+        bounds=(x0 - BOUND, x0 + BOUND),
     )
     print(f"least_squares: {sol.nfev} evaluations, cost {sol.cost:.4g}, {time.time() - t0:.0f} s")
     vals = dict(zip(free, np.exp(sol.x)))
