@@ -184,7 +184,7 @@ def main(argv=None):
     # 3. forced CPU devices
     devs = []
     for n_dev in [int(d) for d in args.devices.split(",") if d]:
-        chunk = 64 * n_dev
+        chunk = 32 * n_dev
         r = run_devices(n_dev, args.device_points, chunk)
         print(f"devices={n_dev}: N={args.device_points} chunk={r['chunk']} compile "
               f"{r['compile_s']:.1f} s, solve {r['solve_s']:.2f} s, "

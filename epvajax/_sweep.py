@@ -52,9 +52,9 @@ OP_INPUTS = ("supply_psi", "oil_psi", "period_ms", "rpm", "duty", "lag_ms")
 _REQUIRED = ("supply_psi", "duty", "lag_ms")
 _SECTIONS = ("sweep", "params", "axes", "fixed", "points", "variations")
 _SWEEP_KEYS = ("preset", "cycles", "dt_us", "chunk_size", "model")
-#: Largest chunk chosen automatically. Larger chunks gain nothing on a 2-core CPU
+#: Largest chunk chosen automatically. Larger chunks gained nothing on the 2-core CPU
 #: (``benchmarks/sweep.py``) and make every member wait for the slowest in its chunk.
-MAX_AUTO_CHUNK = 256
+MAX_AUTO_CHUNK = 64
 #: Largest grid accepted (rows).
 MAX_POINTS = 10_000_000
 STATUS_OK, STATUS_FAILED, STATUS_INVALID = "ok", "failed", "invalid"
@@ -543,6 +543,8 @@ class SweepResult:
     chunks_resumed: int
     compile_s: float
     solve_s: float
+    axes: tuple = ()
+    on_grid: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:
@@ -789,6 +791,12 @@ def sweep(
         + ["status", "solver_result", "reason"]
     )
     fp = _fingerprint(grid, table, base, model)
+    # rows of the product of axes (not the explicit points), and the axes that vary
+    n_product = math.prod(len(v) for v in grid.axes.values()) if grid.axes else 0
+    on_grid = (np.arange(n) % (n_product + len(grid.points))) < n_product
+    plot_axes = tuple(k for k, v in grid.axes.items() if len(v) > 1)
+    if len(grid.variations) > 1:
+        plot_axes += ("variation",)
     out = None if out is None else os.fspath(out)
 
     # ---- resume bookkeeping
@@ -812,7 +820,8 @@ def sweep(
                 if header != columns or len(done["point"]) != n:
                     raise EpvaError(f"{out}: does not match its sweep record; --restart")
                 return SweepResult(done, header, out, stored_chunk, n_dev,
-                                   int(meta["chunks"]), 0, int(meta["chunks"]), 0.0, 0.0)
+                                   int(meta["chunks"]), 0, int(meta["chunks"]), 0.0, 0.0,
+                                   plot_axes, on_grid)
         elif os.path.exists(out) and not restart:
             raise EpvaError(f"{out}: exists and is not a sweep record; remove it or --restart")
     chunk_req = stored_chunk or chunk_size or grid.chunk_size
@@ -964,6 +973,8 @@ def sweep(
         chunks_resumed=chunks_resumed,
         compile_s=compile_s,
         solve_s=solve_s,
+        axes=plot_axes,
+        on_grid=on_grid,
     )
 
 
@@ -1096,10 +1107,11 @@ def _fill_rows(result, model, table, idx, metrics):
 def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -> str:
     """Lift and timing maps of a sweep, as heat maps over two swept inputs.
 
-    ``x``, ``y``: the columns on the axes (default the first two columns that take more
-    than one value); the other inputs are held at ``at`` (mapping column -> value), by
-    default their first value, as the title says. Panels: the model's metric columns
-    (lift map first, then the timing maps). Written atomically.
+    ``x``, ``y``: the grid axes on the plot's axes (default: x the last axis with more
+    than one value, y the first); the other axes are held at ``at`` (mapping column ->
+    value), by default their first value, as the title says. Only the product of axes is
+    mapped (explicit points are not on it). Panels: the model's metric columns (lift map
+    first, then the timing maps); failed and invalid points are blank. Written atomically.
     """
     import matplotlib
 
@@ -1108,17 +1120,17 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
 
     t = res.table
     ok = t["status"] == STATUS_OK
-    candidates = [c for c in list(OP_INPUTS) + [c for c in res.columns if c in PARAM_INFO]
-                  if c != "rpm" and c in t]
-    varying = [c for c in candidates if len(np.unique(t[c][np.isfinite(t[c])])) > 1]
-    if "variation" in t and len(set(t["variation"])) > 1:
-        varying.append("variation")
-    x = x or (varying[0] if varying else None)
-    y = y or (varying[1] if len(varying) > 1 else None)
+    varying = list(res.axes)
+    numeric = [c for c in varying if c != "variation"]
+    x = x or (numeric[-1] if numeric else (varying[0] if varying else None))
+    y = y or (numeric[0] if len(numeric) > 1 else None)
     if x is None:
-        raise EpvaError("plot: the sweep has no input with more than one value to map")
+        raise EpvaError("plot: the grid has no axis with more than one value to map")
+    for c in (x, y):
+        if c is not None and c not in t:
+            raise EpvaError(f"plot: no column {c!r}; axes: {', '.join(varying)}")
     at = dict(at or {})
-    sel = np.ones(res.n_points, bool)
+    sel = np.ones(res.n_points, bool) if res.on_grid is None else np.array(res.on_grid)
     held = []
     for c in varying:
         if c in (x, y):
@@ -1126,8 +1138,9 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
         v = at.get(c, t[c][0])
         sel &= t[c] == v
         held.append(f"{c}={v if isinstance(v, str) else f'{float(v):g}'}")
-    metric_cols = [c for c in res.columns if c not in candidates and c not in (
-        "point", "chunk", "variation", "rpm", "status", "solver_result", "reason")]
+    meta = {"point", "chunk", "variation", "status", "solver_result", "reason"}
+    metric_cols = [c for c in res.columns if c not in meta and c not in OP_INPUTS
+                   and c not in PARAM_INFO]
     xs = np.unique(t[x][sel])
     ys = np.unique(t[y][sel]) if y else np.array([0.0])
     n_panels = len(metric_cols)
@@ -1137,15 +1150,19 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
     for ax, col in zip(axes.flat, metric_cols):
         z = np.full((len(ys), len(xs)), np.nan)
         for i in np.nonzero(sel)[0]:
-            xi = np.searchsorted(xs, t[x][i])
-            yi = np.searchsorted(ys, t[y][i]) if y else 0
+            xi = int(np.nonzero(xs == t[x][i])[0][0])
+            yi = int(np.nonzero(ys == t[y][i])[0][0]) if y else 0
             z[yi, xi] = t[col][i] if ok[i] else np.nan
         im = ax.pcolormesh(_edges_of(xs), _edges_of(ys), z, shading="flat", cmap="viridis")
         fig.colorbar(im, ax=ax)
         ax.set_title(col)
         ax.set_xlabel(x)
+        if xs.dtype == object:
+            ax.set_xticks(np.arange(len(xs)), [str(v) for v in xs])
         if y:
             ax.set_ylabel(y)
+            if ys.dtype == object:
+                ax.set_yticks(np.arange(len(ys)), [str(v) for v in ys])
         else:
             ax.set_yticks([])
     for ax in list(axes.flat)[n_panels:]:

@@ -220,11 +220,13 @@ def test_second_sweep_does_not_recompile():
 
 
 def test_memory_budget_shrinks_the_chunk():
-    g = grid_from_dict(SMALL)
-    res = sweep(P0, g, model=oscillator_model(), memory_budget=1)
-    assert res.chunk_size == 1 and res.chunks_total == 48
+    # 8 points: the automatic chunk is 8; a 1-byte budget shrinks it to one point
+    g = grid_from_dict({"axes": {"supply_psi": [30, 40], "period_ms": [24, 40],
+                                 "duty": [0.25, 0.3], "lag_ms": [3]}})
     big = sweep(P0, g, model=oscillator_model())
-    assert big.chunk_size == 48 and big.chunks_total == 1
+    assert big.chunk_size == 8 and big.chunks_total == 1
+    res = sweep(P0, g, model=oscillator_model(), memory_budget=1)
+    assert res.chunk_size == 1 and res.chunks_total == 8
     np.testing.assert_allclose(res.table["peak_lift_mm"], big.table["peak_lift_mm"], rtol=1e-12)
 
 
@@ -311,7 +313,10 @@ lag_ms = [3, 5]
 def test_plot_sweep_holds_other_axes(tmp_path, small_result):
     path = plot_sweep(small_result, tmp_path / "m.svg", x="lag_ms", y="supply_psi")
     text = open(path).read()
-    assert "period_ms=24" in text and "duty=0.25" in text
+    assert "period_ms=24" in text and "duty=0.25" in text and "variation=base" in text
+    # default: x the last numeric axis (lag_ms), y the first (supply_psi)
+    text = open(plot_sweep(small_result, tmp_path / "d.svg")).read()
+    assert "period_ms=24, duty=0.25, variation=base" in text and "supply_psi=" not in text
 
 
 def test_grid_dataclass_rejects_bad_values():

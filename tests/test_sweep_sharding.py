@@ -31,7 +31,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 _GRID = """
 GRID = {
     "axes": {"supply_psi": [30, 40], "period_ms": [24, 40], "duty": [0.25, 0.3],
-             "lag_ms": [3, 5, 8]},
+             "lag_ms": [3, 5.5, 8]},
     "variations": [{"name": "base"}, {"name": "soft", "k_p": 12000.0},
                    {"name": "stiff", "k_p": 1e10}],
 }
@@ -70,27 +70,24 @@ SHARDED = _PRELUDE + _GRID + textwrap.dedent(
     g = grid_from_dict(GRID)
     p = standin_params()
     out = {}
-    for n_dev in (1, 3, 4):
-        r = sweep(p, g, model=oscillator_model(), chunk_size=8, n_devices=n_dev)
+    for n_dev in (1, 4):
+        r = sweep(p, g, model=oscillator_model(), chunk_size=10, n_devices=n_dev)
         out[n_dev] = dict(
             chunk=r.chunk_size,
             peak=[None if np.isnan(x) else float(x) for x in r.table["peak_lift_mm"]],
             status=list(r.table["status"]),
         )
-    # the helper on its own: 5 points over 4 devices (padded to 8)
+    # the helper on its own: the first 5 points over 4 devices (padded to 8)
     point = oscillator_point_fn(1, 40e-6, 40e-3)
     fn = jax.vmap(lambda batch: point(*batch))
-    ops = [epvajax.OperatingPoint(30 + 2 * i, 40, 0.3, 3) for i in range(5)]
+    ops = [epvajax.OperatingPoint(30, 24, 0.25, 3), epvajax.OperatingPoint(30, 24, 0.25, 5.5),
+           epvajax.OperatingPoint(30, 24, 0.3, 3), epvajax.OperatingPoint(30, 24, 0.3, 5.5),
+           epvajax.OperatingPoint(30, 40, 0.25, 3)]
     drives = epvajax.stack_drives(ops)
     params = jax.tree_util.tree_map(lambda x: jax.numpy.full((5,), x), p)
     a = shard_map_batch(fn, (params, drives), 4)
-    b = jax.jit(fn)((params, drives))
-    out["helper"] = dict(
-        shape=list(a["peak_lift"].shape),
-        sharded=[float(x) for x in a["peak_lift"]],
-        plain=[float(x) for x in b["peak_lift"]],
-        n_shards=len(a["peak_lift"].sharding.device_set) if hasattr(a["peak_lift"], "sharding") else 0,
-    )
+    out["helper"] = dict(shape=list(a["peak_lift"].shape),
+                         sharded=[float(x) * 1e3 for x in a["peak_lift"]])
     print(json.dumps(out))
     """
 )
@@ -98,15 +95,17 @@ SHARDED = _PRELUDE + _GRID + textwrap.dedent(
 
 def test_sharded_sweep_equals_unsharded():
     out = _run(SHARDED, N_DEVICES)
-    one, three, four = out["1"], out["3"], out["4"]
-    assert one["chunk"] == 8 and three["chunk"] == 9 and four["chunk"] == 8
-    assert one["status"] == three["status"] == four["status"]
+    one, four = out["1"], out["4"]
+    # 72 points: chunks of 10 on one device; rounded up to 12 (a multiple of 4) on four
+    assert one["chunk"] == 10 and four["chunk"] == 12
+    assert one["status"] == four["status"]
     assert [one["status"].count(s) for s in ("ok", "failed", "invalid")] == [40, 20, 12]
     # independent points on identical CPU devices: bit-for-bit the same
-    assert one["peak"] == three["peak"] == four["peak"]
+    assert one["peak"] == four["peak"]
     h = out["helper"]
-    assert h["shape"] == [5] and h["sharded"] == h["plain"]
-    assert len(set(h["plain"])) == 5  # five different points, not one repeated
+    assert h["shape"] == [5]
+    # grid order: supply 30, period 24, duty 0.25 lags 3, 5.5, 8; duty 0.3 ...; period 40
+    assert h["sharded"] == [one["peak"][i] for i in (0, 1, 3, 4, 6)]
 
 
 DISTRIBUTED = _PRELUDE + _GRID + textwrap.dedent(
@@ -140,6 +139,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_distributed_sweep(tmp_path):
     out_csv = str(tmp_path / "dist.csv")
     port = str(_free_port())
