@@ -31,6 +31,7 @@ def test_are_is_differentiable():
         a, _, c = valve_matrices(jnp.asarray(0.1), cf, jnp.asarray(2e4))
         return solve_filter_are(a, c, jnp.diag(jnp.array([QX, QV])), jnp.array([[SIGMA**2 * DT]]))[0, 0]
 
+    p11 = jax.jit(p11)
     g = float(jax.grad(p11)(jnp.asarray(80.0)))
     h = 1e-3
     fd = (float(p11(jnp.asarray(80.0 + h))) - float(p11(jnp.asarray(80.0 - h)))) / (2 * h)
@@ -50,17 +51,18 @@ def test_observer_tracks_a_noisy_linear_valve():
     e = expm(big * DT)
     n = 400
     rng = np.random.default_rng(0)
-    x = np.zeros(2)
-    xh = jnp.zeros(2)
-    ex, ev = [], []
     u = 300.0
+    xs = np.zeros((n + 1, 2))
     for i in range(n):
-        y = x[0] + SIGMA * rng.standard_normal()
-        xh = observer_step(obs, xh, u, y)
-        x = e[:2, :2] @ x + e[:2, 2] * u
-        if i > 100:
-            ex.append(float(xh[0]) - x[0])
-            ev.append(float(xh[1]) - x[1])
+        xs[i + 1] = e[:2, :2] @ xs[i] + e[:2, 2] * u
+    ys = xs[:n, 0] + SIGMA * rng.standard_normal(n)
+
+    def body(xh, y):
+        return observer_step(obs, xh, u, y), xh
+
+    _, xh = jax.lax.scan(body, jnp.zeros(2), jnp.asarray(ys))
+    ex = (np.asarray(xh[:, 0]) - xs[:n, 0])[100:]
+    ev = (np.asarray(xh[:, 1]) - xs[:n, 1])[100:]
     # the estimate is far better than the raw sensor and the velocity is usable
     assert np.std(ex) < 0.6 * SIGMA
     assert abs(np.mean(ex)) < 0.2 * SIGMA

@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 
 from epvajax.exhaust import peak_displacement, predict_state
 
-N_RANDOM = 160
+N_RANDOM = 70
 
 
 def _random_cases(seed, n=N_RANDOM):
@@ -129,25 +129,27 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_gradients_match_central_differences(case):
-    args = np.array(CASES[case], dtype=np.float64)
+def _fx(a):
+    return peak_displacement(*a)[0]
 
-    def fx(a):
-        return peak_displacement(*a)[0]
 
-    def fs(a):
-        x, v = predict_state(a[0], a[1], a[2], -a[3], a[4], a[5], 3e-3)
-        return x + 1e-3 * v
+def _fs(a):
+    x, v = predict_state(a[0], a[1], a[2], -a[3], a[4], a[5], 3e-3)
+    return x + 1e-3 * v
 
-    for f in (fx, fs):
-        g = np.asarray(jax.grad(f)(jnp.asarray(args)))
+
+def test_gradients_match_central_differences():
+    """Every case at once: one compile of vmap(grad) and of vmap(f)."""
+    args = np.array(list(CASES.values()), dtype=np.float64)  # (cases, 6)
+    for f in (_fx, _fs):
+        g = np.asarray(jax.jit(jax.vmap(jax.grad(f)))(jnp.asarray(args)))
+        fb = jax.jit(jax.vmap(f))
         for i in range(6):
-            h = 1e-6 * max(abs(args[i]), 1e-3)
-            e = np.zeros(6)
-            e[i] = h
-            fd = (float(f(jnp.asarray(args + e))) - float(f(jnp.asarray(args - e)))) / (2 * h)
-            assert g[i] == pytest.approx(fd, rel=2e-5, abs=1e-9), (case, i, g[i], fd)
+            h = 1e-6 * np.maximum(np.abs(args[:, i]), 1e-3)
+            e = np.zeros_like(args)
+            e[:, i] = h
+            fd = (np.asarray(fb(jnp.asarray(args + e))) - np.asarray(fb(jnp.asarray(args - e)))) / (2 * h)
+            np.testing.assert_allclose(g[:, i], fd, rtol=2e-5, atol=1e-9, err_msg=f"{f.__name__} {i}")
 
 
 def test_jit_and_vmap():

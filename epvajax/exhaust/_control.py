@@ -349,16 +349,18 @@ def _observers(model: SegmentModel, s: ExhaustSettings) -> DiscreteObserver:
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
 
 
-FIT_LAGS_MS = (3.6, 4.0, 4.4, 4.8, 5.2)  # open-loop lags of the 20 fitting cycles (4 each)
+# Pulse widths delta_1 of the 20 open-loop fitting cycles (4 each): lifts of ~6-13 mm on the
+# default exhaust preset. The solenoid-2 lag is delta_1 + dt1 - dt2 (Sec. 3.3.1).
+FIT_PULSES_MS = (3.1, 3.5, 3.9, 4.3, 4.7)
 
 
-def fit_model(cfg: ExhaustConfig, key=None, lags_ms=FIT_LAGS_MS, per_lag: int = 4):
+def fit_model(cfg: ExhaustConfig, key=None, pulses_ms=FIT_PULSES_MS, per_lag: int = 4):
     """Fit F_b(x) = p x + q (three segments) from open-loop cycles of the plant (Fig 4.18).
 
     Returns ``(model, p_mean)``: the fitted model and the mean gauge back pressure (Pa)
     before opening over the fitting cycles (the reference of the per-cycle scaling).
 
-    Pools the (lift, force) samples of ``per_lag`` cycles at each of ``lags_ms`` (20 cycles
+    Pools the (lift, force) samples of ``per_lag`` cycles at each of ``pulses_ms`` (20 cycles
     by default, as the thesis's 20), from the valve leaving the seat to its peak, with the
     plant's own cycle-to-cycle back-pressure variation.
     """
@@ -367,7 +369,8 @@ def fit_model(cfg: ExhaustConfig, key=None, lags_ms=FIT_LAGS_MS, per_lag: int = 
                           "closed": False, "use_icp": False, "source": "true",
                           "scale_pressure": False,
                           "full_cycle": cfg.kind == "chamber"})  # fmt: skip
-    lags = jnp.repeat(jnp.asarray(lags_ms) * MS, per_lag)
+    offset = float(cfg.params.dt1) - float(cfg.params.dt2)
+    lags = jnp.repeat(jnp.asarray(pulses_ms) * MS + offset, per_lag)
     refs = jnp.zeros_like(lags)
     out = run_jit(ol, refs, key, lags)
     w = out.traces["window"]
