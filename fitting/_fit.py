@@ -18,6 +18,8 @@ from epvajax._units import MM, PSI
 
 from ._lm import lm_init, lm_propose, lm_update
 from ._problem import (
+    CYCLE_NUISANCE_KINDS,
+    CYCLE_NUISANCE_SCALE,
     NUISANCE_KINDS,
     NUISANCE_SCALE,
     WARMUPS,
@@ -46,6 +48,7 @@ class FitSettings:
 
     free: tuple[str, ...] = DEFAULT_FREE
     nuisance: tuple[str, ...] = ("offset",)
+    cycle_nuisance: tuple[str, ...] = ("shift",)
     method: str = "lm"
     max_cycles: int | None = 10
     warmup: str = "recording"
@@ -57,6 +60,7 @@ class FitSettings:
     ftol: float = 1e-10
     se_tol: float = 0.01  # stop when the step is below this many standard errors
     learning_rate: float = 0.02  # optax methods, in unconstrained units
+    rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
 
 
 def _validate(s: FitSettings):
@@ -71,6 +75,9 @@ def _validate(s: FitSettings):
     for k in s.nuisance:
         if k not in NUISANCE_KINDS:
             raise EpvaError(f"unknown nuisance parameter {k!r}; choose from {', '.join(NUISANCE_KINDS)}")
+    for k in s.cycle_nuisance:
+        if k not in CYCLE_NUISANCE_KINDS:
+            raise EpvaError(f"unknown per-cycle nuisance {k!r}; choose from {', '.join(CYCLE_NUISANCE_KINDS)}")
     if s.max_cycles is not None and s.max_cycles < 1:
         raise EpvaError(f"max_cycles must be >= 1, got {s.max_cycles}")
     if not s.free:
@@ -78,7 +85,11 @@ def _validate(s: FitSettings):
 
 
 class _Model(eqx.Module):
-    """Unconstrained vector -> residuals (mm), with everything else closed over."""
+    """Unconstrained vector -> residuals (mm), with everything else closed over.
+
+    Layout of ``u``: the physical parameters (``n_phys``), the per-recording nuisances
+    (``nuis_index``), then per-cycle nuisances, kind-major (``cycle_kinds`` x ``n_cycles``).
+    """
 
     base: Params
     props: Params
@@ -86,9 +97,16 @@ class _Model(eqx.Module):
     n_rec: int = eqx.field(static=True)
     n_phys: int = eqx.field(static=True)
     nuis_index: tuple = eqx.field(static=True)  # ((kind, rec), ...) in u order
+    cycle_kinds: tuple = eqx.field(static=True)
+    n_cycles: int = eqx.field(static=True)
     warmup: str = eqx.field(static=True)
     loss: str = eqx.field(static=True)
     robust_scale_mm: float = eqx.field(static=True)
+    rtol: float | None = eqx.field(static=True, default=None)
+
+    @property
+    def n_global(self):
+        return self.n_phys + len(self.nuis_index)
 
     def split(self, u):
         params = from_unconstrained(u[: self.n_phys], self.base, self.props)
@@ -100,13 +118,22 @@ class _Model(eqx.Module):
                 off = off.at[r].set(v)
             else:
                 dp = dp.at[r].set(v)
-        return params, off, dp
+        per_cycle = {k: jnp.zeros(self.n_cycles) for k in ("shift", "lag")}
+        for j, kind in enumerate(self.cycle_kinds):
+            a = self.n_global + j * self.n_cycles
+            per_cycle[kind] = u[a : a + self.n_cycles] * CYCLE_NUISANCE_SCALE[kind]
+        return params, off, dp, per_cycle
 
     def raw(self, u, adjoint="forward"):
-        params, off, dp = self.split(u)
+        params, off, dp, per_cycle = self.split(u)
         out, results = [], []
+        c0 = 0
         for g in self.groups:
-            lift, res = group_lift(params, g, off, dp, self.warmup, adjoint)
+            c = g.meas.shape[0]
+            shift = per_cycle["shift"][c0 : c0 + c]
+            dlag = per_cycle["lag"][c0 : c0 + c]
+            c0 += c
+            lift, res = group_lift(params, g, off, dp, self.warmup, adjoint, shift, dlag, self.rtol)
             out.append(jnp.where(g.mask, (jnp.where(g.mask, lift, 0.0) - g.meas) / MM, 0.0))
             results.append(res)
         return out, results
@@ -118,10 +145,39 @@ class _Model(eqx.Module):
             r = huber(r, self.robust_scale_mm)
         return r
 
+    def row_cycle(self):
+        """Global cycle index of every residual row (host array)."""
+        rows, c0 = [], 0
+        for g in self.groups:
+            c, n = g.meas.shape
+            rows.append(np.repeat(np.arange(c0, c0 + c), n))
+            c0 += c
+        return np.concatenate(rows)
+
+    def jacobian(self, u):
+        """Forward-mode Jacobian, (N, len(u)): one tangent per global parameter and one per
+        per-cycle nuisance kind (cycles are independent experiments, so a tangent of ones
+        over all cycles gives every cycle's own column at once; scattered afterwards)."""
+        ng = self.n_global
+        f = self.residuals
+        eye = jnp.eye(u.shape[0], dtype=u.dtype)
+        tangents = [eye[i] for i in range(ng)]
+        for j in range(len(self.cycle_kinds)):
+            a = ng + j * self.n_cycles
+            tangents.append(jnp.zeros_like(u).at[a : a + self.n_cycles].set(1.0))
+        tans = jnp.stack(tangents)
+        cols = jax.vmap(lambda t: jax.jvp(f, (u,), (t,))[1])(tans)  # (ng + K, N)
+        jac_g = cols[:ng].T
+        if not self.cycle_kinds:
+            return jac_g
+        onehot = jnp.asarray(self.row_cycle()[:, None] == np.arange(self.n_cycles)[None, :])
+        blocks = [jnp.where(onehot, cols[ng + j][:, None], 0.0) for j in range(len(self.cycle_kinds))]
+        return jnp.concatenate([jac_g] + blocks, axis=1)
+
 
 def _jit_fns(model: _Model):
     res = eqx.filter_jit(lambda m, u: m.residuals(u))
-    jac = eqx.filter_jit(lambda m, u: jax.jacfwd(m.residuals)(u))
+    jac = eqx.filter_jit(lambda m, u: m.jacobian(u))
     raw = eqx.filter_jit(lambda m, u: m.raw(u))
     return res, jac, raw
 
@@ -169,16 +225,26 @@ def fit(
         n_rec=len(sels),
         n_phys=len(phys_names),
         nuis_index=nuis_index,
+        cycle_kinds=tuple(s.cycle_nuisance),
+        n_cycles=sum(int(g.meas.shape[0]) for g in groups),
         warmup=s.warmup,
         loss=s.loss,
         robust_scale_mm=s.robust_scale / MM,
+        rtol=s.rtol,
     )
-    u0 = jnp.concatenate([to_unconstrained(params, props), jnp.zeros(len(nuis_index))])
+    n_cyc_par = len(s.cycle_nuisance) * model.n_cycles
+    n_rows = sum(int(g.meas.size) for g in groups)
+    if n_rows * (model.n_global + n_cyc_par) > 6e7:
+        raise EpvaError(
+            f"the Jacobian would have {n_rows} x {model.n_global + n_cyc_par} entries: "
+            "fit fewer cycles (--max-cycles) or no per-cycle nuisances (--cycle-nuisance none)"
+        )
+    u0 = jnp.concatenate([to_unconstrained(params, props), jnp.zeros(len(nuis_index) + n_cyc_par)])
     res_fn, jac_fn, raw_fn = _jit_fns(model)
     t_start = time.perf_counter()
 
     def values_of(u):
-        p, off, dp = model.split(u)
+        p = model.split(u)[0]
         return {n: float(getattr(p, n)) for n in phys_names}
 
     history = []
@@ -232,7 +298,13 @@ def fit(
                     # flat: the last accepted steps changed the loss by under 1 %
                     losses = [h["loss"] for h in history[-3:]]
                     flat = len(losses) == 3 and (losses[0] - losses[-1]) <= 0.01 * losses[-1]
-                    converged = flat or float(pred) <= 1e-3 * max(loss_old, 1e-300)
+                    # or the undamped Gauss-Newton step promises under 0.1 s^2: the point
+                    # is within ~0.45 standard errors (Mahalanobis) of the optimum
+                    g = np.asarray(state.jac.T @ state.r)
+                    a = np.asarray(state.jac.T @ state.jac)
+                    pred_gn = 0.5 * float(g @ np.linalg.pinv(a) @ g)
+                    s2 = 2.0 * loss_old / max(state.r.shape[0] - state.u.shape[0], 1)
+                    converged = flat or pred_gn <= 0.1 * s2
                     reason = "at the ODE solver's resolution" if converged else "stalled"
                     break
         u = state.u
@@ -298,13 +370,15 @@ def fit(
         dx.append(float(jax.grad(b.forward)(u[i])))
     for kind, _ in nuis_index:
         dx.append(NUISANCE_SCALE[kind])
+    for kind in s.cycle_nuisance:
+        dx.extend([CYCLE_NUISANCE_SCALE[kind]] * model.n_cycles)
     dxdu = np.asarray(dx)
     jac_x = jac_u / dxdu[None, :]
     a = jac_x.T @ jac_x
     scale = 1.0 / np.sqrt(np.maximum(np.diag(a), 1e-300))
     c = a * scale[:, None] * scale[None, :]
     evals, evecs = np.linalg.eigh(c)
-    cond = float(evals[-1] / max(evals[0], 1e-300))
+    cond = float(evals[-1] / max(evals[0], 1e-300))  # over all fitted quantities
     inv_c = (evecs / np.maximum(evals, evals[-1] * 1e-14)) @ evecs.T
     a_inv = inv_c * scale[:, None] * scale[None, :]
     if s.covariance == "gauss-newton":
@@ -323,8 +397,19 @@ def fit(
             ofs += cyc * n
         corr_f = n_clusters / max(n_clusters - 1, 1)
         cov = corr_f * a_inv @ meat @ a_inv
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    corr = cov / np.maximum(np.outer(se, se), 1e-300)
+    se_all = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ng = model.n_global
+    se = se_all[:ng]
+    corr = cov[:ng, :ng] / np.maximum(np.outer(se, se), 1e-300)
+    per_cycle = {}
+    for j, kind in enumerate(s.cycle_nuisance):
+        a = ng + j * model.n_cycles
+        sc = CYCLE_NUISANCE_SCALE[kind]
+        per_cycle[kind] = dict(
+            unit="s",
+            values=[float(v) * sc for v in np.asarray(u[a : a + model.n_cycles])],
+            stderr=[float(v) for v in se_all[a : a + model.n_cycles]],
+        )
 
     values = np.asarray(
         [float(getattr(model.split(u)[0], n)) for n in phys_names]
@@ -389,6 +474,7 @@ def fit(
     return FitResult(
         parameters={n: estimates[n] for n in phys_names},
         nuisance={n: estimates[n] for n in names[len(phys_names):]},
+        cycle_nuisance=per_cycle,
         correlation=corr,
         names=names,
         converged=converged,

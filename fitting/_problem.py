@@ -34,6 +34,13 @@ from epvajax._simulate import simulate_cycle
 from epvajax._units import MM, PSI
 
 NUISANCE_KINDS = ("offset", "supply")
+#: Per-cycle nuisances: ``shift`` delays the cycle's whole response (solenoid delay
+#: jitter). A per-cycle correction of solenoid 2's lag is not offered: the model's
+#: forward-mode derivative with respect to the lag disagrees with central differences
+#: (docs/FITTING.md), so it could not be fitted honestly.
+CYCLE_NUISANCE_KINDS = ("shift",)
+#: Optimiser units of the per-cycle nuisances: ms.
+CYCLE_NUISANCE_SCALE = {"shift": 1e-3}
 #: Optimiser units of the nuisance parameters: offset in mm, supply correction in psi.
 NUISANCE_SCALE = {"offset": MM, "supply": PSI}
 WARMUPS = ("recording", "cycle", "rest")
@@ -123,21 +130,34 @@ def _shift_supply(drive: Drive, dp):
     return Drive(drive.supply + dp, drive.oil, drive.period, drive.on_time, drive.lag)
 
 
-def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: str):
-    """Model lift of every cycle of a group, (C, n), m, with the nuisance corrections."""
-    n, dt = group.n, group.dt
+def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: str,
+               shift=None, dlag=None, rtol=None):
+    """Model lift of every cycle of a group, (C, n), m, with the nuisance corrections.
 
-    def one(drive, warm_drive, r):
+    ``shift`` (C,) s delays each cycle's response (linear interpolation on the sample
+    grid, as ``epvajax._synth`` does); ``dlag`` (C,) s is added to solenoid 2's lag
+    (zero in fits; kept for checks).
+    """
+    n, dt = group.n, group.dt
+    c = group.meas.shape[0]
+    shift = jnp.zeros(c) if shift is None else shift
+    dlag = jnp.zeros(c) if dlag is None else dlag
+    grid = jnp.arange(n, dtype=jnp.float64) * dt
+    tol = {} if rtol is None else dict(rtol=rtol, atol=rtol)
+
+    def one(drive, warm_drive, r, sh, dl):
         drive = _shift_supply(drive, supply_dp[r])
         if warmup == "rest":
             y0 = rest_state(params, drive)
         else:
             wd = drive if warmup == "cycle" else _shift_supply(warm_drive, supply_dp[r])
-            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint)
-        trace, _ = simulate_cycle(params, drive, y0, n, dt, adjoint=adjoint)
-        return trace.lift + offsets[r], trace.result
+            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint, **tol)
+        drive = Drive(drive.supply, drive.oil, drive.period, drive.on_time, drive.lag + dl)
+        trace, _ = simulate_cycle(params, drive, y0, n, dt, adjoint=adjoint, **tol)
+        lift = jnp.interp(grid - sh, grid, trace.lift)
+        return lift + offsets[r], trace.result
 
-    return jax.vmap(one)(group.drive, group.warm_drive, group.rec)
+    return jax.vmap(one)(group.drive, group.warm_drive, group.rec, shift, dlag)
 
 
 def huber(r, scale):

@@ -49,6 +49,7 @@ class FitResult:
 
     parameters: dict
     nuisance: dict
+    cycle_nuisance: dict
     correlation: np.ndarray
     names: list
     converged: bool
@@ -89,6 +90,7 @@ class FitResult:
         doc = {
             "parameters": {k: v.as_dict() for k, v in self.parameters.items()},
             "nuisance": nuis,
+            "cycle_nuisance": self.cycle_nuisance,
             "converged": self.converged,
             "stop_reason": self.reason,
             "iterations": self.iterations,

@@ -37,6 +37,9 @@ def add_parser(sub):
     p.add_argument("--nuisance", default="offset",
                    help="per-recording nuisance parameters: offset, supply, both "
                    "(comma-separated) or none (default offset)")
+    p.add_argument("--cycle-nuisance", default="shift",
+                   help="per-cycle nuisance parameters: shift (response delay, absorbs "
+                   "solenoid delay jitter) or none (default shift)")
     p.add_argument("--method", default="lm", choices=["lm", "optimistix", "adam", "sgd"])
     p.add_argument("--max-cycles", default="10",
                    help="cycles per recording, evenly spaced (default 10; 'all')")
@@ -97,6 +100,8 @@ def run(args):
         nuisance = ("offset", "supply")
     else:
         nuisance = tuple(x.strip() for x in nuis.split(",") if x.strip())
+    cn = args.cycle_nuisance.strip()
+    cycle_nuisance = () if cn in ("none", "") else tuple(x.strip() for x in cn.split(",") if x.strip())
     if args.max_cycles == "all":
         max_cycles = None
     else:
@@ -105,7 +110,7 @@ def run(args):
         except ValueError:
             raise EpvaError(f"--max-cycles must be a whole number or 'all', got {args.max_cycles!r}") from None
     settings = fitting.FitSettings(
-        free=free, nuisance=nuisance, method=args.method, max_cycles=max_cycles,
+        free=free, nuisance=nuisance, cycle_nuisance=cycle_nuisance, method=args.method, max_cycles=max_cycles,
         warmup=args.warmup, loss=args.loss, robust_scale=args.robust_scale_mm * 1e-3,
         covariance=args.covariance, max_iter=args.max_iter,
     )
@@ -155,6 +160,7 @@ def demo(out_dir: str, quiet: bool = False) -> int:
     os.makedirs(out_dir, exist_ok=True)
     args = argparse.Namespace(
         files=[], free=None, preset=None, params=None, model="level_one", nuisance="offset",
+        cycle_nuisance="shift",
         method="lm", max_cycles="10", warmup="recording", loss="l2", robust_scale_mm=0.05,
         covariance="gauss-newton", max_iter=50, json=False, quiet=quiet,
         out=os.path.join(out_dir, "fit_result.json"),

@@ -1,0 +1,197 @@
+"""Fitting: building blocks, Jacobian vs finite differences, noise-free recovery, CLI."""
+
+import json
+import os
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import epvajax
+import fitting
+from epvajax import EpvaError, OperatingPoint
+from epvajax._bench_csv import read_bench_csv, write_bench_csv
+from epvajax._synth import synthesize
+from fitting._fit import FitSettings, _Model
+from fitting._lm import lm_init, lm_propose, lm_update
+from fitting._problem import build_groups, huber, select_cycles
+from fitting._properties import default_properties, from_unconstrained, to_unconstrained
+
+OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
+TRUE = epvajax.default_params("bench")
+
+
+def _off(p, **factors):
+    return epvajax.replace_params(p, **{k: float(getattr(p, k)) * f for k, f in factors.items()})
+
+
+@pytest.fixture(scope="module")
+def clean_rec():
+    rec, _ = synthesize(TRUE, OP, 1)
+    return rec
+
+
+def test_bijectors_round_trip_and_ranges():
+    for b, x in [(fitting.Log(), 79.0), (fitting.Interval(0.05, 1.0), 0.7), (fitting.Affine(1e-3), -2e-5)]:
+        u = b.inverse(jnp.asarray(x))
+        assert float(b.forward(u)) == pytest.approx(x, rel=1e-12)
+    assert not fitting.Interval(0.05, 1.0).contains(1.2)
+    assert not fitting.Log().contains(-1.0)
+    props = default_properties(("c_f", "cd_in", "alpha_p"))
+    u = to_unconstrained(TRUE, props)
+    assert u.shape == (3,)
+    back = from_unconstrained(u, TRUE, props)
+    assert float(back.cd_in) == pytest.approx(float(TRUE.cd_in), rel=1e-12)
+    with pytest.raises(EpvaError, match="outside its range"):
+        to_unconstrained(epvajax.replace_params(TRUE, cd_in=1.5), props)
+    with pytest.raises(EpvaError, match="unknown parameter 'c_x'"):
+        default_properties(("c_x",))
+
+
+def test_frozen_leaves_get_no_gradient():
+    props = default_properties(("c_f",))
+    u = to_unconstrained(TRUE, props)
+    g = jax.grad(lambda p: from_unconstrained(u, p, props).k_p * 2.0)(TRUE)
+    assert float(g.k_p) == 0.0  # frozen: stop_gradient
+
+
+def test_huber_is_c1_and_quadratic_inside():
+    r = jnp.linspace(-3, 3, 601)
+    h = huber(r, 1.0)
+    np.testing.assert_allclose(h[jnp.abs(r) <= 1], r[jnp.abs(r) <= 1])
+    rho = 0.5 * h**2
+    expect = jnp.where(jnp.abs(r) <= 1, 0.5 * r**2, jnp.abs(r) - 0.5)
+    np.testing.assert_allclose(rho, expect, atol=1e-12)
+    d = jax.vmap(jax.grad(lambda x: 0.5 * huber(x, 1.0) ** 2))(r)
+    assert np.all(np.isfinite(d)) and float(jnp.max(jnp.abs(d))) <= 1.0 + 1e-12
+
+
+def test_lm_matches_closed_form_on_exponential_decay():
+    """LM on y = a exp(-b t) + noise agrees with scipy's least_squares to 1e-8."""
+    from scipy.optimize import least_squares
+
+    t = np.linspace(0, 4, 50)
+    rng = np.random.default_rng(0)
+    y = 2.0 * np.exp(-1.3 * t) + 0.01 * rng.standard_normal(50)
+    f = jax.jit(lambda u: u[0] * jnp.exp(-u[1] * t) - y)
+    jf = jax.jit(jax.jacfwd(f))
+    u = jnp.array([1.0, 0.5])
+    st = lm_init(u, f(u), jf(u))
+    for _ in range(40):
+        step, pred = lm_propose(st)
+        st, rho = lm_update(st, step, pred, f(st.u + step), st.jac)
+        if rho > 1e-4:
+            st = st._replace(jac=jf(st.u))
+    ref = least_squares(lambda v: np.asarray(f(jnp.asarray(v))), [1.0, 0.5], xtol=1e-14, ftol=1e-14)
+    np.testing.assert_allclose(np.asarray(st.u), ref.x, rtol=1e-8)
+
+
+def test_jacobian_matches_central_differences(clean_rec):
+    """The structured forward-mode Jacobian (global + per-cycle columns) vs central FD."""
+    rec2, _ = synthesize(TRUE, OP, 2)
+    sel = select_cycles(rec2, None, "r")
+    groups = build_groups([sel])
+    props = default_properties(("c_f", "cd_in"))
+    m = _Model(base=TRUE, props=props, groups=groups, n_rec=1, n_phys=2,
+               nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift",),
+               n_cycles=2, warmup="recording", loss="l2", robust_scale_mm=0.05, rtol=1e-9)
+    u = jnp.concatenate([to_unconstrained(TRUE, props), jnp.array([0.01, 0.2, 0.03, -0.02])])
+    jac = np.asarray(eqx.filter_jit(lambda mm, v: mm.jacobian(v))(m, u))
+    res_j = eqx.filter_jit(lambda mm, v: mm.residuals(v))
+
+    def res(v):
+        return res_j(m, v)
+
+    assert jac.shape == (2 * 600, 6)
+    # per-cycle columns are zero outside their own cycle
+    assert np.all(jac[600:, 4] == 0.0) and np.all(jac[:600, 5] == 0.0)
+    for i in range(6):
+        h = 1e-3
+        e = jnp.zeros(6).at[i].set(h)
+        fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
+        err = np.linalg.norm(jac[:, i] - fd) / np.linalg.norm(fd)
+        assert np.linalg.norm(fd) > 0
+        assert err < 5e-3, (i, err)
+
+
+def test_noise_free_recovery_within_half_percent(clean_rec):
+    start = _off(TRUE, c_f=1.10, cd_in=0.93)
+    res = fitting.fit([clean_rec], start, FitSettings(free=("c_f", "cd_in"), cycle_nuisance=()))
+    assert res.converged, res.reason
+    for n in ("c_f", "cd_in"):
+        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=5e-3)
+    assert res.rmse_mm < 1e-3  # < 1 um: the model reproduces its own data
+    assert res.history[0]["loss"] > 100 * res.history[-1]["loss"]
+    doc = res.to_json()
+    assert set(doc["parameters"]["c_f"]) == {"value", "stderr", "ci95"}
+    json.dumps(doc)  # serialisable, no NaN objects
+
+
+def test_settings_rejected():
+    with pytest.raises(EpvaError, match="unknown method"):
+        fitting.fit([], None, FitSettings(method="newton"))
+    with pytest.raises(EpvaError, match="unknown nuisance"):
+        fitting.fit([], None, FitSettings(nuisance=("gain",)))
+    with pytest.raises(EpvaError, match="at least one recording"):
+        fitting.fit([], None, FitSettings())
+
+
+# ------------------------------------------------------------------ CLI
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "epvajax", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=600)
+
+
+def test_cli_synth_fit_json_plot_params_round_trip(tmp_path):
+    f = tmp_path / "r.csv"
+    p = _cli("synth", "--supply-psi", "80", "--period-ms", "24", "--duty", "0.25",
+             "--lag-ms", "5", "--oil-psi", "90", "--preset", "bench", "--noise-mm", "0.015",
+             "--seed", "4", "--set", f"c_f={float(TRUE.c_f) * 1.05}", "--out", str(f))
+    assert p.returncode == 0, p.stderr
+    rec, meta = read_bench_csv(f)
+    assert meta["synthetic"] is True and meta["imperfections"]["noise_mm"] == 0.015
+    assert meta["true_parameters"]["c_f"] == pytest.approx(float(TRUE.c_f) * 1.05)
+    out, png = tmp_path / "res.json", tmp_path / "rep.png"
+    p = _cli("fit", str(f), "--free", "c_f", "--max-cycles", "1", "--cycle-nuisance", "none",
+             "--json", "--out", str(out), "--plot", str(png))
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    est = doc["parameters"]["c_f"]
+    assert est["ci95"][0] < est["value"] < est["ci95"][1]
+    assert abs(est["value"] - float(TRUE.c_f) * 1.05) < 4 * est["stderr"]
+    assert doc["converged"] is True and 0.010 < doc["rmse_mm"] < 0.020
+    assert "\x1b" not in p.stderr  # no progress display when not a terminal
+    assert json.loads(out.read_text())["parameters"]["c_f"]["value"] == est["value"]
+    assert png.stat().st_size > 10_000
+    # the result feeds back into synth
+    g = tmp_path / "again.csv"
+    p = _cli("synth", "--supply-psi", "80", "--period-ms", "24", "--duty", "0.25",
+             "--lag-ms", "5", "--params", str(out), "--out", str(g))
+    assert p.returncode == 0, p.stderr
+    _, meta2 = read_bench_csv(g)
+    assert meta2["true_parameters"]["c_f"] == est["value"]
+
+
+@pytest.mark.parametrize("content", ["", "time_s,lift_mm,sol1_cmd,sol2_cmd\n", "\x00\x01\x02binary"])
+def test_cli_fit_bad_file_one_line_exit_2(tmp_path, content):
+    f = tmp_path / "bad.csv"
+    f.write_bytes(content.encode())
+    before = f.read_bytes()
+    p = _cli("fit", str(f), "--out", str(tmp_path / "out.json"))
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("epvajax: error: ") and "bad.csv" in lines[0]
+    assert f.read_bytes() == before
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_cli_fit_missing_and_directory(tmp_path):
+    for target, msg in [(tmp_path / "none.csv", "no such file"), (tmp_path, "is a directory")]:
+        p = _cli("fit", str(target))
+        assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
