@@ -263,7 +263,18 @@ def _chapter2() -> dict[str, float]:
 def _bench() -> dict[str, float]:
     """The 3-valve head of chapters 3-5 (80 psi air, 90 psi oil), Tables 5.1 and 5.3."""
     v = _chapter2()
-    v.update(r_valve=17.0e-3)
+    v.update(
+        r_valve=17.0e-3,  # m: 34 mm intake head (Ford 5.4 L 3V)
+        # The 3-valve head keeps a conventional-strength valve spring: 30 kN/m with a
+        # 393 N installed load (public lead: ~350 N), which at 80 psi air / 90 psi oil
+        # gives 9.0 mm at a 5 ms lag (Table 5.1 means 8.8-9.7 mm) and 8.2 mm at 24 ms
+        # (Table 5.2 means 8.6-9.1 mm). Calibrated by hand on these two points
+        # (experiments/calibrate_chapter2.py --preset bench reaches no physical optimum
+        # that also gives Table 5.3's 3.2 mm at 3.4 ms: the model gives 7.1 mm there; see
+        # docs/MODEL.md, "Known gaps").
+        k_p=30000.0,  # N/m
+        delta_p=13.1e-3,  # m
+    )
     return v
 
 

@@ -39,6 +39,9 @@ BENCH_TARGETS = {
     (80.0, 100.0, 0.25, 3.4, 90.0): (3.2, None),
     (80.0, 24.0, 0.25, 5.0, 90.0): (8.9, None),
 }
+#: Relative weight of each bench target: the 3.4 ms point cannot be met together with the
+#: 9 mm points by this model (see docs/MODEL.md), so it is fitted with a low weight.
+BENCH_WEIGHTS = (1.0, 0.2, 1.0)
 
 
 #: Search range of each free parameter: a factor e^BOUND either side of the preset (log space).
@@ -60,14 +63,15 @@ def responses(params, ops):
     )
 
 
-def residuals(logx, base, ops, targets, free):
+def residuals(logx, base, ops, targets, free, weights=None):
     vals = dict(zip(free, np.exp(logx)))
     params = e.replace_params(base, **vals)
     peak, rise, _, res = responses(params, ops)
     r = []
-    for (pk_t, rise_t), pk, rs, ok in zip(targets.values(), peak, rise, res):
+    weights = weights or (1.0,) * len(targets)
+    for (pk_t, rise_t), pk, rs, ok, wt in zip(targets.values(), peak, rise, res, weights):
         bad = ok != 0 or not np.isfinite(pk)
-        r.append(10.0 if bad else (pk - pk_t) / pk_t / 0.05)  # 5 % lift ~ one unit
+        r.append(10.0 if bad else wt * (pk - pk_t) / pk_t / 0.05)  # 5 % lift ~ one unit
         if rise_t is not None:
             r.append(10.0 if bad or not np.isfinite(rs) else (rs - rise_t) / 0.5)  # 0.5 ms
         elif len(targets) > 3:  # 40 psi: rise time within 4-6 ms
@@ -83,12 +87,13 @@ def main():
     args = ap.parse_args()
     base = e.default_params(args.preset)
     targets = CH2_TARGETS if args.preset == "chapter2" else BENCH_TARGETS
-    free = FREE if args.preset == "chapter2" else ("r_p", "delta_p", "k_p", "c_f")
+    free = FREE if args.preset == "chapter2" else ("r_p", "delta_p", "k_p", "c_f", "w_max")
+    weights = None if args.preset == "chapter2" else BENCH_WEIGHTS
     ops = _ops(targets)
     x0 = np.log([float(getattr(base, n)) for n in free])
     t0 = time.time()
     sol = least_squares(
-        residuals, x0, args=(base, ops, targets, free), diff_step=1e-3, max_nfev=args.max_nfev,
+        residuals, x0, args=(base, ops, targets, free, weights), diff_step=1e-3, max_nfev=args.max_nfev,
         bounds=(x0 - BOUND, x0 + BOUND),
     )
     print(f"least_squares: {sol.nfev} evaluations, cost {sol.cost:.4g}, {time.time() - t0:.0f} s")

@@ -223,3 +223,18 @@ def test_every_parameter_documented():
         p = e.default_params(preset)
         vals = np.array([float(getattr(p, n)) for n in e.PARAM_NAMES])
         assert np.all(np.isfinite(vals)) and np.all(vals >= 0), preset
+
+
+def test_bench_preset_tables_5_1_and_5_2():
+    """bench preset: 80 psi air, 90 psi oil, 25 % duty, 5 ms lag -> about 9 mm (Table 5.1
+    means 8.8-9.7 mm at 1200 rpm, Table 5.2 8.6-9.1 mm at 5000 rpm)."""
+    pb = e.default_params("bench")
+    ops = [e.OperatingPoint(80, 100, 0.25, 5, 90), e.OperatingPoint(80, 24, 0.25, 5, 90),
+           e.OperatingPoint(80, 100, 0.25, 3.4, 90)]  # fmt: skip
+    m = e.metrics.trace_metrics(e.simulate_matrix(pb, ops))
+    peak = np.asarray(m.peak_lift) * 1e3
+    assert peak[0] == pytest.approx(9.0, rel=0.10)
+    assert peak[1] == pytest.approx(9.0, rel=0.10)
+    # Table 5.3 reports 3.2 mm at 3.4 ms; this model gives ~7 mm (a known gap, docs/MODEL.md)
+    assert peak[2] < peak[0] - 1.0
+    assert np.all(np.asarray(m.seating_velocity) < 0.5)
