@@ -97,7 +97,13 @@ def pdc(model: SegmentModel, x0, v0):
             step = (ub - xb) / jnp.where(vb > 0.0, vb, 1.0)
             return jnp.clip(tb + jnp.where(vb > 0.0, step, t_hi - tb), 0.0, t_hi)
 
-        tb = jax.lax.fori_loop(0, _NEWTON, newton, jnp.zeros_like(x))
+        # skip the root find when no element crosses (a real branch for one valve in real
+        # time; under vmap lax.cond becomes a select and both sides run)
+        tb = jax.lax.cond(
+            jnp.any(~done & ~inside),
+            lambda: jax.lax.fori_loop(0, _NEWTON, newton, jnp.zeros_like(x)),
+            lambda: jnp.zeros_like(x),
+        )
         xb, vb = predict_state(model.mass, model.c_f, k, big_q, x, v, tb)
         reached = xb >= ub - 1e-9
         # a valve that never stops and never reaches the break (creeping to equilibrium)
@@ -113,7 +119,10 @@ def pdc(model: SegmentModel, x0, v0):
     x0, v0 = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
     z = jnp.zeros_like(x0)
     c0 = (x0, v0, z, jnp.zeros(x0.shape, dtype=bool), x0, z, model.index(x0))
-    out = jax.lax.fori_loop(0, 3, stage, c0)
+    def maybe_stage(i, c):
+        return jax.lax.cond(jnp.all(c[3]), lambda c: c, lambda c: stage(i, c), c)
+
+    out = jax.lax.fori_loop(0, 3, maybe_stage, c0)
     return out[4], out[5]
 
 

@@ -1,0 +1,134 @@
+"""Exhaust control benchmark (issue 5, Sec. 4): CPU, float64.
+
+1. Per-sample cost of the predictive step (Kalman update + ICP over dt2 + piecewise PDC),
+   jitted, against the 40 us real-time budget: timed over a lax.scan of many samples
+   (per-sample throughput) and as one jitted call per sample (latency incl. dispatch).
+2. A Monte-Carlo of cycle-to-cycle back-pressure variation: N independent closed-loop
+   cycles (blowdown, Kalman + ICP + PDC, sensor noise), vmapped in chunks; the spread of
+   the true peak lift with the predictive feedforward against the fixed-lag open loop.
+
+Compile times are reported separately. Run: .venv/bin/python benchmarks/exhaust.py [--cycles N]
+"""
+
+import argparse
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import epvajax as ep
+from epvajax._units import MM, MS
+from epvajax.exhaust import default_settings, icp, make_config, pdc
+from epvajax.exhaust._control import _select_observer, run_with_draws
+from epvajax.exhaust._cylinder import draw_p_evo
+from epvajax.exhaust._kalman import observer_step
+
+
+def predictive_step(cfg, xhat, y, ref):
+    m = cfg.model
+    j = m.index(xhat[0])
+    _, q, _ = m.by_index(j)
+    u = cfg.p2.f_air + cfg.p2.f_oil - cfg.p2.k_p * cfg.p2.delta_p - q
+    xhat = observer_step(_select_observer(cfg.observers, j), xhat, u, y)
+    xq, vq = icp(m, xhat[0], xhat[1], cfg.params.dt2, 4)
+    xp, _ = pdc(m, xq, vq)
+    return xhat, xp >= ref
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cycles", type=int, default=10_000)
+    ap.add_argument("--chunk", type=int, default=500)
+    a = ap.parse_args()
+    params = ep.default_params("exhaust")
+    cfg = make_config(params, default_settings(), full_cycle=False)
+
+    n = 20_000
+    ys = jnp.linspace(0.0, 8e-3, n)
+
+    @eqx.filter_jit
+    def many(cfg, ys):
+        def body(xh, y):
+            xh, fire = predictive_step(cfg, xh, y, 10e-3)
+            return xh, fire
+
+        return jax.lax.scan(body, jnp.zeros(2), ys)[1]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(many(cfg, ys))
+    c_scan = time.perf_counter() - t0
+    reps = 3
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        jax.block_until_ready(many(cfg, ys))
+    per_sample = (time.perf_counter() - t0) / reps / n
+
+    one = eqx.filter_jit(predictive_step)
+    xh = jnp.array([3e-3, 2.0])
+    t0 = time.perf_counter()
+    jax.block_until_ready(one(cfg, xh, jnp.asarray(3e-3), jnp.asarray(10e-3)))
+    c_one = time.perf_counter() - t0
+    k = 300
+    t0 = time.perf_counter()
+    for i in range(k):
+        out = one(cfg, xh, jnp.asarray(3e-3 + 1e-6 * i), jnp.asarray(10e-3))
+    jax.block_until_ready(out)
+    per_call = (time.perf_counter() - t0) / k
+    print(f"predictive step (Kalman + ICP + PDC), per sample in a scan: {per_sample * 1e6:.2f} us "
+          f"= {per_sample / 40e-6:.3f} of the 40 us budget (compile {c_scan:.1f} s)")
+    print(f"  as one jitted call per sample (incl. Python dispatch): {per_call * 1e6:.1f} us "
+          f"= {per_call / 40e-6:.2f} of the budget (compile {c_one:.1f} s)")
+
+    # Monte-Carlo over back-pressure variation
+    ncyc, ch = a.cycles, min(a.chunk, a.cycles)
+    s = cfg.settings
+    key = jax.random.PRNGKey(7)
+    ol = make_config(params, s, full_cycle=False, closed=False, use_icp=False, source="true",
+                     model=cfg.model, p_fit=float(cfg.p_fit))  # fmt: skip
+
+    def batch(c, draws, noise, lags):
+        def one_cycle(d, nz, lag):
+            o = run_with_draws(c, jnp.full(1, 10e-3), d[None], nz[None], lag[None], 0.0)
+            return o.peak[0], o.lag[0]
+
+        return jax.vmap(one_cycle)(draws, noise, lags)
+
+    bj = eqx.filter_jit(batch)
+    peaks_cl, peaks_ol, lags_cl = [], [], []
+    t_compile = t_run = 0.0
+    for i in range(0, ncyc, ch):
+        key, k1, k2 = jax.random.split(key, 3)
+        draws = draw_p_evo(k1, ch, s)
+        noise = s.noise * jax.random.normal(k2, (ch, cfg.n_window))
+        lags = jnp.full(ch, float(s.lag_max))
+        t0 = time.perf_counter()
+        pk, lg = jax.block_until_ready(bj(cfg, draws, noise, lags))
+        dt_ = time.perf_counter() - t0
+        if i == 0:
+            t_compile = dt_
+            t0 = time.perf_counter()
+            pk, lg = jax.block_until_ready(bj(cfg, draws, noise, lags))
+            dt_ = time.perf_counter() - t0
+        t_run += dt_
+        peaks_cl.append(np.asarray(pk))
+        lags_cl.append(np.asarray(lg))
+        if i == 0:  # the open loop at the mean predictive lag, for comparison
+            lag_ol = float(np.median(np.asarray(lg)))
+        pko, _ = bj(ol, draws, noise, jnp.full(ch, lag_ol))
+        peaks_ol.append(np.asarray(pko))
+    pc, po = np.concatenate(peaks_cl) / MM, np.concatenate(peaks_ol) / MM
+    print(f"Monte-Carlo: {ncyc} cycles (10 mm reference, blowdown P_evo 55 +- 4.8 psi, noise "
+          f"0.1 mm), vmapped in chunks of {ch}: {t_run:.1f} s run "
+          f"({t_run / ncyc * 1e3:.2f} ms per cycle of {cfg.n_window} samples), compile "
+          f"{t_compile - t_run / max(ncyc // ch, 1):.1f} s")  # fmt: skip
+    print(f"  predictive feedforward: peak {pc.mean():.3f} mm, 3 sigma {3 * pc.std():.3f} mm, "
+          f"max |err| {np.max(np.abs(pc - 10)):.3f} mm; lag {np.mean(lags_cl) / MS:.2f} +- "
+          f"{np.std(np.concatenate(lags_cl)) / MS:.2f} ms")  # fmt: skip
+    print(f"  fixed lag {lag_ol / MS:.2f} ms (open loop): peak {po.mean():.3f} mm, "
+          f"3 sigma {3 * po.std():.3f} mm")
+
+
+if __name__ == "__main__":
+    main()
