@@ -304,7 +304,10 @@ def fit(
                     a = np.asarray(state.jac.T @ state.jac)
                     pred_gn = 0.5 * float(g @ np.linalg.pinv(a) @ g)
                     s2 = 2.0 * loss_old / max(state.r.shape[0] - state.u.shape[0], 1)
-                    converged = flat or pred_gn <= 0.1 * s2
+                    # or the loss fell a millionfold: noise-free data fitted to the
+                    # resolution of the adaptive ODE solve
+                    tiny = loss_old <= 1e-6 * history[0]["loss"]
+                    converged = flat or tiny or pred_gn <= 0.1 * s2
                     reason = "at the ODE solver's resolution" if converged else "stalled"
                     break
         u = state.u

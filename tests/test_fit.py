@@ -90,6 +90,7 @@ def test_lm_matches_closed_form_on_exponential_decay():
     np.testing.assert_allclose(np.asarray(st.u), ref.x, rtol=1e-8)
 
 
+@pytest.mark.slow
 def test_jacobian_matches_central_differences(clean_rec):
     """The structured forward-mode Jacobian (global + per-cycle columns) vs central FD."""
     rec2, _ = synthesize(TRUE, OP, 2)
@@ -118,6 +119,7 @@ def test_jacobian_matches_central_differences(clean_rec):
         assert err < 5e-3, (i, err)
 
 
+@pytest.mark.slow
 def test_noise_free_recovery_within_half_percent(clean_rec):
     start = _off(TRUE, c_f=1.10, cd_in=0.93)
     res = fitting.fit([clean_rec], start, FitSettings(free=("c_f", "cd_in"), cycle_nuisance=()))
@@ -148,6 +150,7 @@ def _cli(*args, cwd=None):
                           text=True, cwd=cwd, timeout=600)
 
 
+@pytest.mark.slow
 def test_cli_synth_fit_json_plot_params_round_trip(tmp_path):
     f = tmp_path / "r.csv"
     p = _cli("synth", "--supply-psi", "80", "--period-ms", "24", "--duty", "0.25",
