@@ -54,3 +54,6 @@ from ._sweep import grid_from_dict as grid_from_dict  # noqa: E402
 from ._sweep import load_grid as load_grid  # noqa: E402
 from ._sweep import plot_sweep as plot_sweep  # noqa: E402
 from ._sweep import sweep as sweep  # noqa: E402
+
+# --- exhaust valve (chapter 4, issue 5)
+from . import exhaust as exhaust  # noqa: E402
