@@ -88,19 +88,16 @@ def _smoothstep(s):
     return s * s * (3.0 - 2.0 * s)
 
 
-def _softplus(x, width):
-    """width * log(1 + exp(x / width)): a smooth max(x, 0)."""
-    return width * jnp.logaddexp(x / width, 0.0)
-
-
 def _contact(pen, pen_rate, k, c):
     """Penalty contact force (>= 0) for a penetration ``pen`` (m) growing at ``pen_rate``.
 
-    Spring on a smoothed penetration plus a damper switched on with the contact; never
-    pulls (the force is clipped at zero when the parts separate fast).
+    A spring on the penetration plus a damper switched on over the first CONTACT_WIDTH of
+    penetration (so the force is continuous at first touch); never pulls (the force is
+    clipped at zero when the parts separate fast). Piecewise linear on purpose: no
+    transcendental functions in the hottest part of the vector field.
     """
-    on = jax.nn.sigmoid(pen / CONTACT_WIDTH)
-    f = k * _softplus(pen, CONTACT_WIDTH) + c * pen_rate * on
+    on = jnp.clip(pen / CONTACT_WIDTH, 0.0, 1.0)
+    f = k * jnp.maximum(pen, 0.0) + c * pen_rate * on
     return jnp.maximum(f, 0.0)
 
 

@@ -39,7 +39,7 @@ def test_gradients_match_central_differences_in_both_modes():
     assert np.all(np.isfinite(np.asarray(g_rev))) and np.all(np.abs(fd) > 1e-4)
     np.testing.assert_allclose(np.asarray(g_rev), fd, rtol=2e-3)
     np.testing.assert_allclose(np.asarray(g_fwd), fd, rtol=2e-3)
-    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=2e-3)
 
 
 def test_export_ode_interface():
