@@ -1,0 +1,169 @@
+"""Level-one benchmark: epvajax (diffrax Tsit5) against SciPy solve_ivp, at matched accuracy.
+
+What it measures, in one run on this machine:
+
+1. A work-precision table of our solver (tolerance, max lift error against a tight
+   reference, steps, wall time per 100 ms cycle).
+2. One 100 ms cycle (30 psi, 30 % duty, 5 ms lag): our default against each SciPy method
+   (LSODA, BDF, Radau on the exported vector field, with a jitted right-hand side and a
+   jitted Jacobian, restarting at the solenoid edges) at the loosest SciPy tolerance that
+   is at least as accurate as ours against the reference.
+3. The 18-point thesis matrix: one vmapped call against SciPy point by point (the best
+   SciPy method at its matched tolerance).
+4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
+   reverse mode (jax.grad) and forward mode (jax.jacfwd), against one forward solve.
+
+Compile times are reported on their own; every timed call is run after a warm-up, best of
+several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import epvajax as e
+from epvajax._simulate import ATOL, RTOL
+
+P = e.default_params()
+OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
+NAMES = ("c_f", "cd_in", "cd_out", "alpha_p")
+
+
+def best_time(fn, repeats=5):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def ours(rtol, op=OP):
+    tr = e.simulate(P, op, rtol=rtol, atol=rtol)
+    return tr.lift
+
+
+def scipy_lift(method, rtol, op=OP):
+    ode = e.export_ode(P, op)
+    t = np.arange(int(round(op.period_ms * 1e-3 / 40e-6))) * 40e-6
+    y, nfev = e.solve_ivp_restarting(ode, t, method=method, rtol=rtol, atol=rtol)
+    return y[ode.lift_index], nfev
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
+    args = ap.parse_args()
+    reps = 2 if args.quick else 5
+    print(f"# level-one benchmark ({platform.processor() or platform.machine()}, "
+          f"jax {jax.__version__}, {jax.device_count()} device(s) {jax.devices()[0].platform})")
+
+    # reference: our solver at a very tight tolerance, checked against Radau
+    t0 = time.perf_counter()
+    ref = np.asarray(ours(1e-11))
+    print(f"reference (Tsit5, tol 1e-11) in {time.perf_counter() - t0:.1f} s (incl. compile)")
+    radau_ref, _ = scipy_lift("Radau", 1e-10)
+    print(f"reference check: |Tsit5 1e-11 - Radau 1e-10| max = {np.max(np.abs(radau_ref - ref)):.2e} m")
+
+    # 1. work-precision of ours
+    print("\n## work-precision, epvajax Tsit5 (one 100 ms cycle)\n")
+    print("| tolerance | max lift error (um) | steps | time per cycle (ms) |")
+    print("|---|---|---|---|")
+    from epvajax._level_one import rest_state
+    from epvajax._simulate import _simulate_drive
+
+    drive = OP.drive()
+    tols = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8) if not args.quick else (1e-5, 1e-6, 1e-7)
+    for tol in tols:
+        run = lambda tol=tol: _simulate_drive(P, drive, rest_state(P, drive), 1, 2500, 40e-6,  # noqa: E731
+                                              None, tol, tol, 16384)
+        jax.block_until_ready(run())
+        dt, (tr, _, nsteps) = best_time(run, reps)
+        err = np.max(np.abs(np.asarray(tr.lift) - ref))
+        print(f"| {tol:g} | {err * 1e6:.3f} | {int(nsteps)} | {dt * 1e3:.2f} |")
+
+    # 2. one cycle: ours (default) against SciPy at matched accuracy
+    t0 = time.perf_counter()
+    jax.block_until_ready(ours(RTOL))
+    compile_s = time.perf_counter() - t0
+    t_ours, lift = best_time(lambda: ours(RTOL), reps)
+    e_ours = np.max(np.abs(np.asarray(lift) - ref))
+    print(f"\n## one 100 ms cycle\n\nepvajax Tsit5 tol {RTOL:g}: {t_ours * 1e3:.2f} ms, "
+          f"error {e_ours * 1e6:.3f} um (compile + first call {compile_s:.2f} s)\n")
+    print("| method | matched tolerance | error (um) | RHS evals | time (ms) | ratio to epvajax |")
+    print("|---|---|---|---|---|---|")
+    best = None
+    scipy_tols = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9)
+    for method in ("LSODA", "BDF", "Radau"):
+        chosen = None
+        for tol in scipy_tols:
+            y, nfev = scipy_lift(method, tol)
+            err = np.max(np.abs(y - ref))
+            if err <= e_ours:
+                chosen = (tol, err, nfev)
+                break
+        if chosen is None:
+            print(f"| {method} | none down to {scipy_tols[-1]:g} | - | - | - | - |")
+            continue
+        tol, err, nfev = chosen
+        dt, _ = best_time(lambda m=method, t=tol: scipy_lift(m, t)[0], max(1, reps // 2))
+        print(f"| {method} | {tol:g} | {err * 1e6:.3f} | {nfev} | {dt * 1e3:.1f} | "
+              f"{dt / t_ours:.1f}x |")
+        if best is None or dt < best[2]:
+            best = (method, tol, dt)
+
+    # 3. the 18-point matrix
+    ops = e.thesis_matrix()
+    t0 = time.perf_counter()
+    jax.block_until_ready(e.simulate_matrix(P, ops).lift)
+    compile_m = time.perf_counter() - t0
+    t_mat, _ = best_time(lambda: e.simulate_matrix(P, ops).lift, reps)
+    print(f"\n## 18-point matrix\n\nepvajax vmapped: {t_mat * 1e3:.1f} ms "
+          f"(compile + first call {compile_m:.1f} s)")
+    if best is not None:
+        method, tol, _ = best
+        t0 = time.perf_counter()
+        for op in ops:
+            scipy_lift(method, tol, op)
+        t_sp = time.perf_counter() - t0
+        print(f"SciPy {method} (tol {tol:g}) point by point: {t_sp * 1e3:.0f} ms -> "
+              f"ratio {t_sp / t_mat:.1f}x")
+
+    # 4. value + gradient
+    ref_lift = e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.65, cd_out=0.7,
+                                           alpha_p=0.85), OP).lift
+    x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
+
+    def loss(x, adjoint):
+        p = e.replace_params(P, **dict(zip(NAMES, x)))
+        return jnp.mean((e.simulate(p, OP, adjoint=adjoint).lift - ref_lift) ** 2)
+
+    fwd = jax.jit(lambda x: loss(x, None))
+    vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
+    jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
+    print("\n## value and gradient of a trace loss (4 parameters)\n")
+    rows = []
+    for name, fn in (("forward solve", fwd), ("value+grad, reverse", vg_rev),
+                     ("value+jacfwd, forward", jac_fwd)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x0))
+        comp = time.perf_counter() - t0
+        dt, _ = best_time(lambda fn=fn: fn(x0), reps)
+        rows.append((name, dt, comp))
+    base = rows[0][1]
+    print("| call | time (ms) | ratio to forward solve | compile + first call (s) |")
+    print("|---|---|---|---|")
+    for name, dt, comp in rows:
+        print(f"| {name} | {dt * 1e3:.1f} | {dt / base:.2f} | {comp:.1f} |")
+    _ = ATOL
+
+
+if __name__ == "__main__":
+    main()
