@@ -42,8 +42,10 @@ from ._units import BENCH_DT
 #: Default tolerances on the scaled state (see the work-precision table in the README).
 RTOL = 1e-6
 ATOL = 1e-6
-#: Step budget of one 100 ms cycle is far below this; it sizes reverse-mode memory.
-MAX_STEPS = 16384
+#: Step budget per simulated period (a 100 ms cycle takes ~1,400 steps at the default
+#: tolerance). It sizes the reverse-mode checkpointing: a budget 3x the need keeps
+#: value-and-gradient at ~3.5x one solve, where 16,384 made it ~6x (benchmarks/level_one.py).
+MAX_STEPS = 4096
 
 _SCALE = jnp.asarray(STATE_SCALE)
 
@@ -201,7 +203,7 @@ def simulate(
     rtol: float = RTOL,
     atol: float = ATOL,
     y0=None,
-    max_steps: int = MAX_STEPS,
+    max_steps: int | None = None,
 ) -> Trace:
     """Simulate the level-one model at one operating point over whole solenoid periods.
 
@@ -215,6 +217,7 @@ def simulate(
       or ``"forward"`` (``diffrax.ForwardMode``, for ``jax.jacfwd``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
+    - `max_steps`: solver step budget (default ``MAX_STEPS`` per period).
 
     **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
 
@@ -226,6 +229,7 @@ def simulate(
     duration = cycles * _concrete_period(op)
     n = _sample_count(duration, dt)
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
+    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
     trace, _, _ = _simulate_drive(
         params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps
     )
@@ -265,7 +269,7 @@ def simulate_matrix(
     adjoint=None,
     rtol: float = RTOL,
     atol: float = ATOL,
-    max_steps: int = MAX_STEPS,
+    max_steps: int | None = None,
 ) -> Trace:
     """Simulate many operating points in one jitted, vmapped call.
 
@@ -279,6 +283,7 @@ def simulate_matrix(
         raise EpvaError("simulate_matrix needs at least one operating point")
     drives = stack_drives([_as_drive(o) for o in ops])
     n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
+    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
     return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
 
 
