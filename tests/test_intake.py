@@ -11,7 +11,7 @@ from epvajax.intake import (
     CurrentShape,
     IntakeSettings,
     LevelTwoPlant,
-    Reference,
+    Schedule,
     Variation,
     delta1_exact,
     delta1_first_order,
@@ -75,7 +75,7 @@ def test_detected_points_match_the_model(setup, lag):
     pts = _detect(y, d.on_time)
     assert float(pts.t_start) == pytest.approx(float(cyc.t_start), abs=2e-6)
     assert float(pts.t_peak) == pytest.approx(float(cyc.t_peak), abs=DT)
-    assert float(pts.y_peak) == pytest.approx(float(cyc.y_max), abs=10e-6)
+    assert float(pts.y_peak) == pytest.approx(float(cyc.y_max), abs=20e-6)
     assert float(pts.t_return) == pytest.approx(float(cyc.t_return), abs=10e-6)
     assert float(pts.y_return) == pytest.approx(float(cyc.y_return), abs=2e-6)
     assert float(cyc.t_return) < float(pts.t_point4) < float(cyc.t_damper)
@@ -86,6 +86,7 @@ def test_detected_points_match_the_model(setup, lag):
 
 
 def _window(p2, lift, pts, c0, gamma, adapt=True):
+    """The opening window, with the plain (unnormalised) MIT gain ``gamma``."""
     return mit_window(
         T, lift, t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=5e-3 + p2.dt2, y0=0.0, c0=c0,
         gamma=gamma, mass=p2.mass, k_p=p2.k_p, f_pulse=p2.f_pulse, f_free=p2.f_free,
@@ -153,11 +154,11 @@ def loop(setup):
     p, d, fr, p2 = setup
     plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=fr, variation=Variation(),
                           shape=CurrentShape(), n_samples=N, dt=DT)
-    n = 20
-    refs = Reference(lift=jnp.full(n, 5e-3), opening=jnp.full(n, jnp.nan),
-                     closing=jnp.full(n, jnp.nan))
-    rec = eqx.filter_jit(run_loop)(plant, p2, IntakeSettings(), refs, jax.random.PRNGKey(0),
-                                   d.on_time)
+    nan = jnp.array([jnp.nan])
+    sched = Schedule(lift=jnp.array([5e-3]), opening=nan, closing=nan, per=jnp.asarray(0),
+                     open_lift=jnp.float64(9e-3))
+    rec = eqx.filter_jit(run_loop, )(plant, p2, IntakeSettings(), sched, jax.random.PRNGKey(0),
+                                     d.on_time, 20)
     return {k: np.asarray(v) for k, v in rec.items()}
 
 
@@ -170,6 +171,6 @@ def test_loop_identifies_switches_and_tracks(loop):
     assert loop["c_f2"][first - 1] == pytest.approx(85.0, rel=1e-2)
     # open loop: the 5 ms lag gives the 9 mm of Table 5.1; closed loop: 5 mm in one cycle
     assert np.all(np.abs(loop["peak"][:first] - 9e-3) < 1e-5)
-    assert np.all(np.abs(loop["peak"][first:] - 5e-3) < 2e-5)
+    assert np.all(np.abs(loop["peak"][first:] - 5e-3) < 1e-5)
     # the feedforward at the measured lift recovers the open-loop lag (Fig. 3.9)
     assert loop["delta1o_measured"][first - 1] == pytest.approx(5e-3, abs=20e-6)

@@ -14,6 +14,7 @@ from ._feedforward import return_time_exact as return_time_exact
 from ._loop import ControllerState as ControllerState
 from ._loop import IntakeSettings as IntakeSettings
 from ._loop import Reference as Reference
+from ._loop import Schedule as Schedule
 from ._loop import controller_update as controller_update
 from ._loop import run_loop as run_loop
 from ._mit import WindowResult as WindowResult
@@ -23,3 +24,6 @@ from ._plant import LevelOnePlant as LevelOnePlant
 from ._plant import LevelTwoPlant as LevelTwoPlant
 from ._plant import Measurement as Measurement
 from ._plant import Variation as Variation
+from ._run import bench_air_fraction as bench_air_fraction
+from ._run import intake_run as intake_run
+from ._run import summarize as summarize

@@ -19,7 +19,8 @@ cycle's samples (jit- and vmap-safe, no Python branch on data):
   (``sqrt`` levels 1, 2, 3), quadratic inverse interpolation of t against ``sqrt(y)`` at 0
   gives ``t_s = 3 t_a - 3 t_b + t_c``, independent of the unknown A and B (the two-level
   rule ``2 t_a - t_b`` leaves a bias of ~25 us from the cubic term).
-- **Peak** (point 2): the maximum of the smoothed lift and its time.
+- **Peak** (point 2): located on the smoothed lift, valued by a least-squares parabola
+  through the seven raw samples around it.
 - **Return point** (point 3): after ``max(S1 off command, peak)``, the top ``y_top`` of the
   smoothed lift, then the same rule on the way down: ``t_r = 3 t_a - 3 t_b + t_c`` with the
   crossings of ``y_top - h``, ``y_top - 4 h``, ``y_top - 9 h``; ``y_return = y_top``.
@@ -158,12 +159,20 @@ def detect_points(
     t_b = crossing_up(t, lift, 4.0 * step, 0)
     t_c = crossing_up(t, lift, 9.0 * step, 0)
     t_start = 3.0 * t_a - 3.0 * t_b + t_c
-    # the peak from a lighter smoothing (a wide one would cut the top by its curvature)
+    # the peak: locate on a light smoothing, then a least-squares parabola through the 7 raw
+    # samples around it (unbiased at a quadratic top, noise averaged)
     yp = smooth(lift, 5)
-    k_pk = jnp.argmax(yp)
-    kp, op = _parabola_offset(yp, k_pk)
-    t_peak = t[kp] + op * dt
-    y_peak = yp[kp] - 0.25 * (yp[kp - 1] - yp[kp + 1]) * op
+    k_pk = jnp.clip(jnp.argmax(yp), 3, n - 4)
+    xs = jnp.arange(-3.0, 4.0)
+    win = jax.lax.dynamic_slice(lift, (k_pk - 3,), (7,))
+    # normal equations for a + b x + c x^2 on x = -3..3 (sums: 7, 28, 196)
+    s0, s2, s4 = 7.0, 28.0, 196.0
+    b = jnp.sum(xs * win) / s2
+    c = (s0 * jnp.sum(xs * xs * win) - s2 * jnp.sum(win)) / (s0 * s4 - s2 * s2)
+    a = (jnp.sum(win) - c * s2) / s0
+    off = jnp.where(c < 0, jnp.clip(-b / (2.0 * jnp.where(c < 0, c, -1.0)), -3.0, 3.0), 0.0)
+    t_peak = t[k_pk] + off * dt
+    y_peak = jnp.where(c < 0, a + b * off + c * off * off, yp[k_pk])
     k_off = jnp.clip(jnp.ceil(t_off1 / dt).astype(jnp.int32), 0, n - 1)
     k_reg = jnp.maximum(k_off, k_pk)
     k_fall = _first_index((idx >= k_reg) & (ys < jnp.where(idx >= k_reg, ys, 0.0).max() - 4 * step))

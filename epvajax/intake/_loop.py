@@ -29,7 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..level_two import LevelTwoParams
+from ..level_two import LevelTwoParams, peak_after_pulse
 from ._detect import detect_points, solenoid_delay
 from ._feedforward import (
     delta1_exact,
@@ -45,11 +45,13 @@ from ._plant import Command
 class IntakeSettings(eqx.Module):
     """Gains, limits and windows of the intake loop (SI). Defaults: see docs/CONTROL.md."""
 
-    # MIT rule (N s/m per s, per m^2 of p e); high in open loop, low in closed loop
-    gamma1_open: float = 1e11
-    gamma2_open: float = 1.5e12
-    gamma1_closed: float = 1e10
-    gamma2_closed: float = 1e11
+    # MIT rule gains, normalised: gamma = gamma_bar / (integral of p^2 dt over the window),
+    # so one window moves C_m by gamma_bar Gauss-Newton steps; high in open loop, low in
+    # closed loop (the thesis gives no values)
+    gamma1_open: float = 0.6
+    gamma2_open: float = 0.6
+    gamma1_closed: float = 0.05
+    gamma2_closed: float = 0.05
     c1_init: float = 60.0  # N s/m
     c2_init: float = 60.0
     c_min: float = 5.0  # estimates are kept in [c_min, c_max]
@@ -57,10 +59,14 @@ class IntakeSettings(eqx.Module):
     # convergence detector
     conv_tol: float = 10e-6  # m, RMS model error over the sensor noise, both windows
     conv_cycles: int = 3
+    # or: both estimates change by less than this fraction per cycle (0 = off); for plants
+    # whose cycle-to-cycle variation keeps the error above any useful tolerance
+    conv_rate: float = 0.0
     min_open_cycles: int = 5
-    # lift PI on delta1_hat (s per m of lift error)
+    # lift PI on delta1_hat, normalised by the model's lift sensitivity g = dy_max/d delta_1
+    # at the feedforward: delta1_hat += (kp e + ki sum e) / g (loop gains, dimensionless)
     kp_lift: float = 0.0
-    ki_lift: float = 0.25
+    ki_lift: float = 0.5
     windup_lift: float = 2e-3  # s
     # closing-timing PI on delta_2 (s per s)
     kp_close: float = 0.0
@@ -75,6 +81,9 @@ class IntakeSettings(eqx.Module):
     lag_max: float = 12e-3
     # smoothing of the detected delays over cycles (EMA weight of the newest)
     delay_weight: float = 0.3
+    # model pulse end after the solenoid-2 current's valley, s: 0 for the level-two plant;
+    # for a level-one plant the model reduction's dt2 minus the current-based delay
+    pulse_end_extra: float = 0.0
     # open-loop commands
     lag_init: float = 5e-3
     # detection (step None: from the sensor noise, see detect_points)
@@ -93,6 +102,8 @@ class ControllerState(eqx.Module):
     closed: jnp.ndarray  # bool
     good: jnp.ndarray  # consecutive converged cycles
     n_cycles: jnp.ndarray
+    n_closed: jnp.ndarray  # closed-loop cycles run
+    per: jnp.ndarray  # closed-loop cycles per reference step (set at the switch)
     i_lift: jnp.ndarray  # integrator outputs, s
     i_close: jnp.ndarray
     i_open: jnp.ndarray
@@ -106,11 +117,31 @@ class ControllerState(eqx.Module):
 
 
 class Reference(eqx.Module):
-    """Per-cycle references (SI); NaN opening/closing means no timing control."""
+    """One cycle's references (SI); NaN opening/closing means no timing control."""
 
     lift: jnp.ndarray  # m
     opening: jnp.ndarray  # s from the cycle start
     closing: jnp.ndarray  # s from the cycle start
+
+
+class Schedule(eqx.Module):
+    """References from the switch to closed loop on (SI).
+
+    The closed-loop cycle ``j`` (0 from the switch) follows step ``min(j // per, L - 1)`` of
+    the ``L`` values; ``per <= 0`` spreads the steps evenly over the closed-loop cycles left
+    in a run of ``n_cycles`` (known at the switch). The open-loop cycles run the fixed
+    open-loop commands; their lift reference ``open_lift`` only labels them.
+    """
+
+    lift: jnp.ndarray  # (L,) m
+    opening: jnp.ndarray  # (L,) s, NaN = no opening-timing control
+    closing: jnp.ndarray  # (L,) s, NaN = no closing-timing control
+    per: jnp.ndarray  # closed-loop cycles per step (<= 0: even spread)
+    open_lift: jnp.ndarray  # m
+
+    def at(self, j, per):
+        i = jnp.clip(j // jnp.maximum(per, 1), 0, self.lift.shape[0] - 1)
+        return Reference(lift=self.lift[i], opening=self.opening[i], closing=self.closing[i])
 
 
 def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) -> ControllerState:
@@ -121,6 +152,8 @@ def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) ->
         closed=jnp.asarray(False),
         good=jnp.asarray(0),
         n_cycles=jnp.asarray(0),
+        n_closed=jnp.asarray(0),
+        per=jnp.asarray(1),
         i_lift=f(0.0),
         i_close=f(0.0),
         i_open=f(0.0),
@@ -146,16 +179,16 @@ def controller_update(
     state: ControllerState,
     t,
     meas,
-    ref_now: Reference,
-    ref_next: Reference,
+    schedule: Schedule,
     on_time_default,
+    n_total=0,
 ):
     """One cycle of the controller: detect, identify, decide, command the next cycle.
 
     **Arguments:** `model` the estimator's level-two model (its ``c_f1``, ``c_f2`` are
     replaced by the estimates), `t` the cycle's sample times, `meas` a
-    :class:`~epvajax.intake._plant.Measurement`, the references of the cycle just run and
-    of the next, the default solenoid-1 off time.
+    :class:`~epvajax.intake._plant.Measurement`, the reference :class:`Schedule`, the
+    default solenoid-1 off time and the run's total cycles (for an even spread).
 
     **Returns:** ``(state, record)``, the record a dict of per-cycle scalars (SI).
     """
@@ -165,6 +198,7 @@ def controller_update(
     # 1. detection
     d1, _ = solenoid_delay(t, meas.i1, t_on1)
     d2, _ = solenoid_delay(t, meas.i2, t_on1 + lag)
+    d2 = d2 + s.pulse_end_extra
     pts = detect_points(
         t, meas.lift, t_off1, model.damper_p1, step=s.step,
         window_fraction=s.window_fraction, damper_margin=s.damper_margin,
@@ -172,17 +206,25 @@ def controller_update(
     # 2. identification (windows located by the detection only)
     g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
     g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
-    common = dict(mass=model.mass, k_p=model.k_p)
-    w1 = mit_window(
-        t, meas.lift, t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + d2,
-        y0=jnp.float64(0.0), c0=state.c1, gamma=g1, f_pulse=model.f_pulse,
-        f_free=model.f_free, n_window=s.n_open_window, **common,
+    dt = t[1] - t[0]
+    open_w = dict(
+        t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + d2, y0=jnp.float64(0.0),
+        c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free, n_window=s.n_open_window,
+        mass=model.mass, k_p=model.k_p,
     )
-    w2 = mit_window(
-        t, meas.lift, t0=pts.t_return, t_end=pts.t_point4, t_pulse_end=pts.t_return,
-        y0=pts.y_return, c0=state.c2, gamma=g2, f_pulse=model.f_free, f_free=model.f_free,
-        n_window=s.n_close_window, **common,
+    close_w = dict(
+        t0=pts.t_return, t_end=pts.t_point4, t_pulse_end=pts.t_return, y0=pts.y_return,
+        c0=state.c2, f_pulse=model.f_free, f_free=model.f_free, n_window=s.n_close_window,
+        mass=model.mass, k_p=model.k_p,
     )
+
+    def energy(w):
+        return jnp.maximum(jnp.nansum(w.sensitivity**2) * dt, 1e-30)
+
+    e1 = energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **open_w))
+    e2 = energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **close_w))
+    w1 = mit_window(t, meas.lift, gamma=g1 / e1, **open_w)
+    w2 = mit_window(t, meas.lift, gamma=g2 / e2, **close_w)
     ok = meas.ok & jnp.isfinite(w1.c) & jnp.isfinite(w2.c)
     c1 = jnp.where(ok, jnp.clip(w1.c, s.c_min, s.c_max), state.c1)
     c2 = jnp.where(ok, jnp.clip(w2.c, s.c_min, s.c_max), state.c2)
@@ -191,10 +233,23 @@ def controller_update(
     noise2 = jnp.var(meas.lift[-50:])
     ex1 = jnp.sqrt(jnp.maximum(w1.rms_error**2 - noise2, 0.0))
     ex2 = jnp.sqrt(jnp.maximum(w2.rms_error**2 - noise2, 0.0))
-    conv = (ex1 < s.conv_tol) & (ex2 < s.conv_tol) & ok
+    steady = (jnp.abs(c1 - state.c1) < s.conv_rate * c1) & (
+        jnp.abs(c2 - state.c2) < s.conv_rate * c2
+    )
+    conv = ((ex1 < s.conv_tol) & (ex2 < s.conv_tol) | steady) & ok
     good = jnp.where(conv, state.good + 1, 0)
     n_cycles = state.n_cycles + 1
     closed = state.closed | ((good >= s.conv_cycles) & (n_cycles >= s.min_open_cycles))
+    # references: this cycle's, and the next cycle's (closed loop from the switch on)
+    ref_open = Reference(lift=schedule.open_lift, opening=jnp.nan, closing=jnp.nan)
+    sel = lambda c, a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
+    ref_now = sel(state.closed, schedule.at(state.n_closed, state.per), ref_open)
+    n_closed = state.n_closed + state.closed.astype(jnp.int32)
+    switching = closed & ~state.closed
+    n_steps = schedule.lift.shape[0]
+    spread = jnp.maximum((n_total - n_cycles + n_steps - 1) // n_steps, 1)
+    per = jnp.where(switching, jnp.where(schedule.per > 0, schedule.per, spread), state.per)
+    ref_next = sel(closed, schedule.at(n_closed, per), ref_open)
     # smoothed delays (the first cycle replaces the prior)
     first = state.n_cycles == 0
     ema = lambda old, new: jnp.where(first, new, (1.0 - w) * old + w * new)  # noqa: E731
@@ -220,6 +275,9 @@ def controller_update(
     d2o_first = delta2_first_order(model, c2, ref_next.lift)
     # 4. closed-loop commands (PI integrates only in closed loop)
     e_lift = ref_now.lift - pts.y_peak
+    w_next = ff1(ref_next.lift)
+    g = jax.jvp(lambda wd: peak_after_pulse(m1, wd)[0], (w_next,), (jnp.ones_like(w_next),))[1]
+    e_lift = e_lift / jnp.maximum(g, 0.1)  # m -> s of pulse width
     lag_ff = d1o_next
     at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
     i_lift, u_lift = _pi(
@@ -245,7 +303,8 @@ def controller_update(
     on_next = jnp.where(closed, on_closed, 0.0)
     off_next = jnp.where(closed, off_closed, on_time_default)
     new = ControllerState(
-        c1=c1, c2=c2, closed=closed, good=good, n_cycles=n_cycles, i_lift=i_lift,
+        c1=c1, c2=c2, closed=closed, good=good, n_cycles=n_cycles, n_closed=n_closed, per=per,
+        i_lift=i_lift,
         i_close=i_close, i_open=i_open, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift, dt_off=dt_off,
         cmd_lag=lag_next, cmd_on1=on_next, cmd_off1=off_next,
     )
@@ -255,6 +314,8 @@ def controller_update(
         t_on1=t_on1,
         t_off1=t_off1,
         reference=ref_now.lift,
+        opening_reference=ref_now.opening,
+        closing_reference=ref_now.closing,
         peak=meas.true_peak,
         measured_peak=pts.y_peak,
         opening=meas.true_opening,
@@ -284,33 +345,32 @@ def controller_update(
     return new, record
 
 
-def run_loop(plant, model: LevelTwoParams, settings: IntakeSettings, refs: Reference, key,
-             on_time_default):
-    """Run the whole loop for ``refs.lift.shape[0]`` cycles under ``jax.lax.scan``.
+def run_loop(plant, model: LevelTwoParams, settings: IntakeSettings, schedule: Schedule, key,
+             on_time_default, n_cycles: int):
+    """Run the whole loop for ``n_cycles`` cycles under ``jax.lax.scan``.
 
     **Arguments:** a plant (:class:`~epvajax.intake.LevelTwoPlant` or
     :class:`~epvajax.intake.LevelOnePlant`), the estimator's level-two `model`, the
-    settings, per-cycle references (the lift reference of the open-loop cycles is used only
-    for their error record), a PRNG `key`, the default solenoid-1 off time (s).
+    settings, the reference :class:`Schedule`, a PRNG `key`, the default solenoid-1 off
+    time (s) and the static number of cycles.
 
-    **Returns:** a dict of per-cycle arrays (SI). vmap over `key` (or the plant) for
-    Monte-Carlo runs.
+    **Returns:** a dict of per-cycle arrays (SI). vmap over `key` (or the plant, or the
+    schedule) for Monte-Carlo runs.
     """
-    n = refs.lift.shape[0]
     t = jnp.arange(plant.n_samples) * plant.dt
     k_init, k_run = jax.random.split(key)
     pstate = plant.init(k_init)
     cstate = initial_controller(settings, model, on_time_default)
-    nxt = jax.tree_util.tree_map(lambda x: jnp.concatenate([x[1:], x[-1:]]), refs)
-    keys = jax.random.split(k_run, n)
+    keys = jax.random.split(k_run, n_cycles)
 
-    def body(carry, xs):
+    def body(carry, k):
         ps, cs = carry
-        r_now, r_next, k = xs
         cmd = Command(t_on1=cs.cmd_on1, lag=cs.cmd_lag, t_off1=cs.cmd_off1)
         ps, meas = plant.step(ps, cmd, k)
-        cs, rec = controller_update(settings, model, cs, t, meas, r_now, r_next, on_time_default)
+        cs, rec = controller_update(
+            settings, model, cs, t, meas, schedule, on_time_default, n_cycles
+        )
         return (ps, cs), rec
 
-    _, records = jax.lax.scan(body, (pstate, cstate), (refs, nxt, keys))
+    _, records = jax.lax.scan(body, (pstate, cstate), keys)
     return records

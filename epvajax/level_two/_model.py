@@ -451,7 +451,7 @@ def simulate_level_two(p2: LevelTwoParams, lag, on_time, t):
 def air_fraction_for_lift(params, drive, lift, *, lag=None, on_time=None, dt_off=DEFAULT_DT_OFF):
     """The ``air_fraction`` at which the level-two peak lift at ``drive`` equals ``lift`` (m).
 
-    Bisection on (0, 1] (the peak lift rises monotonically with the pulse force). Used to
+    Bisection on (0, 4] (the peak lift rises monotonically with the pulse force). Used to
     calibrate a level-two plant to a stated operating point, e.g. Table 5.1's 9 mm target
     at 80 psi and a 5 ms lag.
     """
@@ -469,5 +469,5 @@ def air_fraction_for_lift(params, drive, lift, *, lag=None, on_time=None, dt_off
         low = peak(mid) < lift
         return jnp.where(low, mid, lo), jnp.where(low, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, 50, body, (jnp.float64(0.0), jnp.float64(1.0)))
+    lo, hi = jax.lax.fori_loop(0, 60, body, (jnp.float64(0.0), jnp.float64(4.0)))
     return 0.5 * (lo + hi)

@@ -1,0 +1,140 @@
+"""``epvajax control``: closed-loop valve control; ``control intake`` (thesis Secs. 3.3-3.5, 5.3).
+
+Defaults are the thesis's bench (Sec. 5.3): ``bench`` preset, 80 psi air, 90 psi oil, 25 %
+duty, a 5 ms lag in the open-loop identification period. ``--set c_f1=..``/``c_f2=..`` set the
+plant's true damping. The exhaust engineer's ``control exhaust`` subcommands are added from
+``_control_exhaust.py`` when present.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .._errors import EpvaError
+from ._common import add_param_args, check_output_path, print_json, resolve_params
+
+
+def _floats(text, what):
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise EpvaError(f"--{what}: expected comma-separated numbers, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise EpvaError(f"--{what}: expected finite numbers, got {text!r}")
+    return vals
+
+
+def add_parser(sub):
+    p = sub.add_parser("control", help="closed-loop valve control (intake, exhaust)",
+                       description="Closed-loop valve lift and timing control.")
+    control_subparsers = p.add_subparsers(dest="control_command", metavar="VALVE")
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+    q = control_subparsers.add_parser(
+        "intake",
+        help="adaptive intake lift and timing control: MIT rule, feedforward, PI (ch. 3, 5)",
+        description="Adaptive intake-valve lift and timing control (thesis Secs. 3.3-3.5, 5.3): "
+        "open-loop MIT-rule identification of C_f1, C_f2, then feedforward plus PI.",
+    )
+    q.add_argument("--rpm", type=float, default=1200.0, help="engine speed, rpm (default 1200)")
+    q.add_argument("--supply-psi", type=float, default=80.0, help="air supply, psi gauge (80)")
+    q.add_argument("--oil-psi", type=float, default=90.0, help="oil supply, psi gauge (90)")
+    q.add_argument("--duty", type=float, default=0.25, help="solenoid duty, fraction (0.25)")
+    q.add_argument("--lag-ms", type=float, default=5.0,
+                   help="solenoid lag in the open-loop period, ms (5)")
+    q.add_argument("--reference", default="9,6,10,7,9", help="reference lifts, mm (comma list)")
+    g = q.add_mutually_exclusive_group()
+    g.add_argument("--cycles-per-step", type=int, default=None,
+                   help="closed-loop cycles per reference value (default 20)")
+    g.add_argument("--cycles", type=int, default=None, help="total cycles (open loop included)")
+    q.add_argument("--opening-ms", type=float, default=None,
+                   help="reference opening time, ms after the cycle start (opening-timing loop)")
+    q.add_argument("--closing-ms", type=float, default=None,
+                   help="reference closing time, ms after the cycle start (closing-timing loop)")
+    q.add_argument("--plant", choices=("level_two", "level_one"), default="level_two",
+                   help="plant model (default level_two)")
+    q.add_argument("--feedforward", choices=("exact", "first_order"), default="exact",
+                   help="lift/closing feedforward: exact level-two solution or (3.19)-(3.21)")
+    q.add_argument("--variation", choices=("none", "bench"), default=None,
+                   help="cycle-to-cycle variation (default: none on level_two, bench on level_one)")
+    add_param_args(q, default_preset="bench")
+    q.add_argument("--noise-mm", type=float, default=0.0, help="lift sensor noise, mm (1 sigma)")
+    q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    q.add_argument("--json", action="store_true", help="print the result as JSON")
+    q.add_argument("--plot", metavar="FILE.png", help="plot lift, parameters and inputs")
+    q.set_defaults(func=run_intake)
+    try:
+        from epvajax.cli._control_exhaust import add_parsers as _add_exhaust
+
+        _add_exhaust(control_subparsers)
+    except ModuleNotFoundError:
+        pass
+
+
+def run_intake(args):
+    from epvajax.intake import IntakeSettings, intake_run
+    from epvajax.intake._variation import bench_variation, level_one_model, level_one_settings
+
+    refs = _floats(args.reference, "reference")
+    if args.plot:
+        check_output_path(args.plot, "--plot")
+    for name in ("cycles_per_step", "cycles"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise EpvaError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if not (0.0 < args.duty < 1.0):
+        raise EpvaError(f"--duty must be in (0, 1), got {args.duty}")
+    params = resolve_params(args)
+    settings = IntakeSettings(lag_init=args.lag_ms * 1e-3, feedforward=args.feedforward)
+    variation_kind = args.variation or ("bench" if args.plant == "level_one" else "none")
+    variation = bench_variation(args.rpm) if variation_kind == "bench" else None
+    model = None
+    if args.plant == "level_one":
+        model, info = level_one_model(params, args.rpm, args.supply_psi, args.oil_psi,
+                                      args.duty, args.lag_ms)
+        settings = level_one_settings(info, lag_init=args.lag_ms * 1e-3,
+                                      feedforward=args.feedforward)
+    result, rec = intake_run(
+        params, rpm=args.rpm, supply_psi=args.supply_psi, oil_psi=args.oil_psi,
+        duty=args.duty, lag_ms=args.lag_ms, references_mm=refs,
+        cycles_per_step=args.cycles_per_step, cycles=args.cycles,
+        opening_ms=args.opening_ms, closing_ms=args.closing_ms, plant=args.plant,
+        noise_mm=args.noise_mm, variation=variation, seed=args.seed, settings=settings,
+        model=model,
+    )
+    result["meta"]["preset"] = args.preset
+    result["meta"]["variation"] = variation_kind
+    result["meta"]["feedforward"] = args.feedforward
+    if model is not None:
+        result["meta"]["model_reduction"] = info
+    if args.plot:
+        from epvajax.intake._plots import plot_run
+
+        plot_run(result, args.plot)
+    if args.json:
+        print_json(result)
+    else:
+        _print(result)
+    return 0
+
+
+def _print(result):
+    s = result["summary"]
+    m = result["meta"]
+    print(f"intake control, {m['plant']} plant, {m['rpm']:g} rpm, "
+          f"{m['operating_point']['supply_psi']:g} psi air, reference {m['references_mm']} mm")
+    print(f"{'cycle':>5} {'mode':>6} {'ref':>6} {'peak':>7} {'C_f1':>7} {'C_f2':>7} "
+          f"{'d1hat':>6} {'d2':>6}  (mm, N s/m, ms)")
+    for r in result["cycles"]:
+        ref = "" if r["reference_mm"] is None else f"{r['reference_mm']:.2f}"
+        print(f"{r['cycle']:5d} {r['mode']:>6} {ref:>6} {r['peak_lift_mm'] or float('nan'):7.3f} "
+              f"{r['c_f1']:7.2f} {r['c_f2']:7.2f} {r['delta1_hat_ms']:6.3f} "
+              f"{r['delta2_ms'] if r['delta2_ms'] is not None else float('nan'):6.3f}")
+    if s.get("switch_cycle") is None:
+        print("the identification did not converge: no switch to closed loop")
+        return
+    print(f"switch to closed loop at cycle {s['switch_cycle']}: C_f1 = {s['c_f1']}, "
+          f"C_f2 = {s['c_f2']}")
+    for st in s.get("steps", []):
+        print(f"  {st['reference_mm']:.2f} mm from cycle {st['first_cycle']}: within 0.5 mm "
+              f"after {st['cycles_to_0p5mm']} cycle(s); max |steady error| "
+              f"{st['max_abs_steady_error_mm']} mm; peak 3 sigma {st['peak_three_sigma_mm']} mm")
