@@ -231,8 +231,8 @@ def summarize(rec, meta):
             mi, s3i = _stats(li / np.nanmean(li)) if li.size > 1 else (None, None)
             steps.append(dict(
                 reference_mm=_f(ref[a], 1e3),
-                first_cycle=a + 1,
-                cycles=b - a,
+                first_cycle=int(a) + 1,
+                cycles=int(b - a),
                 cycles_to_0p5mm=int(within[0]) + 1 if within.size else None,
                 in_one_cycle=bool(within.size and within[0] <= 1),
                 max_abs_steady_error_mm=_f(np.max(np.abs(ss)), 1e3) if ss.size else None,

@@ -1,0 +1,62 @@
+"""Figures of an intake-control run (the layout of the thesis's Figs 3.8-3.10, 5.9-5.19)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+
+def _arr(rows, key):
+    return np.array([np.nan if r[key] is None else r[key] for r in rows], dtype=float)
+
+
+def plot_run(result, path):
+    """Peak lift against the reference, C_f1 and C_f2, and the lag against its feedforward."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["cycles"]
+    k = np.array([r["cycle"] for r in rows])
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    ax[0].plot(k, _arr(rows, "peak_lift_mm"), "o-", ms=3, color="0.5", label="peak lift")
+    ax[0].step(k, _arr(rows, "reference_mm"), where="mid", color="k", label="reference")
+    ax[0].set_ylabel("lift, mm")
+    ax[1].plot(k, _arr(rows, "c_f1"), label="C_f1")
+    ax[1].plot(k, _arr(rows, "c_f2"), label="C_f2")
+    ax[1].set_ylabel("damping, N s/m")
+    ax[2].plot(k, _arr(rows, "delta1_hat_ms"), ":", label="delta1 hat (applied)")
+    ax[2].plot(k, _arr(rows, "delta1o_ms"), "-", label="delta1o (feedforward)")
+    ax[2].plot(k, _arr(rows, "delta1o_at_measured_ms"), "--", label="delta1o at measured lift")
+    ax[2].plot(k, _arr(rows, "delta2o_at_measured_ms"), "-.", label="delta2o at measured lift")
+    ax[2].set_ylabel("ms")
+    ax[2].set_xlabel("cycle")
+    sw = result.get("switch_cycle")
+    for a in ax:
+        if sw:
+            a.axvline(sw, color="r", lw=0.8)
+        a.legend(fontsize=7, loc="best")
+        a.grid(alpha=0.3)
+    m = result["meta"]
+    ax[0].set_title(f"{m['plant']} plant, {m['rpm']:g} rpm, "
+                    f"{m['operating_point']['supply_psi']:g} psi; switch at cycle {sw}")
+    fig.tight_layout()
+    save_atomic(fig, path)
+    plt.close(fig)
+
+
+def save_atomic(fig, path):
+    """Save a figure through a temporary file in the same directory, then rename."""
+    d = os.path.dirname(os.path.abspath(path))
+    ext = os.path.splitext(path)[1] or ".png"
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=ext)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
