@@ -267,13 +267,17 @@ def _bench() -> dict[str, float]:
         r_valve=17.0e-3,  # m: 34 mm intake head (Ford 5.4 L 3V)
         # The 3-valve head keeps a conventional-strength valve spring: 30 kN/m with a
         # 393 N installed load (public lead: ~350 N), which at 80 psi air / 90 psi oil
-        # gives 9.0 mm at a 5 ms lag (Table 5.1 means 8.8-9.7 mm) and 8.2 mm at 24 ms
+        # gives 9.0 mm at a 5 ms lag (Table 5.1 means 8.8-9.7 mm) and 8.7 mm at 24 ms
         # (Table 5.2 means 8.6-9.1 mm). Calibrated by hand on these two points
         # (experiments/calibrate_chapter2.py --preset bench reaches no physical optimum
         # that also gives Table 5.3's 3.2 mm at 3.4 ms: the model gives 7.1 mm there; see
         # docs/MODEL.md, "Known gaps").
         k_p=30000.0,  # N/m
         delta_p=13.1e-3,  # m
+        # ohm: a slower release clamp than chapter 2's, so that at 5000 rpm (6 ms on-time)
+        # the lift is about what it is at 1200 rpm, as Tables 5.1-5.2 show (9.2 vs 9.0 mm);
+        # with chapter 2's 81 ohm the 24 ms lift would be cut to 8.0 mm.
+        sol_r_off=30.0,
     )
     return v
 
