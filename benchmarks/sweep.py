@@ -132,7 +132,7 @@ def main(argv=None):
                     help="points for BDF and Radau (several seconds each)")
     ap.add_argument("--devices", default="1,2,4")
     ap.add_argument("--device-points", type=int, default=256)
-    ap.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "sweep_results.json"))
+    ap.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
 
     import epvajax  # noqa: F401  (x64 on)
@@ -170,7 +170,8 @@ def main(argv=None):
             continue
         s = run_scipy(all_points[:n], method)
         ours = np.array(ref1000["peak_lift_mm"][:n]) if ref1000 else None
-        dev = float(np.max(np.abs(np.array(s["peak_lift_mm"]) - ours) / ours)) if ours is not None else None
+        dev = (float(np.max(np.abs(np.array(s["peak_lift_mm"]) - ours) / ours))
+               if ours is not None else None)
         s["max_rel_peak_lift_diff_vs_sweep"] = dev
         ratio = ref1000["points_per_s"] / s["points_per_s"] if ref1000 else None
         s["sweep_1000_over_scipy"] = ratio

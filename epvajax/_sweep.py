@@ -164,9 +164,11 @@ def _axis_values(where: str, spec) -> tuple[float, ...]:
 def _validate_grid(g: Grid) -> None:
     src = g.source
     if g.model not in MODELS:
-        raise _err(f"{src}: [sweep].model", f"unknown model {g.model!r}; valid: {', '.join(MODELS)}")
+        valid = ", ".join(MODELS)
+        raise _err(f"{src}: [sweep].model", f"unknown model {g.model!r}; valid: {valid}")
     if g.preset not in PRESETS:
-        raise _err(f"{src}: [sweep].preset", f"unknown preset {g.preset!r}; valid: {', '.join(PRESETS)}")
+        valid = ", ".join(PRESETS)
+        raise _err(f"{src}: [sweep].preset", f"unknown preset {g.preset!r}; valid: {valid}")
     if isinstance(g.cycles, bool) or not isinstance(g.cycles, int) or g.cycles < 1:
         raise _err(f"{src}: [sweep].cycles", f"must be a whole number >= 1, got {g.cycles!r}")
     if isinstance(g.dt, bool) or not isinstance(g.dt, (int, float)) or not (
@@ -176,7 +178,9 @@ def _validate_grid(g: Grid) -> None:
     if g.chunk_size is not None and (
         isinstance(g.chunk_size, bool) or not isinstance(g.chunk_size, int) or g.chunk_size < 1
     ):
-        raise _err(f"{src}: [sweep].chunk_size", f"must be a whole number >= 1, got {g.chunk_size!r}")
+        raise _err(
+            f"{src}: [sweep].chunk_size", f"must be a whole number >= 1, got {g.chunk_size!r}"
+        )
     for name in g.axes:
         _check_input_name(f"{src}: [axes]", name)
     for name in g.fixed:
@@ -235,7 +239,8 @@ def grid_from_dict(data: Mapping, source: str = "grid") -> Grid:
         raise _err(source, "[sweep] must be a table")
     for key in sw:
         if key not in _SWEEP_KEYS:
-            raise _err(f"{source}: [sweep]", f"unknown key {key!r}; valid: {', '.join(_SWEEP_KEYS)}")
+            valid = ", ".join(_SWEEP_KEYS)
+            raise _err(f"{source}: [sweep]", f"unknown key {key!r}; valid: {valid}")
 
     def table(name):
         t = data.get(name, {})
@@ -1125,7 +1130,7 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
     x = x or (numeric[-1] if numeric else (varying[0] if varying else None))
     y = y or (numeric[0] if len(numeric) > 1 else None)
     if x is None:
-        raise EpvaError("plot: the grid has no axis with more than one value to map")
+        return _plot_by_point(res, path)
     for c in (x, y):
         if c is not None and c not in t:
             raise EpvaError(f"plot: no column {c!r}; axes: {', '.join(varying)}")
@@ -1138,9 +1143,7 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
         v = at.get(c, t[c][0])
         sel &= t[c] == v
         held.append(f"{c}={v if isinstance(v, str) else f'{float(v):g}'}")
-    meta = {"point", "chunk", "variation", "status", "solver_result", "reason"}
-    metric_cols = [c for c in res.columns if c not in meta and c not in OP_INPUTS
-                   and c not in PARAM_INFO]
+    metric_cols = _metric_columns(res)
     xs = np.unique(t[x][sel])
     ys = np.unique(t[y][sel]) if y else np.array([0.0])
     n_panels = len(metric_cols)
@@ -1172,6 +1175,18 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
         title += "\nat " + ", ".join(held)
     fig.suptitle(title)
     fig.tight_layout()
+    return _save_figure(fig, path)
+
+
+def _metric_columns(res):
+    meta = {"point", "chunk", "variation", "status", "solver_result", "reason"}
+    return [c for c in res.columns if c not in meta and c not in OP_INPUTS
+            and c not in PARAM_INFO]
+
+
+def _save_figure(fig, path) -> str:
+    import matplotlib.pyplot as plt
+
     path = os.fspath(path)
     ext = os.path.splitext(path)[1] or ".png"
     d = os.path.dirname(os.path.abspath(path))
@@ -1187,35 +1202,33 @@ def plot_sweep(res: SweepResult, path, *, x=None, y=None, at=None, model=None) -
     return path
 
 
+def _plot_by_point(res, path) -> str:
+    """A grid with no axis to map (explicit points only): each metric against the point."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.table
+    ok = t["status"] == STATUS_OK
+    cols = _metric_columns(res)
+    ncol = min(3, len(cols))
+    nrow = math.ceil(len(cols) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.0 * nrow), squeeze=False)
+    for ax, col in zip(axes.flat, cols):
+        ax.plot(t["point"][ok], t[col][ok], "o")
+        ax.set_title(col)
+        ax.set_xlabel("point")
+    for ax in list(axes.flat)[len(cols):]:
+        ax.set_visible(False)
+    fig.suptitle("sweep: metrics by point (failed and invalid points left out)")
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
 def _edges_of(v):
     v = np.asarray(v, dtype=float) if v.dtype != object else np.arange(len(v), dtype=float)
     if len(v) == 1:
         return np.array([v[0] - 0.5, v[0] + 0.5])
     mid = 0.5 * (v[1:] + v[:-1])
     return np.concatenate([[v[0] - (mid[0] - v[0])], mid, [v[-1] + (v[-1] - mid[-1])]])
-
-
-# --------------------------------------------------------------------------- multi-host
-
-
-def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
-    """``jax.distributed.initialize`` with one-line errors (call before any JAX work).
-
-    Every process then runs the same :func:`sweep` call; process ``p`` of ``P`` solves the
-    chunks ``c`` with ``c % P == p`` on its own local devices.
-    """
-    if not isinstance(coordinator, str) or ":" not in coordinator:
-        raise EpvaError(f"--coordinator must be HOST:PORT, got {coordinator!r}")
-    if num_processes is None or num_processes < 1:
-        raise EpvaError(f"--num-processes must be >= 1, got {num_processes!r}")
-    if process_id is None or not (0 <= process_id < num_processes):
-        raise EpvaError(f"--process-id must be in [0, {num_processes}), got {process_id!r}")
-    try:
-        jax.distributed.initialize(
-            coordinator_address=coordinator,
-            num_processes=int(num_processes),
-            process_id=int(process_id),
-            initialization_timeout=120,
-        )
-    except (RuntimeError, ValueError) as e:
-        raise EpvaError(f"jax.distributed.initialize failed: {_error_line(e)}") from None

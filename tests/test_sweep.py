@@ -87,7 +87,8 @@ def test_expand_order_points_variations_and_rpm():
     assert t.n == 10 and g.n_points == 10
     np.testing.assert_allclose(t.inputs["period_ms"][:5], [100, 100, 40, 40, 24])
     np.testing.assert_allclose(t.inputs["lag_ms"][:5], [3, 5, 3, 5, 3])  # last axis fastest
-    np.testing.assert_allclose(t.inputs["oil_psi"][:5], [35, 35, 35, 35, 35])  # [fixed] fills points too
+    # [fixed] fills the explicit points too
+    np.testing.assert_allclose(t.inputs["oil_psi"][:5], [35, 35, 35, 35, 35])
     assert list(t.variation) == ["a"] * 5 + ["b"] * 5
     np.testing.assert_allclose(t.param_columns["c_f"], [50.0] * 5 + [70.0] * 5)
 
@@ -322,3 +323,12 @@ def test_plot_sweep_holds_other_axes(tmp_path, small_result):
 def test_grid_dataclass_rejects_bad_values():
     with pytest.raises(epvajax.EpvaError, match="dt_us"):
         Grid(axes={"supply_psi": (30.0,)}, points=(), dt=-1.0)
+
+
+def test_progress_only_when_asked_or_on_a_terminal(capsys):
+    g = grid_from_dict(SMALL)
+    sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK, progress=True)
+    err = capsys.readouterr().err
+    assert "\rsweep: 48/48 points (100%)" in err and "[chunk 6/6]" in err
+    sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK)  # stderr is not a terminal here
+    assert capsys.readouterr().err == ""

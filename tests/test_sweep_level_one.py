@@ -13,6 +13,13 @@ from epvajax._sweep import LEVEL_ONE_COLUMNS, grid_from_dict, plot_sweep, sweep
 
 pytestmark = pytest.mark.slow
 
+#: Absolute tolerances by the unit ending the column's name (checked in this order).
+ATOL = (("_mm_ms", 1e-3), ("_m_s", 1e-4), ("_mm", 1e-5), ("_ms", 1e-3), ("_mg", 1e-4))
+
+
+def _atol(col):
+    return next(tol for suffix, tol in ATOL if col.endswith(suffix))
+
 # Four of the thesis's points (Tables 2.1-2.2) plus one whose lag does not fit.
 POINTS = [
     dict(supply_psi=30, period_ms=100, duty=0.3, lag_ms=3),
@@ -44,7 +51,12 @@ def test_level_one_sweep_equals_simulate(tmp_path):
             if key == "end_lift":
                 continue
             want = float(getattr(m, key)) * scale
-            np.testing.assert_allclose(t[col][i], want, rtol=1e-9, atol=1e-12, err_msg=col)
+            # vmapped and unbatched solves differ in the last bits of the vectorised
+            # transcendental functions, which the adaptive step control turns into
+            # differences of the order of the tolerance (1e-6); the first peak is found on
+            # the 40 us sample grid, so it (and the rise time) may move by one sample.
+            atol = 0.041 if key in ("first_peak_time", "rise_time") else _atol(col)
+            np.testing.assert_allclose(t[col][i], want, rtol=1e-4, atol=atol, err_msg=col)
     # the thesis's 5 ms lag lifts the valve further than 3 ms (Sec. 2.4.2)
     assert t["peak_lift_mm"][2] > t["peak_lift_mm"][3]
     assert 2.0 < t["peak_lift_mm"][0] < 12.0

@@ -185,3 +185,39 @@ def test_two_process_distributed_sweep(tmp_path):
     np.testing.assert_array_equal(
         [float(r["peak_lift_mm"]) for r in rows], ref.table["peak_lift_mm"]
     )
+
+
+@pytest.mark.slow
+def test_cli_two_process_sweep(tmp_path):
+    """``epvajax sweep --coordinator ...`` in two processes, level-one model, loopback."""
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        "[sweep]\nchunk_size = 1\n"
+        "[[points]]\nsupply_psi = 30\nperiod_ms = 24\nduty = 0.3\nlag_ms = 3\n"
+        "[[points]]\nsupply_psi = 40\nperiod_ms = 24\nduty = 0.3\nlag_ms = 5\n"
+        "[[points]]\nsupply_psi = 30\nperiod_ms = 24\nduty = 0.25\nlag_ms = 6.5\n"
+    )
+    out = str(tmp_path / "r.csv")
+    port = str(_free_port())
+    cmd = [sys.executable, "-m", "epvajax", "sweep", str(grid), "--out", out, "--json",
+           "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id"]
+    procs = [subprocess.Popen(cmd + [str(pid)], env=_env(1), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for pid in (0, 1)]
+    outs = []
+    for p in procs:
+        try:
+            so, se = p.communicate(timeout=TIMEOUT)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            pytest.fail("distributed CLI sweep timed out")
+        assert p.returncode == 0, se[-3000:]
+        outs.append(so)
+    summary = json.loads(outs[0])
+    assert summary["processes"] == 2 and summary["points"] == 3 and summary["chunks"] == 3
+    assert summary["ok"] == 2 and summary["invalid"] == 1
+    assert outs[1].strip() == ""  # only process 0 reports
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["status"] for r in rows] == ["ok", "ok", "invalid"]
+    assert float(rows[1]["peak_lift_mm"]) > float(rows[0]["peak_lift_mm"]) > 1.0

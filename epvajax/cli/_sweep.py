@@ -44,6 +44,60 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+_DIST_ENV = "EPVAJAX_DISTRIBUTED_READY"
+
+# jax.distributed.initialize must run before JAX's backend starts, and importing epvajax
+# may start it; so the CLI starts a fresh interpreter that initialises first.
+_BOOT = """
+import os
+import sys
+# Native libraries (Gloo) print to fd 1; keep stdout for the command's own output.
+_out = os.dup(1)
+os.dup2(2, 1)
+sys.stdout = os.fdopen(_out, "w", buffering=1)
+import jax
+try:
+    jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=int(sys.argv[2]),
+                               process_id=int(sys.argv[3]), initialization_timeout=120)
+except Exception as e:
+    msg = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    print(f"epvajax: error: jax.distributed.initialize failed: {msg}", file=sys.stderr)
+    sys.exit(2)
+from epvajax.cli import main
+sys.exit(main(sys.argv[4:]))
+"""
+
+
+def _reexec_distributed(args) -> None:
+    from .._errors import EpvaError
+
+    if ":" not in args.coordinator:
+        raise EpvaError(f"--coordinator must be HOST:PORT, got {args.coordinator!r}")
+    if args.num_processes < 1:
+        raise EpvaError(f"--num-processes must be >= 1, got {args.num_processes}")
+    if not 0 <= args.process_id < args.num_processes:
+        raise EpvaError(
+            f"--process-id must be in [0, {args.num_processes}), got {args.process_id}"
+        )
+    argv = ["sweep", args.grid, "--devices", str(args.devices),
+            "--coordinator", args.coordinator, "--num-processes", str(args.num_processes),
+            "--process-id", str(args.process_id)]
+    for flag, value in (("--out", args.out), ("--plot", args.plot),
+                        ("--chunk-size", args.chunk_size)):
+        if value is not None:
+            argv += [flag, str(value)]
+    for flag, on in (("--restart", args.restart), ("--json", args.json),
+                     ("--no-progress", args.no_progress)):
+        if on:
+            argv.append(flag)
+    env = dict(os.environ)
+    env[_DIST_ENV] = "1"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, "-c", _BOOT, args.coordinator,
+                               str(args.num_processes), str(args.process_id), *argv], env)
+
+
 def run(args) -> int:
     from .._errors import EpvaError
 
@@ -51,9 +105,8 @@ def run(args) -> int:
     if any(v is not None for v in dist):
         if any(v is None for v in dist):
             raise EpvaError("--coordinator, --num-processes and --process-id go together")
-        from .._sweep import initialize_distributed
-
-        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+        if os.environ.get(_DIST_ENV) != "1":
+            _reexec_distributed(args)  # does not return
 
     from .._sweep import load_grid, plot_sweep, sweep
 
