@@ -316,11 +316,20 @@ def thesis_matrix() -> list[OperatingPoint]:
 
 
 def check_trace(trace: Trace, label: str = "") -> Trace:
-    """Raise :class:`EpvaError` naming the point if the solve behind ``trace`` failed."""
+    """Raise :class:`EpvaError` naming the point if the solve behind ``trace`` failed.
+
+    ``trace.result`` is diffrax's result code (0 = success); a batched trace (from
+    :func:`simulate_matrix`) names the first failed point by its index.
+    """
     res = np.atleast_1d(np.asarray(trace.result))
     bad = np.nonzero(res != 0)[0]
     if bad.size:
+        code = int(res[bad[0]])
+        messages = getattr(diffrax.RESULTS, "_index_to_message", [])
+        msg = messages[code].strip().splitlines()[0] if 0 <= code < len(messages) else ""
         where = f" at {label}" if label else ""
-        msg = diffrax.RESULTS[int(res[bad[0]])] if hasattr(diffrax.RESULTS, "__getitem__") else ""
-        raise EpvaError(f"the level-one solve failed{where} (diffrax result {int(res[bad[0]])}{': ' + str(msg) if msg else ''})")
+        if res.size > 1:
+            where += f" (point {int(bad[0])} of {res.size})"
+        detail = f": {msg}" if msg else ""
+        raise EpvaError(f"the level-one solve failed{where} (diffrax result {code}{detail})")
     return trace
