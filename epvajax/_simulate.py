@@ -270,12 +270,15 @@ def simulate_matrix(
     rtol: float = RTOL,
     atol: float = ATOL,
     max_steps: int | None = None,
+    n_devices: int = 1,
 ) -> Trace:
     """Simulate many operating points in one jitted, vmapped call.
 
     Every point is sampled on a common grid (``dt``) over the longest ``cycles * period``;
     samples past a point's own end are NaN. Returns a :class:`Trace` whose fields have a
-    leading points axis (``lift`` of shape (points, samples)).
+    leading points axis (``lift`` of shape (points, samples)). With ``n_devices > 1`` the
+    points are sharded over that many devices (``jax.sharding.Mesh``; padded to a multiple
+    of it); the result equals the single-device one.
     """
     cycles = _check_cycles(cycles)
     ops = list(ops)
@@ -284,7 +287,29 @@ def simulate_matrix(
     drives = stack_drives([_as_drive(o) for o in ops])
     n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
     max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
-    return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
+    if n_devices == 1:
+        return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
+    from ._sharding import shard_map_batch
+
+    fn = _batched_solver(cycles, n, float(dt), adjoint, float(rtol), float(atol), max_steps)
+    n_points = drives.period.shape[0]
+    tiled = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_points,) + x.shape), params)
+    return shard_map_batch(fn, (tiled, drives), n_devices)
+
+
+@functools.lru_cache(maxsize=16)
+def _batched_solver(cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+    """A batched (params, drive) -> Trace solver, one function object per setting (so that
+    the sharded compilation is cached)."""
+
+    def one(params, drive):
+        y0 = rest_state(params, drive)
+        trace, _, _ = _simulate_drive.__wrapped__(
+            params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
+        )
+        return trace
+
+    return lambda batch: jax.vmap(one)(*batch)
 
 
 @functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))

@@ -24,12 +24,7 @@ def matrix_rows(params, devices=1):
     from epvajax._thesis import CH2_REPORTED
 
     ops = e.thesis_matrix()
-    if devices > 1:
-        from epvajax._sharding import simulate_matrix_sharded
-
-        trace = simulate_matrix_sharded(params, ops, n_devices=devices)
-    else:
-        trace = e.simulate_matrix(params, ops)
+    trace = e.simulate_matrix(params, ops, n_devices=devices)
     e.check_trace(trace, label="the thesis matrix")
     m = trace_metrics(trace)
     rows = []
