@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # Subcommand modules, in the order they appear in --help.
@@ -44,6 +45,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("epvajax: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like: not an error
+        try:
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (silence the flush at exit)
+        except OSError:
+            pass
+        return 0
     except (ValueError, OSError) as e:  # EpvaError is a ValueError
         msg = str(e).strip().splitlines()
         print(f"epvajax: error: {msg[0] if msg else type(e).__name__}", file=sys.stderr)
