@@ -861,8 +861,9 @@ def sweep(
             for p in (out, _meta_path(out)):
                 if os.path.exists(p):
                     os.unlink(p)
-            if os.path.isdir(parts):
-                shutil.rmtree(parts)
+        if stored_chunk is None and pid == 0 and os.path.isdir(parts):
+            # parts without a sweep record (restart, or the record was removed) are stale
+            shutil.rmtree(parts)
         if n_proc > 1:
             _barrier("epvajax-sweep-setup")
         if pid == 0:

@@ -332,3 +332,13 @@ def test_progress_only_when_asked_or_on_a_terminal(capsys):
     assert "\rsweep: 48/48 points (100%)" in err and "[chunk 6/6]" in err
     sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK)  # stderr is not a terminal here
     assert capsys.readouterr().err == ""
+
+
+def test_parts_without_a_record_are_not_reused(tmp_path):
+    out = str(tmp_path / "r.csv")
+    g = grid_from_dict(SMALL)
+    os.makedirs(out + ".parts")
+    with open(out + ".parts/chunk_000000.csv", "w") as f:
+        f.write("point,chunk\n0,0\n")  # not of this sweep: no record beside it
+    res = sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK, out=out)
+    assert res.chunks_run == 6 and res.chunks_resumed == 0 and len(_read(out)) == 48
