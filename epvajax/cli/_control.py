@@ -72,7 +72,7 @@ def add_parser(sub):
 
 def run_intake(args):
     from epvajax.intake import IntakeSettings, intake_run
-    from epvajax.intake._variation import bench_variation, level_one_model, level_one_settings
+    from epvajax.intake._variation import calibrate_variation, level_one_model, level_one_settings
 
     refs = _floats(args.reference, "reference")
     if args.plot:
@@ -86,7 +86,13 @@ def run_intake(args):
     params = resolve_params(args)
     settings = IntakeSettings(lag_init=args.lag_ms * 1e-3, feedforward=args.feedforward)
     variation_kind = args.variation or ("bench" if args.plant == "level_one" else "none")
-    variation = bench_variation(args.rpm) if variation_kind == "bench" else None
+    variation = None
+    if variation_kind == "bench":
+        if args.plant != "level_one":
+            raise EpvaError("--variation bench is calibrated on the level-one plant; use "
+                            "--plant level_one (the level-two plant takes --noise-mm)")
+        variation, var_info = calibrate_variation(
+            params, args.rpm, supply_psi=args.supply_psi, oil_psi=args.oil_psi, duty=args.duty)
     model = None
     if args.plant == "level_one":
         model, info = level_one_model(params, args.rpm, args.supply_psi, args.oil_psi,
@@ -106,6 +112,8 @@ def run_intake(args):
     result["meta"]["feedforward"] = args.feedforward
     if model is not None:
         result["meta"]["model_reduction"] = info
+    if variation is not None:
+        result["meta"]["variation_calibration"] = var_info
     if args.plot:
         from epvajax.intake._plots import plot_run
 

@@ -27,3 +27,7 @@ from ._plant import Variation as Variation
 from ._run import bench_air_fraction as bench_air_fraction
 from ._run import intake_run as intake_run
 from ._run import summarize as summarize
+from ._identify import CycleData as CycleData
+from ._identify import cycles_from_recording as cycles_from_recording
+from ._identify import identify_gradient as identify_gradient
+from ._identify import identify_mit as identify_mit

@@ -202,3 +202,20 @@ def detect_points(
         closing_time=closing,
         lift_integral=jnp.sum(lift) * dt,
     )
+
+
+def state_at_drop(t, lift, y_top, t_top, drop):
+    """Measured state where the return has fallen ``drop`` below ``y_top`` (after t_top).
+
+    **Returns:** ``(t0, y0, v0)``: the crossing time, the level ``y_top - drop`` and the
+    velocity there from a least-squares line through the seven raw samples around it.
+    """
+    dt = t[1] - t[0]
+    n = t.shape[0]
+    k_top = jnp.clip(jnp.floor(t_top / dt).astype(jnp.int32), 0, n - 1)
+    t0 = crossing_down(t, lift, y_top - drop, k_top)
+    k = jnp.clip(jnp.round(t0 / dt).astype(jnp.int32), 3, n - 4)
+    win = jax.lax.dynamic_slice(lift, (k - 3,), (7,))
+    xs = jnp.arange(-3.0, 4.0)
+    v0 = jnp.sum(xs * win) / 28.0 / dt
+    return t0, y_top - drop, v0

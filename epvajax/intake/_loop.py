@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from ..level_two import LevelTwoParams, peak_after_pulse
-from ._detect import detect_points, solenoid_delay
+from ._detect import detect_points, solenoid_delay, state_at_drop
 from ._feedforward import (
     delta1_exact,
     delta1_first_order,
@@ -90,6 +90,10 @@ class IntakeSettings(eqx.Module):
     step: float | None = None
     window_fraction: float = 0.5
     damper_margin: float = 1.0e-3
+    # the closing window starts this far below the return point, from the measured state
+    # (0: at the return point from rest, as the thesis; a level-one return is first held by
+    # the chamber's residual air until the outlet port valve opens)
+    close_start_drop: float = 0.0
     # static
     feedforward: str = eqx.field(static=True, default="exact")
     n_open_window: int = eqx.field(static=True, default=400)
@@ -212,8 +216,13 @@ def controller_update(
         c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free, n_window=s.n_open_window,
         mass=model.mass, k_p=model.k_p,
     )
+    tc0, yc0, vc0 = state_at_drop(t, meas.lift, pts.y_return, pts.t_return, s.close_start_drop)
+    late = s.close_start_drop > 0
+    tc0 = jnp.where(late, tc0, pts.t_return)
+    yc0 = jnp.where(late, yc0, pts.y_return)
+    vc0 = jnp.where(late, vc0, 0.0)
     close_w = dict(
-        t0=pts.t_return, t_end=pts.t_point4, t_pulse_end=pts.t_return, y0=pts.y_return,
+        t0=tc0, t_end=pts.t_point4, t_pulse_end=tc0, y0=yc0, v0=vc0,
         c0=state.c2, f_pulse=model.f_free, f_free=model.f_free, n_window=s.n_close_window,
         mass=model.mass, k_p=model.k_p,
     )

@@ -66,6 +66,7 @@ def mit_window(
     y0,
     c0,
     gamma,
+    v0=0.0,
     mass,
     k_p,
     f_pulse,
@@ -80,7 +81,9 @@ def mit_window(
     - `t`, `lift`: the cycle's sample times (s, uniform) and measured lift (m).
     - `t0`, `t_end`: window start (the model starts here) and end, s.
     - `t_pulse_end`: end of the model's pulse force, s (<= t0 for the closing stage).
-    - `y0`: the model's initial lift (0 at the start point, y_3 at the return point), m.
+    - `y0`, `v0`: the model's initial lift and velocity (0, 0 at the start point; y_3, 0 at
+      the return point; or a measured state later in the return), m and m/s. The filter
+      input is ``z_m - z_m(0)`` whatever the initial velocity (q(0) = q'(0) = 0).
     - `c0`: the estimate before the window; `gamma`: adaptive gain (N s/m per s per m^2 of
       p e, SI); `adapt`: False runs the model without adapting (for plots and errors).
     - `mass`, `k_p`: the model's M, K_p; `f_pulse`, `f_free`: its constant force during and
@@ -93,7 +96,8 @@ def mit_window(
     y_w = jax.lax.dynamic_slice(lift, (k0,), (n_window,))
     t_w = t[0] + (k0 + jnp.arange(n_window)) * dt
     inside = (t_w <= t_end) & (t_w > t0)
-    s0 = jnp.stack([y0, 0.0, 0.0, 0.0])
+    s0 = jnp.stack([jnp.asarray(y0, dtype=jnp.float64), jnp.asarray(v0, dtype=jnp.float64),
+                    jnp.float64(0.0), jnp.float64(0.0)])
 
     def step(carry, xs):
         s, c, t_prev = carry

@@ -18,9 +18,10 @@ reductions (variance ratio 0.30 = 0.2 x 4/3 + residual, and 0.50 = 0.4 x 4/3 + r
 The total is set to the middle of the bench's range of 3 sigma over its five data groups:
 0.65 mm at 1200 rpm (Table 5.1: 0.44-0.86), 0.40 mm at 5000 rpm (Table 5.2: 0.17-0.63).
 
-The sigmas below come from ``experiments/ch5_intake_calibrate.py`` (the level-one plant's
+The sigmas are computed by :func:`calibrate_variation` from the level-one plant's own
 sensitivities of the peak lift to the supply pressure and to each solenoid's delay, at the
-lag that gives 9 mm open loop); its output is ``experiments/out/ch5_calibration.json``.
+lag that gives 9 mm open loop, so they follow the preset (``epvajax control intake
+--plant level_one`` calls it; ``experiments/ch5_intake_calibrate.py`` prints it).
 """
 
 from __future__ import annotations
@@ -38,17 +39,6 @@ SUPPLY_RHO = 0.95
 #: Target open-loop 3 sigma of the peak lift (m) and correlated share of its variance.
 TARGETS = {1200.0: (0.65e-3, 0.80), 5000.0: (0.40e-3, 0.60)}
 
-# Calibrated by experiments/ch5_intake_calibrate.py on the bench preset (see the module
-# docstring): rpm: (supply sigma Pa, delay jitter sigma s per solenoid). Measured there:
-# 9 mm at a 1.89 ms lag at both speeds, d peak / d supply 0.120 mm/psi, d peak / d delay
-# -5.76 (solenoid 1) and +5.76 (solenoid 2) mm/ms: 1.62 psi and 11.9 us at 1200 rpm,
-# 0.86 psi and 10.4 us at 5000 rpm.
-CALIBRATED = {
-    1200.0: (11175.4, 11.90e-6),
-    5000.0: (5947.8, 10.40e-6),
-}
-
-
 def mix_sigmas(s_supply, s_dt1, s_dt2, three_sigma, share):
     """Supply and jitter sigmas for a target 3 sigma and correlated share.
 
@@ -60,15 +50,66 @@ def mix_sigmas(s_supply, s_dt1, s_dt2, three_sigma, share):
     return float(sig_p), float(sig_j)
 
 
-def bench_variation(rpm: float) -> Variation:
-    """The calibrated variation at ``rpm`` (linear between 1200 and 5000 rpm, clamped)."""
-    lo, hi = CALIBRATED[1200.0], CALIBRATED[5000.0]
-    w = min(max((rpm - 1200.0) / 3800.0, 0.0), 1.0)
-    sp = (1 - w) * lo[0] + w * hi[0]
-    sj = (1 - w) * lo[1] + w * hi[1]
+def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.25,
+                        lift=9e-3, target=None):
+    """Calibrate the level-one plant's variation at ``rpm`` to the bench (see module doc).
+
+    Finds the lag at which the level-one model peaks at ``lift`` (bisection), measures the
+    peak's sensitivity to the supply pressure and to each solenoid's delay (central
+    differences), and splits the target 3 sigma (``TARGETS``, interpolated in rpm, or
+    ``target = (three_sigma_m, correlated_share)``) between them.
+
+    **Returns:** ``(Variation, info)``; ``info`` holds the lag (s), the sensitivities and the
+    sigmas.
+    """
+    import jax
+
+    from .. import rest_state, simulate_cycle
+    from .._operating import Drive
+
+    if target is None:
+        (t_lo, s_lo), (t_hi, s_hi) = TARGETS[1200.0], TARGETS[5000.0]
+        w = min(max((rpm - 1200.0) / 3800.0, 0.0), 1.0)
+        target = ((1 - w) * t_lo + w * t_hi, (1 - w) * s_lo + w * s_hi)
+    period_ms = rpm_to_period_s(rpm) / MS
+    n = int(round(period_ms * MS / BENCH_DT))
+    base = OperatingPoint(supply_psi, period_ms, duty, 0.1 * duty * period_ms,
+                          oil_psi=oil_psi).drive()
+    y0 = rest_state(params, base)
+    sim = jax.jit(simulate_cycle, static_argnums=3)
+
+    def drive(**kw):
+        f = {k: getattr(base, k) for k in ("supply", "oil", "period", "on_time", "lag")}
+        f.update({k: jnp.float64(v) for k, v in kw.items()})
+        return Drive(**f)
+
+    def peak(**kw):
+        tr, _ = sim(params, drive(**kw), y0, n)
+        return float(jnp.nanmax(tr.lift))
+
+    lo, hi = 0.3e-3, float(base.on_time) - 0.3e-3
+    for _ in range(13):
+        mid = 0.5 * (lo + hi)
+        if peak(lag=mid) < lift:
+            lo = mid
+        else:
+            hi = mid
+    lag = 0.5 * (lo + hi)
+    on = float(base.on_time)
+    dp, dj = 0.5 * 6894.757293168361, 50e-6
+    sup = float(base.supply)
+    s_sup = (peak(lag=lag, supply=sup + dp) - peak(lag=lag, supply=sup - dp)) / (2 * dp)
+    # solenoid 1 later by j: lag - j and on-time - j; solenoid 2 later by j: lag + j
+    s_j1 = (peak(lag=lag - dj, on_time=on - dj) - peak(lag=lag + dj, on_time=on + dj)) / (2 * dj)
+    s_j2 = (peak(lag=lag + dj) - peak(lag=lag - dj)) / (2 * dj)
+    sig_p, sig_j = mix_sigmas(s_sup, s_j1, s_j2, target[0], target[1])
     f = lambda x: jnp.float64(x)  # noqa: E731
-    return Variation(supply_sigma=f(sp), supply_rho=f(SUPPLY_RHO), dt1_sigma=f(sj),
-                     dt2_sigma=f(sj), noise=f(SENSOR_NOISE), current_noise=f(0.005))
+    var = Variation(supply_sigma=f(sig_p), supply_rho=f(SUPPLY_RHO), dt1_sigma=f(sig_j),
+                    dt2_sigma=f(sig_j), noise=f(SENSOR_NOISE), current_noise=f(0.005))
+    info = dict(lag=lag, peak=peak(lag=lag), d_peak_d_supply=s_sup, d_peak_d_dt1=s_j1,
+                d_peak_d_dt2=s_j2, three_sigma_target=target[0], correlated_share=target[1],
+                supply_sigma=sig_p, jitter_sigma=sig_j)
+    return var, info
 
 
 def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms):
@@ -110,15 +151,17 @@ def level_one_settings(info, **overrides):
     belong to the level-one model) and refines them online; the model's pulse ends
     ``pulse_end_extra`` after the solenoid-2 current's valley; the identification error of
     a variable plant cannot fall below its cycle-to-cycle variation, so the detector also
-    accepts estimates that have settled (less than 0.5 % change per cycle for 3 cycles), and
-    the open-loop period lasts at least 20 cycles.
+    accepts estimates that have settled (less than 0.5 % change per cycle for 3 cycles); the
+    open-loop period lasts at least 20 cycles; the closing window starts 1 mm into the
+    return, from the measured state (the level-one return is first held back by the
+    chamber's residual air until the outlet port valve opens).
     """
     from ._loop import IntakeSettings
 
     kw = dict(
         c1_init=info["c_f1"], c2_init=info["c_f2"], pulse_end_extra=info["pulse_end_extra"],
         conv_tol=max(IntakeSettings.conv_tol, 2.0 * info["rms"]), conv_rate=0.005,
-        min_open_cycles=20,
+        min_open_cycles=20, close_start_drop=1.0e-3,
     )
     kw.update(overrides)
     return IntakeSettings(**kw)

@@ -1,0 +1,147 @@
+"""Chapter 5 on the level-one plant: Tables 5.1, 5.2, 5.4-5.7 and Figs 5.7-5.10, 5.19.
+
+At 1200 rpm (100 ms) and 5000 rpm (24 ms), 80 psi air, 90 psi oil, 25 % duty, bench preset:
+
+1. calibrate the plant's variation (``calibrate_variation``: 9 mm lag, sensitivities, mix);
+2. reduce the level-one model to the estimator's level-two model at that lag;
+3. open loop, 200 cycles at the 9 mm lag: mu +- 3 sigma of the peak lift and of the lift
+   integral (normalised to its mean) beside Tables 5.1 and 5.2;
+4. closed loop, reference 9 -> 6 -> 10 -> 7 -> 9 mm, N cycles per step: cycles to reach
+   0.5 mm after each step and the steady maximum absolute error beside Tables 5.4, 5.6;
+5. closed loop at 9 mm, 200 cycles after the switch: mu +- 3 sigma beside Tables 5.5, 5.7
+   and the reduction of 3 sigma against step 3 (thesis: ~45 % at 1200, 29 % at 5000 rpm);
+6. histograms of peak lift and lift integral, open against closed (Figs 5.7-5.10).
+
+Run: .venv/bin/python experiments/ch5_intake.py [--per-step N] [--stats N] [--rpm R ...]
+(defaults 40 cycles per step and 200 cycles of statistics; about 5 min per speed on one
+core). Writes experiments/out/ch5_intake.json and ch5_histograms_<rpm>.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+import epvajax as ej
+from epvajax.intake import intake_run
+from epvajax.intake._plots import save_atomic
+from epvajax.intake._variation import calibrate_variation, level_one_model, level_one_settings
+
+OUT = os.path.join(os.path.dirname(__file__), "out")
+THESIS = {
+    1200: dict(open_three_sigma_mm=(0.44, 0.86), open_integral_pct=(4.64, 10.87),
+               closed_three_sigma_mm=(0.35, 0.45), closed_integral_pct=(2.92, 5.45),
+               reduction_pct=45, max_error_mm={6: 0.75, 7: 1.3, 9: 0.5, 10: 0.4},
+               cycles_to_0p5mm=1),
+    5000: dict(open_three_sigma_mm=(0.17, 0.63), open_integral_pct=(4.45, 11.7),
+               closed_three_sigma_mm=(0.25, 0.45), closed_integral_pct=(5.12, 9.45),
+               reduction_pct=29, max_error_mm={6: 0.8, 7: 1.1, 9: 0.8, 10: 0.7},
+               cycles_to_0p5mm=2),
+}
+
+
+def _stats(x):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)), float(3 * np.std(x, ddof=1))
+
+
+def run_speed(p, rpm, per_step, n_stats, seed):
+    t0 = time.time()
+    var, vinfo = calibrate_variation(p, rpm)
+    lag_ms = vinfo["lag"] * 1e3
+    model, minfo = level_one_model(p, rpm, 80.0, 90.0, 0.25, lag_ms)
+    settings = level_one_settings(minfo, lag_init=vinfo["lag"])
+    common = dict(rpm=rpm, lag_ms=lag_ms, plant="level_one", variation=var, model=model)
+    # 3. open loop: the detector may never switch
+    s_open = level_one_settings(minfo, lag_init=vinfo["lag"], min_open_cycles=10**6)
+    res_open, rec_open = intake_run(p, references_mm=[9.0], cycles=n_stats, settings=s_open,
+                                    seed=seed, **common)
+    pk_o = rec_open["peak"]
+    li_o = rec_open["lift_integral"] / np.nanmean(rec_open["lift_integral"])
+    # 4. reference steps
+    res_steps, _ = intake_run(p, references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step,
+                              settings=settings, seed=seed + 1, **common)
+    # 5. closed loop at 9 mm
+    res_cl, rec_cl = intake_run(p, references_mm=[9.0], cycles_per_step=n_stats,
+                                settings=settings, seed=seed + 2, **common)
+    cl = rec_cl["closed"].astype(bool)
+    pk_c = rec_cl["peak"][cl]
+    li_c = rec_cl["lift_integral"][cl] / np.nanmean(rec_cl["lift_integral"][cl])
+    mo, so = _stats(pk_o)
+    mc, sc = _stats(pk_c)
+    _, sio = _stats(li_o)
+    _, sic = _stats(li_c)
+    steps = res_steps["summary"].get("steps", [])
+    out = dict(
+        rpm=rpm, lag_for_9mm_ms=lag_ms, calibration=vinfo, model_reduction=minfo,
+        switch_cycle_steps=res_steps["switch_cycle"], switch_cycle_stats=res_cl["switch_cycle"],
+        open_loop=dict(peak_mean_mm=mo * 1e3, peak_three_sigma_mm=so * 1e3,
+                       integral_three_sigma_pct=sio * 100),
+        closed_loop_9mm=dict(peak_mean_mm=mc * 1e3, peak_three_sigma_mm=sc * 1e3,
+                             integral_three_sigma_pct=sic * 100, cycles=int(cl.sum())),
+        reduction_three_sigma_pct=100 * (1 - sc / so),
+        reduction_integral_pct=100 * (1 - sic / sio),
+        steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
+                    max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
+                    peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],
+        c_f1_c_f2_at_switch=(res_steps["summary"].get("c_f1"), res_steps["summary"].get("c_f2")),
+        thesis=THESIS[int(rpm)], per_step=per_step, stats_cycles=n_stats,
+        wall_s=time.time() - t0,
+    )
+    _hist(pk_o, pk_c, li_o, li_c, rpm, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
+    return out
+
+
+def _hist(pk_o, pk_c, li_o, li_c, rpm, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+    lo = np.nanmin(np.r_[pk_o, pk_c]) * 1e3
+    hi = np.nanmax(np.r_[pk_o, pk_c]) * 1e3
+    bins = np.linspace(lo, hi, 25)
+    ax[0, 0].hist(pk_o * 1e3, bins=bins, color="0.5")
+    ax[0, 0].set_title(f"open loop, peak lift (mm), {int(rpm)} rpm")
+    ax[0, 1].hist(pk_c * 1e3, bins=bins, color="0.3")
+    ax[0, 1].set_title("closed loop, 9 mm reference, peak lift (mm)")
+    bi = np.linspace(np.nanmin(np.r_[li_o, li_c]), np.nanmax(np.r_[li_o, li_c]), 25)
+    ax[1, 0].hist(li_o, bins=bi, color="0.5")
+    ax[1, 0].set_title("open loop, lift integral / mean")
+    ax[1, 1].hist(li_c, bins=bi, color="0.3")
+    ax[1, 1].set_title("closed loop, lift integral / mean")
+    fig.tight_layout()
+    save_atomic(fig, path)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--per-step", type=int, default=40)
+    ap.add_argument("--stats", type=int, default=200)
+    ap.add_argument("--rpm", type=float, nargs="+", default=[1200.0, 5000.0])
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    p = ej.default_params("bench")
+    os.makedirs(OUT, exist_ok=True)
+    path = os.path.join(OUT, "ch5_intake.json")
+    results = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            results = json.load(f)
+    for rpm in a.rpm:
+        r = run_speed(p, rpm, a.per_step, a.stats, a.seed)
+        results[str(int(rpm))] = r
+        print(json.dumps({k: v for k, v in r.items() if k not in ("calibration", "model_reduction", "thesis")}, indent=1))
+        with open(path + ".tmp", "w") as f:
+            json.dump(results, f, indent=2)
+        os.replace(path + ".tmp", path)
+
+
+if __name__ == "__main__":
+    main()
