@@ -1,0 +1,119 @@
+"""Intake loop benchmark: closed-loop cycles on the level-two plant, vmapped Monte Carlo, and
+the per-sample cost of the MRAS update against the bench's 40 us real-time budget.
+
+Run: .venv/bin/python benchmarks/intake.py [--cycles 2500] [--runs 1000] [--mc-cycles 200]
+Compile time is reported apart from run time; each timing is the best of ``--repeat``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+import epvajax as ej
+from epvajax.intake import (
+    CurrentShape,
+    IntakeSettings,
+    LevelTwoPlant,
+    Schedule,
+    Variation,
+    bench_air_fraction,
+    mit_window,
+    run_loop,
+)
+from epvajax.level_two import level_two_params
+
+
+def _setup(noise=15e-6):
+    p = ej.default_params("bench")
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    fr = bench_air_fraction(p)
+    p2 = level_two_params(p, d, air_fraction=fr)
+    var = Variation(supply_sigma=jnp.float64(5000.0), dt1_sigma=jnp.float64(10e-6),
+                    dt2_sigma=jnp.float64(10e-6), noise=jnp.float64(noise))
+    plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=jnp.float64(fr), variation=var,
+                          shape=CurrentShape(), n_samples=2500, dt=40e-6)
+    refs = jnp.array([9e-3, 6e-3, 10e-3, 7e-3, 9e-3])
+    nan = jnp.full(5, jnp.nan)
+    sched = Schedule(lift=refs, opening=nan, closing=nan, per=jnp.asarray(0),
+                     open_lift=jnp.float64(9e-3))
+    return plant, p2, sched, d.on_time
+
+
+def _time(f, *args, repeat=1):
+    t0 = time.perf_counter()
+    out = f(*args)
+    jax.block_until_ready(out)
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first - best, best, out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cycles", type=int, default=2500)
+    ap.add_argument("--runs", type=int, default=1000)
+    ap.add_argument("--mc-cycles", type=int, default=200)
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "intake.json"))
+    a = ap.parse_args()
+    plant, p2, sched, on = _setup()
+    settings = IntakeSettings()
+    res = dict(device=str(jax.devices()[0]), jax=jax.__version__)
+
+    # 1. one long closed-loop run
+    f = eqx.filter_jit(lambda k: run_loop(plant, p2, settings, sched, k, on, a.cycles))
+    comp, run, rec = _time(f, jax.random.PRNGKey(0), repeat=a.repeat)
+    res["single_run"] = dict(cycles=a.cycles, compile_s=comp, run_s=run,
+                             us_per_cycle=run / a.cycles * 1e6,
+                             real_time_ratio=(a.cycles * 0.1) / run,
+                             switch_cycle=int(jnp.argmax(rec["closed"])) + 1)
+    print(json.dumps(res["single_run"]))
+
+    # 2. vmapped Monte Carlo
+    g = eqx.filter_jit(jax.vmap(lambda k: run_loop(plant, p2, settings, sched, k, on, a.mc_cycles)["peak"]))
+    keys = jax.random.split(jax.random.PRNGKey(1), a.runs)
+    comp, run, peaks = _time(g, keys, repeat=a.repeat)
+    res["monte_carlo"] = dict(runs=a.runs, cycles=a.mc_cycles, compile_s=comp, run_s=run,
+                              us_per_cycle=run / (a.runs * a.mc_cycles) * 1e6,
+                              finite=bool(jnp.all(jnp.isfinite(peaks))))
+    print(json.dumps(res["monte_carlo"]))
+
+    # 3. the MRAS update per 40 us sample: one opening window of 400 samples, and 10000
+    #    windows vmapped (the per-sample cost on a vector machine)
+    t = jnp.arange(2500) * 40e-6
+    lift = jnp.zeros(2500)
+
+    def win(c, lift):
+        return mit_window(t, lift, t0=2.5e-3, t_end=2.5e-3 + 400 * 40e-6, t_pulse_end=7e-3,
+                          y0=0.0, c0=c, gamma=1e11, mass=p2.mass, k_p=p2.k_p,
+                          f_pulse=p2.f_pulse, f_free=p2.f_free, n_window=400).c
+
+    w1 = jax.jit(win)
+    comp, run, _ = _time(w1, jnp.float64(60.0), lift, repeat=max(a.repeat, 5))
+    res["mras_single_window"] = dict(samples=400, compile_s=comp, run_s=run,
+                                     us_per_sample=run / 400 * 1e6, budget_us=40.0)
+    wv = jax.jit(jax.vmap(win, in_axes=(0, None)))
+    cs = jnp.linspace(40.0, 120.0, 10000)
+    comp, run, _ = _time(wv, cs, lift, repeat=max(a.repeat, 2))
+    res["mras_vmapped"] = dict(windows=10000, samples=400, compile_s=comp, run_s=run,
+                               ns_per_sample=run / (10000 * 400) * 1e9)
+    print(json.dumps(res["mras_single_window"]))
+    print(json.dumps(res["mras_vmapped"]))
+    with open(a.out + ".tmp", "w") as fh:
+        json.dump(res, fh, indent=2)
+    os.replace(a.out + ".tmp", a.out)
+
+
+if __name__ == "__main__":
+    main()
