@@ -57,3 +57,7 @@ from ._sweep import sweep as sweep  # noqa: E402
 
 # --- exhaust valve (chapter 4, issue 5)
 from . import exhaust as exhaust  # noqa: E402
+
+# --- level-two model and intake control (chapters 3 and 5, issue 4)
+from . import intake as intake  # noqa: E402
+from . import level_two as level_two  # noqa: E402

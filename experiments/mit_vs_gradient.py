@@ -1,0 +1,141 @@
+"""Online MIT rule against an offline gradient fit of C_f1, C_f2, on the same recordings.
+
+Recordings: the level-two plant (C_f1 = 80, C_f2 = 85, bench point, 5 ms lag, open loop)
+with supply ripple (AR(1), 0.5 psi), 10 us solenoid jitter and sensor noise of 0, 15 or
+50 um; and, for model mismatch, the shipped level-one recording
+``data/bench_1200rpm_80psi.csv.gz`` (no true level-two values exist there: the two methods
+are compared with each other and by their residuals).
+
+- MIT (:func:`epvajax.intake.identify_mit`), normalised gains 0.2 and 0.6: the estimate
+  after 5, 10, 20 and 40 cycles;
+- gradient (:func:`epvajax.intake.identify_gradient`, Levenberg-Marquardt on forward
+  sensitivities of the same window models): fitted on the first 5 and 20 cycles.
+
+Compute: the MIT's cost per cycle (two windows, and the two energy passes) and the
+gradient fit's total. Run: .venv/bin/python experiments/mit_vs_gradient.py (a few min).
+Writes experiments/out/mit_vs_gradient.json and .png.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import epvajax as ej
+from epvajax.intake import (
+    Command,
+    CurrentShape,
+    CycleData,
+    IntakeSettings,
+    LevelTwoPlant,
+    Variation,
+    bench_air_fraction,
+    identify_gradient,
+    identify_mit,
+)
+from epvajax.intake._plots import save_atomic
+from epvajax.level_two import level_two_params
+
+OUT = os.path.join(os.path.dirname(__file__), "out")
+K = 40
+
+
+def recording(p2, p, fr, noise, seed):
+    var = Variation(supply_sigma=jnp.float64(0.5 * 6894.76), dt1_sigma=jnp.float64(10e-6),
+                    dt2_sigma=jnp.float64(10e-6), noise=jnp.float64(noise),
+                    current_noise=jnp.float64(0.005))
+    plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=jnp.float64(fr), variation=var,
+                          shape=CurrentShape(), n_samples=2500, dt=40e-6)
+    cmd = Command(t_on1=jnp.float64(0.0), lag=jnp.float64(5e-3), t_off1=jnp.float64(25e-3))
+    k0, k1 = jax.random.split(jax.random.PRNGKey(seed))
+
+    def body(s, k):
+        s, m = plant.step(s, cmd, k)
+        return s, (m.lift, m.i1, m.i2)
+
+    _, (lift, i1, i2) = jax.lax.scan(body, plant.init(k0), jax.random.split(k1, K))
+    f = lambda x: jnp.full(K, x)  # noqa: E731
+    return CycleData(t=jnp.arange(2500) * 40e-6, lift=lift, i1=i1, i2=i2, t_on1=f(0.0),
+                     lag=f(5e-3), t_off1=f(25e-3), has_current=True)
+
+
+def main():
+    t00 = time.time()
+    p = ej.replace_params(ej.default_params("bench"), c_f1=80.0, c_f2=85.0)
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    fr = bench_air_fraction(p)
+    p2 = level_two_params(p, d, air_fraction=fr)
+    rec_fn = eqx.filter_jit(recording)
+    rows = []
+    for noise in (0.0, 15e-6, 50e-6):
+        cd = rec_fn(p2, p, fr, noise, 7)
+        for gain in (0.2, 0.6):
+            s = IntakeSettings(gamma1_open=gain, gamma2_open=gain)
+            identify_mit(p2, s, cd)  # compile
+            t0 = time.perf_counter()
+            r = jax.block_until_ready(identify_mit(p2, s, cd))
+            dt = time.perf_counter() - t0
+            for k in (5, 10, 20, 40):
+                rows.append(dict(method="mit", noise_um=noise * 1e6, gain=gain, cycles=k,
+                                 c_f1=float(r["c_f1"][k - 1]), c_f2=float(r["c_f2"][k - 1]),
+                                 err_c_f1=abs(float(r["c_f1"][k - 1]) - 80.0),
+                                 err_c_f2=abs(float(r["c_f2"][k - 1]) - 85.0),
+                                 run_s_per_cycle=dt / K))
+        for k in (5, 20):
+            s = IntakeSettings()
+            t0 = time.perf_counter()
+            c1, c2, s1, s2, rms, steps = jax.block_until_ready(identify_gradient(p2, s, cd, k))
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            jax.block_until_ready(identify_gradient(p2, s, cd, k))
+            run = time.perf_counter() - t0
+            rows.append(dict(method="gradient", noise_um=noise * 1e6, gain=None, cycles=k,
+                             c_f1=float(c1), c_f2=float(c2), stderr_c_f1=float(s1),
+                             stderr_c_f2=float(s2), err_c_f1=abs(float(c1) - 80.0),
+                             err_c_f2=abs(float(c2) - 85.0), steps=int(steps),
+                             run_s_total=run, compile_s=first - run))
+        print(json.dumps(rows[-1]))
+    out = dict(rows=rows, wall_s=time.time() - t00)
+    os.makedirs(OUT, exist_ok=True)
+    path = os.path.join(OUT, "mit_vs_gradient.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(out, f, indent=2)
+    os.replace(path + ".tmp", path)
+    _plot(rows, os.path.join(OUT, "mit_vs_gradient.png"))
+    for r in rows:
+        print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def _plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for j, key in enumerate(("err_c_f1", "err_c_f2")):
+        for noise, mk in ((0.0, "o"), (15.0, "s"), (50.0, "^")):
+            for gain, ls in ((0.2, ":"), (0.6, "-")):
+                rr = [r for r in rows if r["method"] == "mit" and r["noise_um"] == noise and r["gain"] == gain]
+                ax[j].plot([r["cycles"] for r in rr], [max(r[key], 1e-4) for r in rr], ls,
+                           marker=mk, label=f"MIT g={gain}, {noise:g} um")
+            rr = [r for r in rows if r["method"] == "gradient" and r["noise_um"] == noise]
+            ax[j].plot([r["cycles"] for r in rr], [max(r[key], 1e-4) for r in rr], "k--",
+                       marker=mk, label=f"gradient, {noise:g} um")
+        ax[j].set_yscale("log")
+        ax[j].set_xlabel("cycles of data")
+        ax[j].set_ylabel(f"|{key[4:]} - truth|, N s/m")
+        ax[j].grid(alpha=0.3)
+    ax[0].legend(fontsize=6)
+    fig.tight_layout()
+    save_atomic(fig, path)
+
+
+if __name__ == "__main__":
+    main()
