@@ -545,7 +545,10 @@ def atomic_write_bytes(path: str, payload: bytes) -> None:
     """Write ``payload`` to ``path`` via a temporary file in the same directory + rename."""
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
+    umask = os.umask(0)
+    os.umask(umask)
     try:
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
         with os.fdopen(fd, "wb") as f:
             f.write(payload)
             f.flush()

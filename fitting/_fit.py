@@ -18,8 +18,9 @@ from epvajax._units import MM, PSI
 
 from ._lm import lm_init, lm_propose, lm_update
 from ._problem import (
+    CYCLE_NUISANCE_BIJECTOR,
     CYCLE_NUISANCE_KINDS,
-    CYCLE_NUISANCE_SCALE,
+    LAG_FD_STEP,
     NUISANCE_KINDS,
     NUISANCE_SCALE,
     WARMUPS,
@@ -48,9 +49,9 @@ class FitSettings:
 
     free: tuple[str, ...] = DEFAULT_FREE
     nuisance: tuple[str, ...] = ("offset",)
-    cycle_nuisance: tuple[str, ...] = ("shift",)
+    cycle_nuisance: tuple[str, ...] = ("shift", "lag")
     method: str = "lm"
-    max_cycles: int | None = 10
+    max_cycles: int | None = 5
     warmup: str = "recording"
     loss: str = "l2"
     robust_scale: float = 0.05e-3  # m, Huber threshold
@@ -121,7 +122,7 @@ class _Model(eqx.Module):
         per_cycle = {k: jnp.zeros(self.n_cycles) for k in ("shift", "lag")}
         for j, kind in enumerate(self.cycle_kinds):
             a = self.n_global + j * self.n_cycles
-            per_cycle[kind] = u[a : a + self.n_cycles] * CYCLE_NUISANCE_SCALE[kind]
+            per_cycle[kind] = CYCLE_NUISANCE_BIJECTOR[kind].forward(u[a : a + self.n_cycles])
         return params, off, dp, per_cycle
 
     def raw(self, u, adjoint="forward"):
@@ -155,31 +156,58 @@ class _Model(eqx.Module):
         return np.concatenate(rows)
 
     def jacobian(self, u):
-        """Forward-mode Jacobian, (N, len(u)): one tangent per global parameter and one per
-        per-cycle nuisance kind (cycles are independent experiments, so a tangent of ones
-        over all cycles gives every cycle's own column at once; scattered afterwards)."""
+        """The Jacobian, (N, len(u)): one forward-mode tangent per global parameter and one
+        per forward-mode per-cycle nuisance kind (cycles are independent experiments, so a
+        tangent of ones over all cycles gives every cycle's own column at once, scattered
+        afterwards); the ``lag`` kind by one central difference over all cycles at once
+        (the AD derivative with respect to a switching time is wrong, see ``_problem``)."""
         ng = self.n_global
         f = self.residuals
         eye = jnp.eye(u.shape[0], dtype=u.dtype)
         tangents = [eye[i] for i in range(ng)]
-        for j in range(len(self.cycle_kinds)):
-            a = ng + j * self.n_cycles
+        ad_kinds = [k for k in self.cycle_kinds if k != "lag"]
+        for kind in ad_kinds:
+            a = ng + self.cycle_kinds.index(kind) * self.n_cycles
             tangents.append(jnp.zeros_like(u).at[a : a + self.n_cycles].set(1.0))
         tans = jnp.stack(tangents)
         cols = jax.vmap(lambda t: jax.jvp(f, (u,), (t,))[1])(tans)  # (ng + K, N)
         jac_g = cols[:ng].T
         if not self.cycle_kinds:
             return jac_g
+        per_kind = {k: cols[ng + j] for j, k in enumerate(ad_kinds)}
+        if "lag" in self.cycle_kinds:
+            a = ng + self.cycle_kinds.index("lag") * self.n_cycles
+            e = jnp.zeros_like(u).at[a : a + self.n_cycles].set(LAG_FD_STEP)
+            per_kind["lag"] = (f(u + e) - f(u - e)) / (2.0 * LAG_FD_STEP)
         onehot = jnp.asarray(self.row_cycle()[:, None] == np.arange(self.n_cycles)[None, :])
-        blocks = [jnp.where(onehot, cols[ng + j][:, None], 0.0) for j in range(len(self.cycle_kinds))]
+        blocks = [jnp.where(onehot, per_kind[k][:, None], 0.0) for k in self.cycle_kinds]
         return jnp.concatenate([jac_g] + blocks, axis=1)
+
+    def residuals_ad(self, u):
+        """:meth:`residuals` whose JAX derivative is :meth:`jacobian` (a ``custom_jvp``),
+        so optimistix and optax get the same, correct, derivatives as the LM driver."""
+
+        @jax.custom_jvp
+        def res(v):
+            return self.residuals(v)
+
+        @res.defjvp
+        def res_jvp(primals, tangents):
+            (v,), (dv,) = primals, tangents
+            return self.residuals(v), self.jacobian(v) @ dv
+
+        return res(u)
+
+
+# Module-level jitted functions, so that fits of same-shaped problems (new data, new start
+# values) reuse the compiled code: the model is an argument, its arrays dynamic.
+_RES_JIT = eqx.filter_jit(lambda m, u: m.residuals(u))
+_JAC_JIT = eqx.filter_jit(lambda m, u: m.jacobian(u))
+_RAW_JIT = eqx.filter_jit(lambda m, u: m.raw(u))
 
 
 def _jit_fns(model: _Model):
-    res = eqx.filter_jit(lambda m, u: m.residuals(u))
-    jac = eqx.filter_jit(lambda m, u: m.jacobian(u))
-    raw = eqx.filter_jit(lambda m, u: m.raw(u))
-    return res, jac, raw
+    return _RES_JIT, _JAC_JIT, _RAW_JIT
 
 
 def fit(
@@ -319,7 +347,7 @@ def fit(
         t0 = time.perf_counter()
         record(0, 0.5 * jnp.sum(res_fn(model, u0) ** 2), u0)
         sol = optx.least_squares(
-            lambda u, m: m.residuals(u), solver, u0, args=model, throw=False, max_steps=s.max_iter
+            lambda u, m: m.residuals_ad(u), solver, u0, args=model, throw=False, max_steps=s.max_iter
         )
         u = sol.value
         iterations = int(sol.stats["num_steps"])
@@ -330,7 +358,7 @@ def fit(
     else:
         opt = optax.adam(s.learning_rate) if s.method == "adam" else optax.sgd(s.learning_rate)
         vg = eqx.filter_jit(
-            lambda m, u: jax.value_and_grad(lambda v: 0.5 * jnp.sum(m.residuals(v, "reverse") ** 2))(u)
+            lambda m, u: jax.value_and_grad(lambda v: 0.5 * jnp.sum(m.residuals_ad(v) ** 2))(u)
         )
         u = u0
         ostate = opt.init(u)
@@ -373,8 +401,10 @@ def fit(
         dx.append(float(jax.grad(b.forward)(u[i])))
     for kind, _ in nuis_index:
         dx.append(NUISANCE_SCALE[kind])
-    for kind in s.cycle_nuisance:
-        dx.extend([CYCLE_NUISANCE_SCALE[kind]] * model.n_cycles)
+    for j, kind in enumerate(s.cycle_nuisance):
+        a = model.n_global + j * model.n_cycles
+        dfwd = jax.vmap(jax.grad(CYCLE_NUISANCE_BIJECTOR[kind].forward))
+        dx.extend(float(v) for v in dfwd(u[a : a + model.n_cycles]))
     dxdu = np.asarray(dx)
     jac_x = jac_u / dxdu[None, :]
     a = jac_x.T @ jac_x
@@ -407,10 +437,10 @@ def fit(
     per_cycle = {}
     for j, kind in enumerate(s.cycle_nuisance):
         a = ng + j * model.n_cycles
-        sc = CYCLE_NUISANCE_SCALE[kind]
+        fwd = CYCLE_NUISANCE_BIJECTOR[kind].forward
         per_cycle[kind] = dict(
             unit="s",
-            values=[float(v) * sc for v in np.asarray(u[a : a + model.n_cycles])],
+            values=[float(v) for v in np.asarray(fwd(u[a : a + model.n_cycles]))],
             stderr=[float(v) for v in se_all[a : a + model.n_cycles]],
         )
 

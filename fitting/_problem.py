@@ -33,14 +33,28 @@ from epvajax._level_one import rest_state
 from epvajax._simulate import simulate_cycle
 from epvajax._units import MM, PSI
 
+from ._bijectors import Interval
+
 NUISANCE_KINDS = ("offset", "supply")
-#: Per-cycle nuisances: ``shift`` delays the cycle's whole response (solenoid delay
-#: jitter). A per-cycle correction of solenoid 2's lag is not offered: the model's
-#: forward-mode derivative with respect to the lag disagrees with central differences
-#: (docs/FITTING.md), so it could not be fitted honestly.
-CYCLE_NUISANCE_KINDS = ("shift",)
-#: Optimiser units of the per-cycle nuisances: ms.
-CYCLE_NUISANCE_SCALE = {"shift": 1e-3}
+#: Per-cycle nuisances (solenoid delay jitter): ``shift`` delays the cycle's whole response
+#: (solenoid 1's delay), ``lag`` corrects solenoid 2's lag within the cycle (the second
+#: solenoid's delay relative to the first). The model's AD derivative with respect to the
+#: lag is wrong (the command is a step in time: switching-time sensitivities are not
+#: propagated, docs/FITTING.md), so the ``lag`` columns of the Jacobian are central
+#: differences (``LAG_FD_STEP``); the ``shift`` columns are forward-mode.
+CYCLE_NUISANCE_KINDS = ("shift", "lag")
+#: Bijectors of the per-cycle nuisances (optimiser space -> s): ``shift`` bounded to
+#: +-1 ms, ``lag`` to +-0.5 ms (20 and 7 standard deviations of the shipped jitter, 0.05 ms
+#: per solenoid; delays that large would be a mis-split cycle, not jitter; and 0.5 ms keeps
+#: the lag inside the on-time at the bench points, lag 5 ms of 6 ms). Without a bound
+#: nothing keeps an early, lightly damped LM step from sliding a cycle's response by
+#: whole milliseconds where the residual surface is flat, and a weakly identified lag (at
+#: 24 ms the closing moves 38 um per 0.1 ms of lag, about 2.5 noise sigmas) wanders.
+CYCLE_NUISANCE_BIJECTOR = {"shift": Interval(-1e-3, 1e-3), "lag": Interval(-0.5e-3, 0.5e-3)}
+#: Central-difference step of the ``lag`` columns in optimiser units (0.04 at u = 0 is
+#: 10 us of lag: a quarter of a sample, far above the ODE solve's noise, far below the
+#: millisecond scale on which the response bends).
+LAG_FD_STEP = 0.04
 #: Optimiser units of the nuisance parameters: offset in mm, supply correction in psi.
 NUISANCE_SCALE = {"offset": MM, "supply": PSI}
 WARMUPS = ("recording", "cycle", "rest")
@@ -136,7 +150,7 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
 
     ``shift`` (C,) s delays each cycle's response (linear interpolation on the sample
     grid, as ``epvajax._synth`` does); ``dlag`` (C,) s is added to solenoid 2's lag
-    (zero in fits; kept for checks).
+    (as ``epvajax._synth`` realises the second solenoid's jitter).
     """
     n, dt = group.n, group.dt
     c = group.meas.shape[0]
@@ -152,7 +166,8 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
         else:
             wd = drive if warmup == "cycle" else _shift_supply(warm_drive, supply_dp[r])
             _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint, **tol)
-        drive = Drive(drive.supply, drive.oil, drive.period, drive.on_time, drive.lag + dl)
+        lag = jnp.clip(drive.lag + dl, 0.0, drive.on_time - dt)  # keep 0 <= lag < on-time
+        drive = Drive(drive.supply, drive.oil, drive.period, drive.on_time, lag)
         trace, _ = simulate_cycle(params, drive, y0, n, dt, adjoint=adjoint, **tol)
         lift = jnp.interp(grid - sh, grid, trace.lift)
         return lift + offsets[r], trace.result

@@ -37,12 +37,13 @@ def add_parser(sub):
     p.add_argument("--nuisance", default="offset",
                    help="per-recording nuisance parameters: offset, supply, both "
                    "(comma-separated) or none (default offset)")
-    p.add_argument("--cycle-nuisance", default="shift",
-                   help="per-cycle nuisance parameters: shift (response delay, absorbs "
-                   "solenoid delay jitter) or none (default shift)")
+    p.add_argument("--cycle-nuisance", default="shift,lag",
+                   help="per-cycle nuisance parameters, absorbing solenoid delay jitter: "
+                   "shift (delay of the whole response), lag (solenoid 2's lag), both "
+                   "comma-separated, or none (default shift,lag)")
     p.add_argument("--method", default="lm", choices=["lm", "optimistix", "adam", "sgd"])
-    p.add_argument("--max-cycles", default="10",
-                   help="cycles per recording, evenly spaced (default 10; 'all')")
+    p.add_argument("--max-cycles", default="5",
+                   help="cycles per recording, evenly spaced (default 5; 'all')")
     p.add_argument("--warmup", default="recording", choices=["recording", "cycle", "rest"])
     p.add_argument("--loss", default="l2", choices=["l2", "huber"])
     p.add_argument("--robust-scale-mm", type=float, default=0.05, help="Huber threshold, mm")
@@ -160,8 +161,8 @@ def demo(out_dir: str, quiet: bool = False) -> int:
     os.makedirs(out_dir, exist_ok=True)
     args = argparse.Namespace(
         files=[], free=None, preset=None, params=None, model="level_one", nuisance="offset",
-        cycle_nuisance="shift",
-        method="lm", max_cycles="10", warmup="recording", loss="l2", robust_scale_mm=0.05,
+        cycle_nuisance="shift,lag",
+        method="lm", max_cycles="5", warmup="recording", loss="l2", robust_scale_mm=0.05,
         covariance="gauss-newton", max_iter=50, json=False, quiet=quiet,
         out=os.path.join(out_dir, "fit_result.json"),
         plot=os.path.join(out_dir, "fit_report.png"),
