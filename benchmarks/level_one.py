@@ -45,8 +45,8 @@ def best_time(fn, repeats=5):
     return min(times), out
 
 
-def ours(rtol, op=OP):
-    tr = e.simulate(P, op, rtol=rtol, atol=rtol)
+def ours(rtol, op=OP, max_steps=None):
+    tr = e.simulate(P, op, rtol=rtol, atol=rtol, max_steps=max_steps)
     return tr.lift
 
 
@@ -67,7 +67,8 @@ def main():
 
     # reference: our solver at a very tight tolerance, checked against Radau
     t0 = time.perf_counter()
-    ref = np.asarray(ours(1e-11))
+    ref = np.asarray(ours(1e-11, max_steps=200_000))
+    assert np.all(np.isfinite(ref)), "reference solve failed"
     print(f"reference (Tsit5, tol 1e-11) in {time.perf_counter() - t0:.1f} s (incl. compile)")
     radau_ref, _ = scipy_lift("Radau", 1e-10)
     print(f"reference check: |Tsit5 1e-11 - Radau 1e-10| max = {np.max(np.abs(radau_ref - ref)):.2e} m")
@@ -83,7 +84,7 @@ def main():
     tols = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8) if not args.quick else (1e-5, 1e-6, 1e-7)
     for tol in tols:
         run = lambda tol=tol: _simulate_drive(P, drive, rest_state(P, drive), 1, 2500, 40e-6,  # noqa: E731
-                                              None, tol, tol, 16384)
+                                              None, tol, tol, 20_000)
         jax.block_until_ready(run())
         dt, (tr, _, nsteps) = best_time(run, reps)
         err = np.max(np.abs(np.asarray(tr.lift) - ref))
