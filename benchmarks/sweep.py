@@ -16,6 +16,9 @@ rest, default tolerances rtol = atol = 1e-6 on the scaled state):
    SciPy points/s; peak lifts are compared to show the accuracy is matched.
 3. Scaling with forced CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count``),
    each in a fresh subprocess: the same points sharded over 1, 2, 4 devices.
+4. Paired: in one subprocess per device count, 1,000 sweep points (five blocks of 200)
+   interleaved with 50 LSODA points (ten from each block), so that the varying load of a
+   shared machine affects both sides alike; the ratio of their throughputs.
 
 Points: a seeded random sample of valid operating points (supply 30-60 psi, 1200-5000 rpm,
 duty 0.25-0.35, lag 2-6 ms), sorted by period and supply as a product grid would be, so
@@ -111,6 +114,43 @@ print(json.dumps(r))
 """
 
 
+_PAIRED_CHILD = """
+import json, sys, time
+sys.path.insert(0, {root!r}); sys.path.insert(0, {bench!r})
+import numpy as np
+from sweep import make_points, run_sweep, run_scipy
+n_dev, reps, per_rep, scipy_per_rep = (int(a) for a in sys.argv[1:5])
+pts = make_points(reps * per_rep)
+# compile outside the timing (same chunk shape as the timed runs)
+run_sweep(pts[:per_rep], None, n_dev)
+run_scipy(pts[:1], "LSODA")
+sw_t = sw_n = sp_t = sp_n = 0.0
+for r in range(reps):
+    a = run_sweep(pts[r * per_rep:(r + 1) * per_rep], None, n_dev)
+    sw_t += a["solve_s"]; sw_n += per_rep
+    idx = np.linspace(r * per_rep, (r + 1) * per_rep - 1, scipy_per_rep).astype(int)
+    b = run_scipy([pts[i] for i in idx], "LSODA")
+    sp_t += b["solve_s"]; sp_n += scipy_per_rep
+print(json.dumps(dict(devices=n_dev, sweep_points=sw_n, sweep_points_per_s=sw_n / sw_t,
+                      scipy_points=sp_n, scipy_points_per_s=sp_n / sp_t,
+                      ratio=(sw_n / sw_t) / (sp_n / sp_t), chunk=a["chunk"])))
+"""
+
+
+def run_paired(n_dev, reps, per_rep, scipy_per_rep):
+    """Sweep and SciPy LSODA interleaved in one process, so machine load hits both alike."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        f" --xla_force_host_platform_device_count={n_dev}").strip()
+    code = _PAIRED_CHILD.format(root=ROOT, bench=os.path.dirname(os.path.abspath(__file__)))
+    args = [str(v) for v in (n_dev, reps, per_rep, scipy_per_rep)]
+    p = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
+                       text=True, timeout=3600)
+    if p.returncode != 0:
+        raise RuntimeError(p.stderr[-2000:])
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def run_devices(n_dev, n, chunk):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
@@ -132,12 +172,38 @@ def main(argv=None):
                     help="points for BDF and Radau (several seconds each)")
     ap.add_argument("--devices", default="1,2,4")
     ap.add_argument("--device-points", type=int, default=256)
+    ap.add_argument("--paired-devices", default="1,2",
+                    help="interleaved sweep/LSODA runs at 1,000 points on these device counts")
+    ap.add_argument("--paired-reps", type=int, default=5)
+    ap.add_argument("--only-paired", action="store_true", help="run only the paired section")
     ap.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
 
     import epvajax  # noqa: F401  (x64 on)
 
     report = dict(machine=dict(cpus=os.cpu_count(), load_at_start=os.getloadavg()[0]))
+    if not args.only_paired:
+        sections_1_to_3(args, report)
+    # 4. interleaved: the 50x criterion measured with load drift cancelled
+    paired = []
+    reps = args.paired_reps
+    for n_dev in [int(d) for d in args.paired_devices.split(",") if d]:
+        r = run_paired(n_dev, reps, 1000 // reps, 10)
+        print(f"paired devices={n_dev}: sweep {r['sweep_points']:.0f} points at "
+              f"{r['sweep_points_per_s']:.1f} points/s (chunk {r['chunk']}), LSODA "
+              f"{r['scipy_points']:.0f} points at {r['scipy_points_per_s']:.2f} points/s, "
+              f"ratio {r['ratio']:.1f}x", flush=True)
+        paired.append(r)
+    report["paired"] = paired
+    report["machine"]["load_at_end"] = os.getloadavg()[0]
+    if args.json:
+        with open(args.json + ".tmp", "w") as f:
+            json.dump(report, f, indent=1)
+        os.replace(args.json + ".tmp", args.json)
+        print(f"wrote {args.json}")
+
+
+def sections_1_to_3(args, report):
     all_points = make_points(max(args.max_points, 1000))
 
     # 1a. points per second against the number of points (automatic chunk size)
@@ -192,12 +258,6 @@ def main(argv=None):
               f"{r['points_per_s']:.1f} points/s", flush=True)
         devs.append(r)
     report["devices"] = devs
-    report["machine"]["load_at_end"] = os.getloadavg()[0]
-    if args.json:
-        with open(args.json + ".tmp", "w") as f:
-            json.dump(report, f, indent=1)
-        os.replace(args.json + ".tmp", args.json)
-        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":
