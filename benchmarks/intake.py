@@ -30,13 +30,16 @@ from epvajax.intake import (
 from epvajax.level_two import level_two_params
 
 
-def _setup(noise=15e-6):
+def _setup(noise=0.0):
     p = ej.default_params("bench")
     d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
     fr = bench_air_fraction(p)
     p2 = level_two_params(p, d, air_fraction=fr)
-    var = Variation(supply_sigma=jnp.float64(5000.0), dt1_sigma=jnp.float64(10e-6),
-                    dt2_sigma=jnp.float64(10e-6), noise=jnp.float64(noise))
+    # noise-free, as the thesis's simulation: the detector switches to closed loop (with
+    # sensor noise or supply variation the identification error stays above its
+    # tolerance, see docs/CONTROL.md; the compute per cycle is the same). The Monte-Carlo
+    # runs differ by their keys only through the (zero) variation draws.
+    var = Variation(noise=jnp.float64(noise))
     plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=jnp.float64(fr), variation=var,
                           shape=CurrentShape(), n_samples=2500, dt=40e-6)
     refs = jnp.array([9e-3, 6e-3, 10e-3, 7e-3, 9e-3])
@@ -77,7 +80,8 @@ def main():
     res["single_run"] = dict(cycles=a.cycles, compile_s=comp, run_s=run,
                              us_per_cycle=run / a.cycles * 1e6,
                              real_time_ratio=(a.cycles * 0.1) / run,
-                             switch_cycle=int(jnp.argmax(rec["closed"])) + 1)
+                             switch_cycle=int(jnp.argmax(rec["closed"])) + 1
+                             if bool(jnp.any(rec["closed"])) else None)
     print(json.dumps(res["single_run"]))
 
     # 2. vmapped Monte Carlo

@@ -2,9 +2,9 @@
 
 Recordings: the level-two plant (C_f1 = 80, C_f2 = 85, bench point, 5 ms lag, open loop)
 with supply ripple (AR(1), 0.5 psi), 10 us solenoid jitter and sensor noise of 0, 15 or
-50 um; and, for model mismatch, the shipped level-one recording
-``data/bench_1200rpm_80psi.csv.gz`` (no true level-two values exist there: the two methods
-are compared with each other and by their residuals).
+50 um. (Model mismatch: ``epvajax identify data/bench_1200rpm_80psi.csv.gz --method mit``
+and ``--method gradient`` on the shipped level-one recording; no true level-two values
+exist there, so the two are compared with each other: see docs/CONTROL.md.)
 
 - MIT (:func:`epvajax.intake.identify_mit`), normalised gains 0.2 and 0.6: the estimate
   after 5, 10, 20 and 40 cycles;
