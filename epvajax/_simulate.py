@@ -47,7 +47,7 @@ ATOL = 1e-6
 #: value-and-gradient at ~3.5x one solve, where 16,384 made it ~6x (benchmarks/level_one.py).
 MAX_STEPS = 4096
 
-_SCALE = jnp.asarray(STATE_SCALE)
+_SCALE = np.asarray(STATE_SCALE)  # NumPy: importing epvajax must not start a JAX backend
 
 
 class Trace(eqx.Module):
