@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import io
-import os
-
 import numpy as np
+
+from ._io import save_figure
 
 from ._units import P_ATM, PSI
 
@@ -17,20 +16,6 @@ def _figure(*args, **kw):
     import matplotlib.pyplot as plt
 
     return plt.subplots(*args, **kw)
-
-
-def save_figure(fig, path):
-    """Save a figure atomically (temporary file in the same directory, then rename)."""
-    from ._bench_csv import atomic_write_bytes
-
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
-    buf = io.BytesIO()
-    fig.savefig(buf, format=ext, dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
 
 
 def plot_trace(trace, path, title=""):

@@ -31,7 +31,6 @@ import os
 import re
 import shutil
 import sys
-import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -42,6 +41,7 @@ import numpy as np
 
 from . import _sharding
 from ._errors import EpvaError
+from ._io import atomic_write_text, save_figure
 from ._operating import Drive, OperatingPoint
 from ._params import PARAM_INFO, PARAM_NAMES, PRESETS, Params, default_params, params_to_dict
 from ._units import BENCH_DT, MS, US, psig_to_pa_abs, rpm_to_period_s, s_to_ms
@@ -650,19 +650,6 @@ class _Progress:
             sys.stderr.flush()
 
 
-def _atomic_write_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _fmt(x) -> str:
     if isinstance(x, str):
         return x
@@ -894,7 +881,7 @@ def sweep(
         compiled, compile_s = compile_at(chunk)
 
     if out is not None and stored_chunk is None and pid == 0:
-        _atomic_write_text(
+        atomic_write_text(
             _meta_path(out),
             json.dumps(dict(fingerprint=fp, chunk_size=chunk, points=n, chunks=n_chunks,
                             model=model.name, complete=False), indent=1),
@@ -935,7 +922,7 @@ def sweep(
             solved_pts += len(idx)
         _fill_rows(result, model, table, idx, metrics)
         if out is not None:
-            _atomic_write_text(_chunk_path(out, c), _csv_text(columns, result, idx))
+            atomic_write_text(_chunk_path(out, c), _csv_text(columns, result, idx))
         done_pts += hi - lo
         prog.update(done_pts, solved_pts, solve_s, f"[chunk {c + 1}/{n_chunks}]")
     prog.close()
@@ -955,8 +942,8 @@ def sweep(
         if n_proc > 1:
             _barrier("epvajax-sweep-merged")
         if complete and pid == 0:
-            _atomic_write_text(out, _csv_text(columns, result, range(n)))
-            _atomic_write_text(
+            atomic_write_text(out, _csv_text(columns, result, range(n)))
+            atomic_write_text(
                 _meta_path(out),
                 json.dumps(dict(fingerprint=fp, chunk_size=chunk, points=n, chunks=n_chunks,
                                 model=model.name, complete=True), indent=1),
@@ -1186,21 +1173,7 @@ def _metric_columns(res):
 
 
 def _save_figure(fig, path) -> str:
-    import matplotlib.pyplot as plt
-
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1] or ".png"
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=d)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return save_figure(fig, path)
 
 
 def _plot_by_point(res, path) -> str:

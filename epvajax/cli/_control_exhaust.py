@@ -6,9 +6,7 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 
 from .._errors import EpvaError
 
@@ -121,17 +119,7 @@ def _plot(result, path: str) -> None:
     ax[2].set_ylabel("back pressure, psi")
     ax[2].set_xlabel("cycle")
     fig.tight_layout()
-    d = os.path.dirname(os.path.abspath(path))
-    suffix = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=suffix)
-    os.close(fd)
-    try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    finally:
-        plt.close(fig)
+    from epvajax._io import save_figure
+
+    save_figure(fig, path)
     print(f"wrote {path}", file=sys.stderr)
