@@ -41,6 +41,12 @@ from ._result import FitResult, ParamEstimate
 
 METHODS = ("lm", "optimistix", "adam", "sgd")
 Z95 = 1.959963984540054  # two-sided 95% point of the standard normal
+#: LM gives up on improving after this many rejected steps in a row. The loss is only
+#: piecewise smooth in the per-cycle shift (linear interpolation on the sample grid) and
+#: noisy at the ODE tolerance, so a few rejections happen near the optimum; measured on
+#: 3 cycles of the shipped 24 ms data, 3 rejections left it 0.3 s^2 above the optimum
+#: ("stalled"), 10 reached a step below 0.01 standard errors.
+MAX_REJECTIONS = 10
 
 
 @dataclasses.dataclass
@@ -322,7 +328,7 @@ def fit(
                 rejections += 1
                 # Predicted gain below the solver's own noise: the optimum is resolved as
                 # well as the adaptive ODE solve allows.
-                if float(pred) <= 1e-7 * max(loss_old, 1e-300) or rejections >= 3:
+                if float(pred) <= 1e-7 * max(loss_old, 1e-300) or rejections >= MAX_REJECTIONS:
                     # flat: the last accepted steps changed the loss by under 1 %
                     losses = [h["loss"] for h in history[-3:]]
                     flat = len(losses) == 3 and (losses[0] - losses[-1]) <= 0.01 * losses[-1]

@@ -92,31 +92,39 @@ def test_lm_matches_closed_form_on_exponential_decay():
 
 @pytest.mark.slow
 def test_jacobian_matches_central_differences(clean_rec):
-    """The structured forward-mode Jacobian (global + per-cycle columns) vs central FD."""
+    """The structured Jacobian (global forward-mode columns, per-cycle shift columns by
+    forward mode, per-cycle lag columns by a 10 us central difference) vs central FD with
+    a 40x smaller step, and the custom JVP of ``residuals_ad`` equal to J @ t."""
     rec2, _ = synthesize(TRUE, OP, 2)
     sel = select_cycles(rec2, None, "r")
     groups = build_groups([sel])
     props = default_properties(("c_f", "cd_in"))
     m = _Model(base=TRUE, props=props, groups=groups, n_rec=1, n_phys=2,
-               nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift",),
+               nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift", "lag"),
                n_cycles=2, warmup="recording", loss="l2", robust_scale_mm=0.05, rtol=1e-9)
-    u = jnp.concatenate([to_unconstrained(TRUE, props), jnp.array([0.01, 0.2, 0.03, -0.02])])
+    u = jnp.concatenate([to_unconstrained(TRUE, props),
+                         jnp.array([0.01, 0.2, 0.03, -0.02, 0.1, -0.15])])
     jac = np.asarray(eqx.filter_jit(lambda mm, v: mm.jacobian(v))(m, u))
     res_j = eqx.filter_jit(lambda mm, v: mm.residuals(v))
 
     def res(v):
         return res_j(m, v)
 
-    assert jac.shape == (2 * 600, 6)
+    assert jac.shape == (2 * 600, 8)
     # per-cycle columns are zero outside their own cycle
-    assert np.all(jac[600:, 4] == 0.0) and np.all(jac[:600, 5] == 0.0)
-    for i in range(6):
+    for col, other in ((4, slice(600, None)), (5, slice(0, 600)),
+                       (6, slice(600, None)), (7, slice(0, 600))):
+        assert np.all(jac[other, col] == 0.0)
+    for i in range(8):
         h = 1e-3
-        e = jnp.zeros(6).at[i].set(h)
+        e = jnp.zeros(8).at[i].set(h)
         fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
         err = np.linalg.norm(jac[:, i] - fd) / np.linalg.norm(fd)
         assert np.linalg.norm(fd) > 0
         assert err < 5e-3, (i, err)
+    t = jnp.linspace(-1.0, 1.0, 8)
+    jvp = eqx.filter_jit(lambda mm, v, dv: jax.jvp(mm.residuals_ad, (v,), (dv,))[1])(m, u, t)
+    np.testing.assert_allclose(np.asarray(jvp), jac @ np.asarray(t), rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.slow

@@ -1,0 +1,124 @@
+"""Fitting on synthetic data with known truth: interval coverage over noise seeds, all bench
+imperfections with the nuisances fitted, a joint fit over operating points, and the optax
+and optimistix methods end to end. All ODE-heavy, so all ``slow``."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import epvajax
+import fitting
+from epvajax import OperatingPoint
+from epvajax._synth import synthesize
+from epvajax._units import MM, MS, PSI
+from fitting import FitSettings
+
+OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
+TRUE = epvajax.replace_params(  # as the shipped data: the bench preset moved off
+    epvajax.default_params("bench"),
+    **{k: float(getattr(epvajax.default_params("bench"), k)) * f
+       for k, f in {"c_f": 1.10, "cd_in": 0.95, "cd_out": 1.05, "alpha_p": 0.97}.items()},
+)
+START = epvajax.default_params("bench")
+
+
+def _z(res, names):
+    return {n: (res.parameters[n].value - float(getattr(TRUE, n))) / res.parameters[n].stderr
+            for n in names}
+
+
+@pytest.fixture(scope="module")
+def clean_rec():
+    rec, _ = synthesize(TRUE, OP, 1)
+    return rec
+
+
+@pytest.mark.slow
+def test_95_intervals_cover_the_truth_about_95_percent(clean_rec):
+    """Sensor noise only (15 um), 30 seeds x 3 parameters: the Gauss-Newton 95 % intervals
+    hold the truth about 95 % of the time, and the standardised errors have unit spread.
+
+    With 90 intervals at a true coverage of 95 %, 81..90 hold it with probability 0.996;
+    intervals half as wide as they should be cover ~68 %, twice as wide ~99.99 %, which the
+    spread check (0.75..1.3; its sampling s.d. is ~0.08) catches."""
+    names = ("c_f", "cd_in", "alpha_p")
+    settings = FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1)
+    start = epvajax.replace_params(TRUE, **{n: float(getattr(TRUE, n)) * 1.02 for n in names})
+    z = []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        rec = dataclasses.replace(
+            clean_rec, lift=clean_rec.lift + 0.015 * MM * rng.standard_normal(clean_rec.lift.shape)
+        )
+        res = fitting.fit([rec], start, settings)
+        assert res.converged, (seed, res.reason)
+        z.extend(_z(res, names).values())
+    z = np.asarray(z)
+    covered = np.mean(np.abs(z) <= fitting._fit.Z95)
+    assert 81 / 90 <= covered <= 1.0, covered
+    assert 0.75 < np.std(z) < 1.3, np.std(z)
+    assert abs(np.mean(z)) < 0.4, np.mean(z)  # no bias beyond sampling (s.e. of mean ~0.1)
+
+
+@pytest.mark.slow
+def test_all_imperfections_with_nuisances_fitted():
+    """Noise, quantisation, offset, supply ripple and solenoid jitter, 3 cycles; offset and
+    per-cycle shift and lag fitted, from the preset (3-10 % off the truth): residuals at the
+    noise level, the physical parameters within 3 standard errors of the truth (the 99.7 %
+    intervals; four 95 % intervals all hold only 81 % of the time), and the offset and the
+    jitter recovered."""
+    rec, meta = synthesize(TRUE, OP, 3, noise=0.015 * MM, resolution=0.005 * MM,
+                           offset=0.040 * MM, ripple=0.3 * PSI, jitter=0.05 * MS, seed=11)
+    res = fitting.fit([rec], START, FitSettings(max_cycles=3))
+    assert res.converged, res.reason
+    assert 0.013 < res.rmse_mm < 0.017  # noise 15 um (+ 1.4 um quantisation)
+    assert abs(res.residual_stats["lag1_autocorrelation"]) < 0.1  # no structure left
+    for n, z in _z(res, fitting.DEFAULT_FREE).items():
+        assert abs(z) < 3.0, (n, z, res.parameters[n])
+    off = res.nuisance["nuisance.<synthetic>.offset"]
+    assert abs(off.value - 0.040 * MM) < 3 * off.stderr + 1e-7
+    # the fitted shifts follow the synthetic solenoid-1 jitter (same generator, same draws)
+    rng = np.random.default_rng(11)
+    rng.standard_normal(3)  # ripple
+    j1 = 0.05 * MS * rng.standard_normal(3)
+    shifts = np.asarray(res.cycle_nuisance["shift"]["values"])
+    np.testing.assert_allclose(shifts, j1, atol=5e-6)  # 5 us of 50 us jitter
+
+
+@pytest.mark.slow
+def test_joint_fit_over_operating_points():
+    """Two operating points (5000 and 1200 rpm, different supply) fitted jointly, noise-free:
+    the parameters come back to 0.5 %, each recording's residual is below 1 um, and the
+    per-recording statistics name both points."""
+    op2 = OperatingPoint(60.0, 100.0, 0.25, 5.0, oil_psi=90.0)
+    r1, _ = synthesize(TRUE, OP, 1)
+    r2, _ = synthesize(TRUE, op2, 1)
+    r1 = dataclasses.replace(r1, source="p5000.csv")
+    r2 = dataclasses.replace(r2, source="p1200.csv")
+    names = ("c_f", "cd_in", "cd_out")
+    res = fitting.fit([r1, r2], START,
+                      FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1))
+    assert res.converged, res.reason
+    for n in names:
+        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=5e-3)
+    per = res.residual_stats["per_recording"]
+    assert set(per) == {"p5000", "p1200"}
+    assert all(v["rmse_mm"] < 1e-3 for v in per.values())
+    assert per["p1200"]["op"]["supply_psi"] == 60.0
+
+
+@pytest.mark.slow
+def test_optimistix_and_adam_end_to_end(clean_rec):
+    """The selectable optimisers reach the same optimum as LM on noise-free data (one free
+    parameter, start 5 % off): optimistix's LM to 0.5 %, optax's Adam to 1 %."""
+    start = epvajax.replace_params(TRUE, c_f=float(TRUE.c_f) * 1.05)
+    base = dict(free=("c_f",), nuisance=(), cycle_nuisance=(), max_cycles=1)
+    res = fitting.fit([clean_rec], start, FitSettings(method="optimistix", **base))
+    assert res.converged, res.reason
+    assert res.parameters["c_f"].value == pytest.approx(float(TRUE.c_f), rel=5e-3)
+    assert res.rmse_mm < 2e-3
+    res = fitting.fit([clean_rec], start,
+                      FitSettings(method="adam", learning_rate=0.01, max_iter=60, **base))
+    assert res.parameters["c_f"].value == pytest.approx(float(TRUE.c_f), rel=1e-2)
+    assert res.history[-1]["loss"] < 0.05 * res.history[0]["loss"]
