@@ -57,7 +57,8 @@ class IntakeSettings(eqx.Module):
     c_min: float = 5.0  # estimates are kept in [c_min, c_max]
     c_max: float = 400.0
     # convergence detector
-    conv_tol: float = 10e-6  # m, RMS model error over the sensor noise, both windows
+    conv_tol: float = 10e-6  # m, RMS model error in both windows (noise-free part)
+    noise_factor: float = 2.5  # the tolerance grows by this times the sensor noise
     conv_cycles: int = 3
     # or: both estimates change by less than this fraction per cycle (0 = off); for plants
     # whose cycle-to-cycle variation keeps the error above any useful tolerance
@@ -81,6 +82,7 @@ class IntakeSettings(eqx.Module):
     lag_max: float = 12e-3
     # smoothing of the detected delays over cycles (EMA weight of the newest)
     delay_weight: float = 0.3
+    smooth_windows: bool = True
     # model pulse end after the solenoid-2 current's valley, s: 0 for the level-two plant;
     # for a level-one plant the model reduction's dt2 minus the current-based delay
     pulse_end_extra: float = 0.0
@@ -207,18 +209,30 @@ def controller_update(
         t, meas.lift, t_off1, model.damper_p1, step=s.step,
         window_fraction=s.window_fraction, damper_margin=s.damper_margin,
     )
+    # smoothed delays (the first cycle replaces the prior)
+    first = state.n_cycles == 0
+    ema = lambda old, new: jnp.where(first, new, (1.0 - w) * old + w * new)  # noqa: E731
+    dt1 = ema(state.dt1, d1)
+    dt2 = ema(state.dt2, d2)
+    dt1_lift = ema(state.dt1_lift, pts.t_start - t_on1)
+    dt_off = ema(state.dt_off, pts.t_return - t_off1)
+    # window starts: the detected points, or (smooth_windows) the command times plus the
+    # detected delays averaged over cycles: the detection's timing noise (tens of us at
+    # 15 um of sensor noise) would otherwise dominate the windows' error
+    t_s = jnp.where(s.smooth_windows, t_on1 + dt1_lift, pts.t_start)
+    t_r = jnp.where(s.smooth_windows, t_off1 + dt_off, pts.t_return)
     # 2. identification (windows located by the detection only)
     g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
     g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
     dt = t[1] - t[0]
     open_w = dict(
-        t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + d2, y0=jnp.float64(0.0),
+        t0=t_s, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + dt2, y0=jnp.float64(0.0),
         c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free, n_window=s.n_open_window,
         mass=model.mass, k_p=model.k_p,
     )
     tc0, yc0, vc0 = state_at_drop(t, meas.lift, pts.y_return, pts.t_return, s.close_start_drop)
     late = s.close_start_drop > 0
-    tc0 = jnp.where(late, tc0, pts.t_return)
+    tc0 = jnp.where(late, tc0, t_r)
     yc0 = jnp.where(late, yc0, pts.y_return)
     vc0 = jnp.where(late, vc0, 0.0)
     close_w = dict(
@@ -238,14 +252,15 @@ def controller_update(
     c1 = jnp.where(ok, jnp.clip(w1.c, s.c_min, s.c_max), state.c1)
     c2 = jnp.where(ok, jnp.clip(w2.c, s.c_min, s.c_max), state.c2)
     # 3. convergence detector
-    # the error's excess over the sensor noise (estimated where the valve is seated)
+    # tolerance: conv_tol plus noise_factor times the sensor noise (estimated where the
+    # valve is seated): the noise enters the error directly and through the timing of the
+    # detected windows
     noise2 = jnp.var(meas.lift[-50:])
-    ex1 = jnp.sqrt(jnp.maximum(w1.rms_error**2 - noise2, 0.0))
-    ex2 = jnp.sqrt(jnp.maximum(w2.rms_error**2 - noise2, 0.0))
+    tol = jnp.sqrt(s.conv_tol**2 + s.noise_factor**2 * noise2)
     steady = (jnp.abs(c1 - state.c1) < s.conv_rate * c1) & (
         jnp.abs(c2 - state.c2) < s.conv_rate * c2
     )
-    conv = ((ex1 < s.conv_tol) & (ex2 < s.conv_tol) | steady) & ok
+    conv = ((w1.rms_error < tol) & (w2.rms_error < tol) | steady) & ok
     good = jnp.where(conv, state.good + 1, 0)
     n_cycles = state.n_cycles + 1
     closed = state.closed | ((good >= s.conv_cycles) & (n_cycles >= s.min_open_cycles))
@@ -259,13 +274,6 @@ def controller_update(
     spread = jnp.maximum((n_total - n_cycles + n_steps - 1) // n_steps, 1)
     per = jnp.where(switching, jnp.where(schedule.per > 0, schedule.per, spread), state.per)
     ref_next = sel(closed, schedule.at(n_closed, per), ref_open)
-    # smoothed delays (the first cycle replaces the prior)
-    first = state.n_cycles == 0
-    ema = lambda old, new: jnp.where(first, new, (1.0 - w) * old + w * new)  # noqa: E731
-    dt1 = ema(state.dt1, d1)
-    dt2 = ema(state.dt2, d2)
-    dt1_lift = ema(state.dt1_lift, pts.t_start - t_on1)
-    dt_off = ema(state.dt_off, pts.t_return - t_off1)
     # feedforward at the next reference, and at the measured lift (the Fig. 3.9 quantity)
     m1 = eqx.tree_at(lambda q: q.c_f1, model, c1)
     if s.feedforward == "exact":
