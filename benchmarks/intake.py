@@ -85,7 +85,8 @@ def main():
     print(json.dumps(res["single_run"]))
 
     # 2. vmapped Monte Carlo
-    g = eqx.filter_jit(jax.vmap(lambda k: run_loop(plant, p2, settings, sched, k, on, a.mc_cycles)["peak"]))
+    g = eqx.filter_jit(jax.vmap(
+        lambda k: run_loop(plant, p2, settings, sched, k, on, a.mc_cycles)["peak"]))
     keys = jax.random.split(jax.random.PRNGKey(1), a.runs)
     comp, run, peaks = _time(g, keys, repeat=a.repeat)
     res["monte_carlo"] = dict(runs=a.runs, cycles=a.mc_cycles, compile_s=comp, run_s=run,

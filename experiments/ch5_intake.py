@@ -137,7 +137,8 @@ def main():
     for rpm in a.rpm:
         r = run_speed(p, rpm, a.per_step, a.stats, a.seed)
         results[str(int(rpm))] = r
-        print(json.dumps({k: v for k, v in r.items() if k not in ("calibration", "model_reduction", "thesis")}, indent=1))
+        skip = ("calibration", "model_reduction", "thesis")
+        print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))
         with open(path + ".tmp", "w") as f:
             json.dump(results, f, indent=2)
         os.replace(path + ".tmp", path)

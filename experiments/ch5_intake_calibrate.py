@@ -31,7 +31,8 @@ def main():
         row = dict(
             lag_for_9mm_ms=info["lag"] * 1e3, peak_mm=info["peak"] * 1e3,
             d_peak_d_supply_mm_per_psi=info["d_peak_d_supply"] * PSI * 1e3,
-            d_peak_d_dt1_mm_per_ms=info["d_peak_d_dt1"], d_peak_d_dt2_mm_per_ms=info["d_peak_d_dt2"],
+            d_peak_d_dt1_mm_per_ms=info["d_peak_d_dt1"],
+            d_peak_d_dt2_mm_per_ms=info["d_peak_d_dt2"],
             target_three_sigma_mm=info["three_sigma_target"] * 1e3,
             correlated_share=info["correlated_share"],
             supply_sigma_psi=info["supply_sigma"] / PSI, jitter_sigma_us=info["jitter_sigma"] * 1e6,

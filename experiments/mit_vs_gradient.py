@@ -25,7 +25,6 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import epvajax as ej
 from epvajax.intake import (
@@ -122,7 +121,8 @@ def _plot(rows, path):
     for j, key in enumerate(("err_c_f1", "err_c_f2")):
         for noise, mk in ((0.0, "o"), (15.0, "s"), (50.0, "^")):
             for gain, ls in ((0.2, ":"), (0.6, "-")):
-                rr = [r for r in rows if r["method"] == "mit" and r["noise_um"] == noise and r["gain"] == gain]
+                rr = [r for r in rows if r["method"] == "mit" and r["noise_um"] == noise
+                      and r["gain"] == gain]
                 ax[j].plot([r["cycles"] for r in rr], [max(r[key], 1e-4) for r in rr], ls,
                            marker=mk, label=f"MIT g={gain}, {noise:g} um")
             rr = [r for r in rows if r["method"] == "gradient" and r["noise_um"] == noise]

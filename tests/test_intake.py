@@ -81,7 +81,8 @@ def test_detected_points_match_the_model(setup, lag):
     assert float(cyc.t_return) < float(pts.t_point4) < float(cyc.t_damper)
     # with 15 um sensor noise the start point stays unbiased to well under a sample
     rng = np.random.default_rng(2)
-    starts = [float(_detect(y + 15e-6 * rng.standard_normal(N), d.on_time).t_start) for _ in range(12)]
+    starts = [float(_detect(y + 15e-6 * rng.standard_normal(N), d.on_time).t_start)
+              for _ in range(12)]
     assert abs(np.mean(starts) - float(cyc.t_start)) < 25e-6
 
 

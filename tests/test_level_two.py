@@ -87,7 +87,8 @@ def test_lock_equilibrium_balances_spring(plant):
     _, _, p2 = plant
     y_i = jnp.float64(8e-3)
     y_l, k_l = lock_equilibrium(p2, y_i)
-    assert float(p2.k_p * (y_l + p2.delta_p)) == pytest.approx(float(lock_force(p2, y_l, y_i)), rel=1e-10)
+    spring = float(p2.k_p * (y_l + p2.delta_p))
+    assert spring == pytest.approx(float(lock_force(p2, y_l, y_i)), rel=1e-10)
     assert 0 < float(y_i - y_l) < 1e-3  # a small drop: the swing on top of the lift
     assert float(k_l) > 10 * float(p2.k_p)
 

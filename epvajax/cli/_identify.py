@@ -62,7 +62,8 @@ def run(args):
 
     cd = eqx.tree_at(lambda c: c.lift, cd, cd.lift - base)
     drive = rec.op.drive()
-    drive = eqx.tree_at(lambda d: (d.lag, d.on_time), drive, (cd.lag[0], cd.t_off1[0] - cd.t_on1[0]))
+    drive = eqx.tree_at(lambda d: (d.lag, d.on_time), drive,
+                        (cd.lag[0], cd.t_off1[0] - cd.t_on1[0]))
     red = reduce_level_one(params, drive, cd.t - cd.t_on1[0], cd.lift[0])
     model = red.params(params, drive)
     extra = 0.0

@@ -11,6 +11,10 @@ from ._feedforward import delta1_hat as delta1_hat
 from ._feedforward import delta2_first_order as delta2_first_order
 from ._feedforward import free_return_exact as free_return_exact
 from ._feedforward import return_time_exact as return_time_exact
+from ._identify import CycleData as CycleData
+from ._identify import cycles_from_recording as cycles_from_recording
+from ._identify import identify_gradient as identify_gradient
+from ._identify import identify_mit as identify_mit
 from ._loop import ControllerState as ControllerState
 from ._loop import IntakeSettings as IntakeSettings
 from ._loop import Reference as Reference
@@ -27,7 +31,3 @@ from ._plant import Variation as Variation
 from ._run import bench_air_fraction as bench_air_fraction
 from ._run import intake_run as intake_run
 from ._run import summarize as summarize
-from ._identify import CycleData as CycleData
-from ._identify import cycles_from_recording as cycles_from_recording
-from ._identify import identify_gradient as identify_gradient
-from ._identify import identify_mit as identify_mit

@@ -34,7 +34,8 @@ def solenoid_current(t, t_on, t_off, delay, shape: CurrentShape | None = None):
     """Coil current at times ``t`` for a command on over ``[t_on, t_off)`` (A).
 
     The valley of the dip is at ``t_on + delay`` (the armature at its stop); the first
-    peak at ``t_on + electrical_fraction * delay``. Smooth at the peak, a kink at the valley (the armature's stop).
+    peak at ``t_on + electrical_fraction * delay``. Smooth at the peak, a kink at the valley
+    (the armature's stop).
     """
     sh = CurrentShape() if shape is None else shape
     t = jnp.asarray(t, dtype=jnp.float64)

@@ -111,8 +111,11 @@ def identify_mit(model: LevelTwoParams, settings: IntakeSettings, cd: CycleData)
         ow, cw, pts, d2 = _windows(model, settings, cd, lift, i2, on1, lag, off1)
         ow = dict(ow, n_window=settings.n_open_window)
         cw = dict(cw, n_window=settings.n_close_window)
-        e1 = jnp.maximum(jnp.nansum(mit_window(cd.t, lift, c0=c1, gamma=0.0, adapt=False, **ow).sensitivity ** 2) * dt, 1e-30)
-        e2 = jnp.maximum(jnp.nansum(mit_window(cd.t, lift, c0=c2, gamma=0.0, adapt=False, **cw).sensitivity ** 2) * dt, 1e-30)
+        def energy(c, w):
+            p = mit_window(cd.t, lift, c0=c, gamma=0.0, adapt=False, **w).sensitivity
+            return jnp.maximum(jnp.nansum(p**2) * dt, 1e-30)
+
+        e1, e2 = energy(c1, ow), energy(c2, cw)
         w1 = mit_window(cd.t, lift, c0=c1, gamma=settings.gamma1_open / e1, **ow)
         w2 = mit_window(cd.t, lift, c0=c2, gamma=settings.gamma2_open / e2, **cw)
         n1 = jnp.clip(w1.c, settings.c_min, settings.c_max)
@@ -130,7 +133,9 @@ def identify_mit(model: LevelTwoParams, settings: IntakeSettings, cd: CycleData)
 
 
 @eqx.filter_jit
-def identify_gradient(model: LevelTwoParams, settings: IntakeSettings, cd: CycleData, n_cycles=None):
+def identify_gradient(
+    model: LevelTwoParams, settings: IntakeSettings, cd: CycleData, n_cycles=None
+):
     """Offline least squares of (C_f1, C_f2) over the first ``n_cycles`` cycles' windows.
 
     Returns ``(c_f1, c_f2, stderr1, stderr2, rms, steps)``; standard errors from the

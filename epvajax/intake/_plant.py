@@ -67,7 +67,8 @@ class _Noise(eqx.Module):
 def _draws(key, var: Variation, state: _Noise, n):
     k1, k2, k3, k4, k5, k6 = jax.random.split(key, 6)
     w = jax.random.normal(k1)
-    supply = var.supply_rho * state.supply + jnp.sqrt(1.0 - var.supply_rho**2) * var.supply_sigma * w
+    innovation = jnp.sqrt(1.0 - var.supply_rho**2) * var.supply_sigma * w
+    supply = var.supply_rho * state.supply + innovation
     j1 = var.dt1_sigma * jax.random.normal(k2)
     j2 = var.dt2_sigma * jax.random.normal(k3)
     sensor = var.noise * jax.random.normal(k4, (n,))

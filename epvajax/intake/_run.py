@@ -36,7 +36,7 @@ def bench_air_fraction(params) -> float:
 
 
 def _check(name, value, lo=None, hi=None, positive=False):
-    if not (isinstance(value, (int, float)) and math.isfinite(value)):
+    if not (isinstance(value, int | float) and math.isfinite(value)):
         raise EpvaError(f"{name} must be a finite number, got {value!r}")
     if positive and value <= 0:
         raise EpvaError(f"{name} must be > 0, got {value}")
@@ -216,7 +216,10 @@ def summarize(rec, meta):
         summary["c_f1_final"] = _f(rec["c_f1"][-1])
         summary["c_f2_final"] = _f(rec["c_f2"][-1])
         m, s3 = _stats(rec["peak"][open_idx])
-        summary["open_loop_peak_mm"] = dict(mean=_f(m or np.nan, 1e3), three_sigma=_f(s3 or np.nan, 1e3))
+        summary["open_loop_peak_mm"] = dict(
+            mean=_f(np.nan if m is None else m, 1e3),
+            three_sigma=_f(np.nan if s3 is None else s3, 1e3),
+        )
         steps = []
         ref = rec["reference"]
         cl = np.where(closed)[0]

@@ -19,9 +19,9 @@ from ._model import lock_equilibrium as lock_equilibrium
 from ._model import lock_force as lock_force
 from ._model import peak_after_pulse as peak_after_pulse
 from ._model import simulate_level_two as simulate_level_two
-from ._stage import dominant_rate as dominant_rate
-from ._stage import stage_state as stage_state
-from ._stage import time_to_peak as time_to_peak
 from ._reduce import FIT_NAMES as FIT_NAMES
 from ._reduce import Reduction as Reduction
 from ._reduce import reduce_level_one as reduce_level_one
+from ._stage import dominant_rate as dominant_rate
+from ._stage import stage_state as stage_state
+from ._stage import time_to_peak as time_to_peak

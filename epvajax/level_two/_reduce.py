@@ -11,7 +11,6 @@ forward-mode sensitivities, in an unconstrained space (logs for the positive par
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import optimistix as optx
 

@@ -8,8 +8,9 @@ With $x = y - F/K$, $\\sigma = C/(2M)$, $\\omega_n^2 = K/M$ and
 $d = \\omega_n^2 - \\sigma^2$ (positive: under-damped, zero: critical, negative:
 over-damped), the solution from $(x_0, v_0)$ is
 
-$$x(t) = e^{-\\sigma t}\\,[x_0\\,\\mathcal C(t) + (v_0 + \\sigma x_0)\\,\\mathcal S(t)],\\qquad
-\\dot x(t) = e^{-\\sigma t}\\,[v_0\\,\\mathcal C(t) - (\\sigma v_0 + \\omega_n^2 x_0)\\,\\mathcal S(t)]$$
+$$x(t) = e^{-\\sigma t}\\,[x_0\\,\\mathcal C(t) + (v_0 + \\sigma x_0)\\,\\mathcal S(t)],$$
+$$\\dot x(t) = e^{-\\sigma t}\\,[v_0\\,\\mathcal C(t)
+  - (\\sigma v_0 + \\omega_n^2 x_0)\\,\\mathcal S(t)]$$
 
 with $\\mathcal C = \\cos(\\sqrt d\\,t)$, $\\mathcal S = \\sin(\\sqrt d\\,t)/\\sqrt d$ for $d > 0$,
 $\\cosh$/$\\sinh$ of $\\sqrt{-d}\\,t$ for $d < 0$, and their Taylor series near $d t^2 = 0$,
