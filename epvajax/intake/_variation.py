@@ -154,14 +154,17 @@ def level_one_settings(info, **overrides):
     accepts estimates that have settled (less than 0.5 % change per cycle for 3 cycles); the
     open-loop period lasts at least 20 cycles; the closing window starts 1 mm into the
     return, from the measured state (the level-one return is first held back by the
-    chamber's residual air until the outlet port valve opens).
+    chamber's residual air until the outlet port valve opens); the windows start at each
+    cycle's own detected points (its solenoid jitter is real and larger than the detection
+    noise: averaging the delays over cycles, right for a noise-only plant, misaligned the
+    model here and, measured, broke the 7 mm and final 9 mm steps).
     """
     from ._loop import IntakeSettings
 
     kw = dict(
         c1_init=info["c_f1"], c2_init=info["c_f2"], pulse_end_extra=info["pulse_end_extra"],
         conv_tol=max(IntakeSettings.conv_tol, 2.0 * info["rms"]), conv_rate=0.005,
-        min_open_cycles=20, close_start_drop=1.0e-3,
+        min_open_cycles=20, close_start_drop=1.0e-3, smooth_windows=False,
     )
     kw.update(overrides)
     return IntakeSettings(**kw)
