@@ -6,9 +6,10 @@ cycles' columns are differenced together) over ``scipy.integrate.solve_ivp`` (LS
 the exported jitted Jacobian, restarting at every solenoid edge:
 ``epvajax.solve_ivp_restarting``) on ``epvajax.export_ode``.
 
-Same problem for both, in one run: the shipped 5000 rpm recording
-(``data/bench_5000rpm_80psi.csv.gz``), the same evenly spaced cycles (``--cycles``, default
-3), the default free set (c_f, cd_in, cd_out, alpha_p) from the bench preset, the default
+Same problem for both, in one run: by default the shipped 5000 rpm recording
+(``data/bench_5000rpm_80psi.csv.gz``) with 3 evenly spaced cycles (``--cycles``), so that
+the run stays a few minutes here; ``--default-fit`` takes the problem of ``epvajax fit``
+itself (both shipped recordings, 5 cycles each). The default free set (c_f, cd_in, cd_out, alpha_p) from the bench preset, the default
 nuisances (sensor offset; per-cycle response shift and solenoid-2 lag), the same residual
 (mm), the same model construction (each cycle from the end state of one period from rest
 at the nominal drive; the cycle's recorded supply; the shift by linear interpolation on the
@@ -46,31 +47,38 @@ import epvajax as e  # noqa: E402
 import fitting  # noqa: E402
 from epvajax._bench_csv import read_bench_csv  # noqa: E402
 from epvajax._units import MM  # noqa: E402
+from epvajax.cli._fit import DEFAULT_DATA  # noqa: E402
 from fitting._problem import CYCLE_NUISANCE_BIJECTOR, select_cycles  # noqa: E402
 
-DATA = os.path.join(os.path.dirname(__file__), "..", "data", "bench_5000rpm_80psi.csv.gz")
+DATA_DIR = os.path.join(_HERE, "..", "data")
 FREE = fitting.DEFAULT_FREE
 TOL = 1e-6  # the model's default rtol = atol (scaled state)
 FTOL = XTOL = 1e-8
 
 
-def scipy_problem(rec, cycles, base):
-    """Residual function of the SciPy route and its bounds, start, column sparsity."""
-    op_drive = rec.op.drive()
-    dt = rec.dt
-    n = int(np.floor(rec.op.period_ms * 1e-3 / dt + 1e-6))
-    grid = np.arange(n) * dt
-    period = float(op_drive.period)
-    slices = rec.cycle_slices()
-    meas = [np.asarray(rec.lift[slices[k]][:n]) for k in cycles]
-    supplies = [float(np.mean(rec.supply[slices[k]])) for k in cycles]
-    c = len(cycles)
-    nphys = len(FREE)
-    counter = {"solves": 0, "fun": 0}
+def scipy_problem(selections, base):
+    """Residual function of the SciPy route, its bounds, start, per-variable FD steps and
+    column sparsity, for recordings with their selected cycles ``[(rec, cycles), ...]``.
 
-    def drive_of(supply, lag):
-        return e.Drive(*(np.float64(v) for v in (supply, float(op_drive.oil), period,
-                                                 float(op_drive.on_time), lag)))
+    Layout of x (as our fit's): the free parameters, one offset (mm) per recording, then
+    every cycle's shift (ms), then every cycle's lag correction (ms)."""
+    nphys = len(FREE)
+    nrec = len(selections)
+    counter = {"solves": 0, "fun": 0}
+    exps = []  # per recording: (nominal drive, dt, n, grid, [(meas, supply)])
+    for rec, cycles in selections:
+        dt = rec.dt
+        n = int(np.floor(rec.op.period_ms * 1e-3 / dt + 1e-6))
+        slices = rec.cycle_slices()
+        cyc = [(np.asarray(rec.lift[slices[k]][:n]), float(np.mean(rec.supply[slices[k]])))
+               for k in cycles]
+        exps.append((rec.op.drive(), dt, n, np.arange(n) * dt, cyc))
+    c = sum(len(x[4]) for x in exps)
+
+    def drive_of(nominal, supply, lag):
+        return e.Drive(*(np.float64(v) for v in (supply, float(nominal.oil),
+                                                 float(nominal.period),
+                                                 float(nominal.on_time), lag)))
 
     def solve(params, drive, y0, t_eval):
         ode = e.export_ode(params, drive)
@@ -83,20 +91,22 @@ def scipy_problem(rec, cycles, base):
     def fun(x):
         counter["fun"] += 1
         params = e.replace_params(base, **{k: float(v) for k, v in zip(FREE, x[:nphys])})
-        offset = x[nphys] * MM
-        shift = x[nphys + 1 : nphys + 1 + c] * 1e-3
-        dlag = x[nphys + 1 + c :] * 1e-3
-        nominal = drive_of(float(op_drive.supply), float(op_drive.lag))
-        # the end state of the warm-up period: sampled 1e-12 of a period short of its end
-        # (solve_ivp_restarting appends the end time itself and rejects a repeated time)
-        y_warm = solve(params, nominal, None, np.append(grid, period * (1.0 - 1e-12)))
-        y0 = y_warm[:, -1]
-        out = []
-        for j in range(c):
-            lag = min(max(float(op_drive.lag) + dlag[j], 0.0), float(op_drive.on_time) - dt)
-            y = solve(params, drive_of(supplies[j], lag), y0, grid)
-            lift = np.interp(grid - shift[j], grid, y[e.LIFT_INDEX])
-            out.append((lift + offset - meas[j]) / MM)
+        shift = x[nphys + nrec : nphys + nrec + c] * 1e-3
+        dlag = x[nphys + nrec + c :] * 1e-3
+        out, j = [], 0
+        for r, (nominal, dt, n, grid, cyc) in enumerate(exps):
+            offset = x[nphys + r] * MM
+            period = float(nominal.period)
+            warm = drive_of(nominal, float(nominal.supply), float(nominal.lag))
+            # the end state of the warm-up period: sampled 1e-12 of a period short of its
+            # end (solve_ivp_restarting appends the end time itself and rejects a repeat)
+            y0 = solve(params, warm, None, np.append(grid, period * (1.0 - 1e-12)))[:, -1]
+            for meas, supply in cyc:
+                lag = min(max(float(nominal.lag) + dlag[j], 0.0), float(nominal.on_time) - dt)
+                y = solve(params, drive_of(nominal, supply, lag), y0, grid)
+                lift = np.interp(grid - shift[j], grid, y[e.LIFT_INDEX])
+                out.append((lift + offset - meas) / MM)
+                j += 1
         return np.concatenate(out)
 
     props = fitting.default_properties(FREE)
@@ -110,34 +120,50 @@ def scipy_problem(rec, cycles, base):
             lo.append(1e-9)
             hi.append(np.inf)
     sb, lb = CYCLE_NUISANCE_BIJECTOR["shift"], CYCLE_NUISANCE_BIJECTOR["lag"]
-    lo += [-np.inf] + [sb.lo * 1e3] * c + [lb.lo * 1e3] * c
-    hi += [np.inf] + [sb.hi * 1e3] * c + [lb.hi * 1e3] * c
-    x0 = np.concatenate([[float(getattr(base, k)) for k in FREE], np.zeros(1 + 2 * c)])
-    sparsity = np.zeros((c * n, x0.size), dtype=int)
-    sparsity[:, : nphys + 1] = 1
-    for j in range(c):
-        sparsity[j * n : (j + 1) * n, nphys + 1 + j] = 1
-        sparsity[j * n : (j + 1) * n, nphys + 1 + c + j] = 1
-    return fun, x0, (np.asarray(lo), np.asarray(hi)), sparsity, counter
+    lo += [-np.inf] * nrec + [sb.lo * 1e3] * c + [lb.lo * 1e3] * c
+    hi += [np.inf] * nrec + [sb.hi * 1e3] * c + [lb.hi * 1e3] * c
+    x0 = np.concatenate([[float(getattr(base, k)) for k in FREE], np.zeros(nrec + 2 * c)])
+    # FD steps (relative, x max(1, |x|)): 1e-3 of each parameter, 1 um of offset, 10 us of
+    # shift and lag (as our lag columns: far above the ODE solve's noise)
+    diff_step = np.concatenate([np.full(nphys + nrec, 1e-3), np.full(2 * c, 1e-2)])
+    rows = [x[2] for x in exps for _ in x[4]]
+    sparsity = np.zeros((sum(rows), x0.size), dtype=int)
+    sparsity[:, :nphys] = 1
+    r0, j = 0, 0
+    for r, x in enumerate(exps):
+        for _ in x[4]:
+            sl = slice(r0, r0 + x[2])
+            sparsity[sl, nphys + r] = 1
+            sparsity[sl, nphys + nrec + j] = 1
+            sparsity[sl, nphys + nrec + c + j] = 1
+            r0 += x[2]
+            j += 1
+    return fun, x0, (np.asarray(lo), np.asarray(hi)), diff_step, sparsity, counter
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=3)
+    ap.add_argument("--cycles", type=int, default=3, help="cycles per recording (default 3)")
+    ap.add_argument("--default-fit", action="store_true",
+                    help="the full default fit (both shipped recordings, 5 cycles each; "
+                    "the SciPy side takes about 10 minutes on 2 loaded cores)")
     args = ap.parse_args()
     from scipy.optimize import least_squares
 
     print(f"# fitting benchmark ({platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, jax {jax.__version__}, {jax.devices()[0].platform})")
-    rec, _ = read_bench_csv(DATA)
+    files = DEFAULT_DATA if args.default_fit else DEFAULT_DATA[1:]
+    ncyc = 5 if args.default_fit else args.cycles
+    recs = [read_bench_csv(os.path.join(DATA_DIR, f))[0] for f in files]
     base = e.default_params("bench")
-    sel = select_cycles(rec, args.cycles, "bench_5000rpm_80psi")
-    print(f"data: {os.path.basename(DATA)}, cycles {list(sel.cycles)}, free {', '.join(FREE)}"
-          ", nuisances offset + per-cycle shift and lag")
+    sels = [select_cycles(r, ncyc, f) for r, f in zip(recs, files)]
+    for f, sel in zip(files, sels):
+        print(f"data: {f}, cycles {list(sel.cycles)}")
+    print(f"free {', '.join(FREE)}; nuisances: offset per recording, shift and lag per cycle")
 
-    settings = fitting.FitSettings(max_cycles=args.cycles, xtol=XTOL, ftol=FTOL, max_iter=100)
+    settings = fitting.FitSettings(max_cycles=ncyc, xtol=XTOL, ftol=FTOL, max_iter=100)
     t0 = time.perf_counter()
-    res = fitting.fit([rec], base, settings)
+    res = fitting.fit(recs, base, settings)
     t_ours = time.perf_counter() - t0
     ours_x = np.asarray([res.parameters[k].value for k in FREE])
     ours_se = np.asarray([res.parameters[k].stderr for k in FREE])
@@ -148,10 +174,11 @@ def main():
           f"{'converged' if res.converged else 'NOT converged'} ({res.reason}), "
           f"loss {ours_loss:.6g}")
 
-    fun, x0, bounds, sparsity, counter = scipy_problem(rec, sel.cycles, base)
+    fun, x0, bounds, diff_step, sparsity, counter = scipy_problem(
+        [(r, sel.cycles) for r, sel in zip(recs, sels)], base)
     t0 = time.perf_counter()
     sp = least_squares(fun, x0, bounds=bounds, jac="2-point", jac_sparsity=sparsity,
-                       x_scale="jac", diff_step=1e-3, ftol=FTOL, xtol=XTOL, gtol=1e-12,
+                       x_scale="jac", diff_step=diff_step, ftol=FTOL, xtol=XTOL, gtol=1e-12,
                        method="trf", max_nfev=2000)
     t_scipy = time.perf_counter() - t0
     sp_loss = 0.5 * float(np.sum(sp.fun**2))
@@ -160,6 +187,9 @@ def main():
           f"{counter['solves']} ODE solves), status {sp.status} ({sp.message}), "
           f"loss {sp_loss:.6g}")
 
+    s2 = res.residual_stats["sigma_mm"] ** 2
+    print(f"final loss, SciPy - epvajax: {sp_loss - ours_loss:+.3g} mm^2 = "
+          f"{(sp_loss - ours_loss) / s2:+.2f} s^2 (s = {res.residual_stats['sigma_mm'] * 1e3:.2f} um)")
     print("\n| parameter | epvajax | std err | SciPy | difference / std err |")
     print("|---|---|---|---|---|")
     for k, a, s, b in zip(FREE, ours_x, ours_se, sp.x[: len(FREE)]):

@@ -190,19 +190,24 @@ class _Model(eqx.Module):
         return jnp.concatenate([jac_g] + blocks, axis=1)
 
     def residuals_ad(self, u):
-        """:meth:`residuals` whose JAX derivative is :meth:`jacobian` (a ``custom_jvp``),
-        so optimistix and optax get the same, correct, derivatives as the LM driver."""
+        """:meth:`residuals` whose JAX derivative with respect to ``u`` is :meth:`jacobian`
+        (a ``custom_jvp``), so optimistix and optax get the same derivatives as the LM
+        driver."""
+        return _residuals_ad(self, u)
 
-        @jax.custom_jvp
-        def res(v):
-            return self.residuals(v)
 
-        @res.defjvp
-        def res_jvp(primals, tangents):
-            (v,), (dv,) = primals, tangents
-            return self.residuals(v), self.jacobian(v) @ dv
+@jax.custom_jvp
+def _residuals_ad(model: _Model, u):
+    return model.residuals(u)
 
-        return res(u)
+
+@_residuals_ad.defjvp
+def _residuals_ad_jvp(primals, tangents):
+    # The model is an argument (not closed over, so no tracer leaks when an optimiser
+    # traces it); its own tangent is ignored: only u is ever differentiated.
+    model, u = primals
+    _, du = tangents
+    return model.residuals(u), model.jacobian(u) @ du
 
 
 # Module-level jitted functions, so that fits of same-shaped problems (new data, new start

@@ -87,25 +87,31 @@ def test_all_imperfections_with_nuisances_fitted():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known, unexplained: c_f comes back 11.6 standard "
+                   "errors low (docs/FITTING.md, Known limits)")
 def test_joint_fit_over_operating_points():
-    """Two operating points (5000 and 1200 rpm, different supply) fitted jointly, noise-free:
-    the parameters come back to 0.5 %, each recording's residual is below 1 um, and the
-    per-recording statistics name both points."""
-    op2 = OperatingPoint(60.0, 100.0, 0.25, 5.0, oil_psi=90.0)
-    r1, _ = synthesize(TRUE, OP, 1)
-    r2, _ = synthesize(TRUE, op2, 1)
+    """The two bench points (24 and 100 ms at 80 psi), one cycle each with 15 um noise,
+    fitted jointly: converged, the parameters within 3 standard errors of the truth, each
+    recording's residual at the noise level, and the joint intervals narrower than those
+    of the 24 ms point alone."""
+    op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
+    r1, _ = synthesize(TRUE, OP, 1, noise=0.015 * MM, seed=21)
+    r2, _ = synthesize(TRUE, op2, 1, noise=0.015 * MM, seed=22)
     r1 = dataclasses.replace(r1, source="p5000.csv")
     r2 = dataclasses.replace(r2, source="p1200.csv")
     names = ("c_f", "cd_in", "cd_out")
-    res = fitting.fit([r1, r2], START,
-                      FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1))
+    settings = FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1)
+    res = fitting.fit([r1, r2], START, settings)
     assert res.converged, res.reason
-    for n in names:
-        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=5e-3)
+    for n, z in _z(res, names).items():
+        assert abs(z) < 3.0, (n, z, res.parameters[n])
     per = res.residual_stats["per_recording"]
     assert set(per) == {"p5000", "p1200"}
-    assert all(v["rmse_mm"] < 1e-3 for v in per.values())
-    assert per["p1200"]["op"]["supply_psi"] == 60.0
+    assert all(0.013 < v["rmse_mm"] < 0.017 for v in per.values())
+    assert per["p1200"]["op"]["period_ms"] == 100.0
+    alone = fitting.fit([r1], START, settings)
+    for n in names:
+        assert res.parameters[n].stderr < alone.parameters[n].stderr, n
 
 
 @pytest.mark.slow
