@@ -110,13 +110,15 @@ def solve_ivp_restarting(ode: ExportedODE, t_eval, method="LSODA", rtol=1e-6, at
     for a, b in zip(bounds[:-1], bounds[1:]):
         last = b == ode.t1
         sel = (t_eval >= a) & ((t_eval <= b) if last else (t_eval < b))
-        ts = np.append(t_eval[sel], b)
+        ts = t_eval[sel]
+        if ts.size == 0 or ts[-1] < b:
+            ts = np.append(ts, b)  # also integrate to the segment's end (the next start)
         sol = solve_ivp(
             ode.fun, (a, b), y, method=method, t_eval=ts, rtol=rtol, atol=atol_vec, jac=jac, **kw
         )
         if sol.status < 0:
             raise RuntimeError(f"solve_ivp ({method}) failed on [{a}, {b}]: {sol.message}")
-        out[:, sel] = sol.y[:, :-1]
+        out[:, sel] = sol.y[:, : int(np.count_nonzero(sel))]
         nfev += sol.nfev
         y = sol.y[:, -1]
     return out, nfev

@@ -6,6 +6,8 @@ The optimiser works on ``u`` in R; the model sees ``x = forward(u)``. Each bijec
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -14,18 +16,21 @@ import jax.numpy as jnp
 class Bijector(eqx.Module):
     """Base class: ``forward(u) -> x`` and its inverse ``inverse(x) -> u``."""
 
+    @abc.abstractmethod
     def forward(self, u):
-        raise NotImplementedError
+        """The constrained value x for an unconstrained u."""
 
+    @abc.abstractmethod
     def inverse(self, x):
-        raise NotImplementedError
+        """The unconstrained u for a value x (NaN outside the range)."""
 
     def contains(self, x) -> bool:
         """Whether the (concrete) value ``x`` lies in the bijector's range."""
         return bool(jnp.isfinite(self.inverse(jnp.asarray(x, dtype=jnp.float64))))
 
+    @abc.abstractmethod
     def describe(self) -> str:
-        raise NotImplementedError
+        """The range as text, e.g. ``(0, inf)``."""
 
 
 class Affine(Bijector):
