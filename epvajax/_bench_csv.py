@@ -45,12 +45,12 @@ import json
 import math
 import os
 import re
-import tempfile
 import zlib
 
 import numpy as np
 
 from ._errors import EpvaError
+from ._io import atomic_write_bytes, atomic_write_text  # noqa: F401 (re-exported)
 from ._operating import OperatingPoint
 from ._units import MM, MS, P_ATM, PSI
 
@@ -539,27 +539,3 @@ def write_bench_csv(
     if path.endswith(".gz"):
         payload = gzip.compress(payload, compresslevel=9, mtime=0)
     atomic_write_bytes(path, payload)
-
-
-def atomic_write_bytes(path: str, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` via a temporary file in the same directory + rename."""
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Text version of :func:`atomic_write_bytes` (UTF-8)."""
-    atomic_write_bytes(path, text.encode("utf-8"))

@@ -3,8 +3,6 @@ the convergence history."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 
 import numpy as np
 
@@ -64,17 +62,6 @@ def report_figure(result, path, max_cycles_shown: int = 3) -> None:
         lines.append("warning: " + (w if len(w) < 90 else w[:87] + "..."))
     axt.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=7.5)
     fig.tight_layout()
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=ext, dir=d)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    finally:
-        plt.close(fig)
+    from epvajax._io import save_figure
+
+    save_figure(fig, path)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 
 import numpy as np
 
@@ -49,14 +47,7 @@ def plot_run(result, path):
 
 
 def save_atomic(fig, path):
-    """Save a figure through a temporary file in the same directory, then rename."""
-    d = os.path.dirname(os.path.abspath(path))
-    ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=ext)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Save a figure atomically (see :func:`epvajax._io.save_figure`)."""
+    from .._io import save_figure
+
+    save_figure(fig, path)
