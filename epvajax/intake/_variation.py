@@ -29,7 +29,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._operating import OperatingPoint
-from .._units import BENCH_DT, MS, rpm_to_period_s
+from .._units import BENCH_DT, MS, PSI, rpm_to_period_s
 from ._plant import Variation
 
 #: Sensor noise of the laser displacement sensor, m (1 sigma; issue: 10-20 um).
@@ -96,7 +96,7 @@ def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, du
             hi = mid
     lag = 0.5 * (lo + hi)
     on = float(base.on_time)
-    dp, dj = 0.5 * 6894.757293168361, 50e-6
+    dp, dj = 0.5 * PSI, 50e-6  # Pa (half a psi), s
     sup = float(base.supply)
     s_sup = (peak(lag=lag, supply=sup + dp) - peak(lag=lag, supply=sup - dp)) / (2 * dp)
     # solenoid 1 later by j: lag - j and on-time - j; solenoid 2 later by j: lag + j
