@@ -5,26 +5,10 @@ from __future__ import annotations
 import math
 
 from .._bench_csv import write_bench_csv
-from .._errors import EpvaError
 from .._operating import OperatingPoint
-from .._paramfile import load_params_file
-from .._params import PRESETS, default_params, params_from_dict
 from .._synth import synthesize
 from .._units import MM, MS, PSI
-
-
-def parse_sets(items) -> dict[str, float]:
-    """``NAME=VALUE`` strings -> dict (values SI); one-line errors."""
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise EpvaError(f"--set expects NAME=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = float(v)
-        except ValueError:
-            raise EpvaError(f"--set {k.strip()}: {v!r} is not a number") from None
-    return out
+from ._common import add_param_args, resolve_params
 
 
 def add_parser(sub):
@@ -40,10 +24,7 @@ def add_parser(sub):
     p.add_argument("--lag-ms", type=float, required=True, help="solenoid 1 to 2 lag, ms")
     p.add_argument("--oil-psi", type=float, default=None, help="oil supply, psi gauge (default: = air)")
     p.add_argument("--cycles", type=int, default=1)
-    p.add_argument("--preset", default="bench", choices=sorted(PRESETS))
-    p.add_argument("--params", default=None, help="start from a fit result or flat JSON of SI values")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="true parameter value (SI); repeatable")
+    add_param_args(p, default_preset="bench")  # --preset, --params, --set (true values, SI)
     p.add_argument("--noise-mm", type=float, default=None, help="lift sensor noise (std), mm")
     p.add_argument("--resolution-mm", type=float, default=None, help="lift quantisation step, mm")
     p.add_argument("--offset-mm", type=float, default=None, help="lift sensor offset, mm")
@@ -64,12 +45,7 @@ def _opt(v, scale):
 
 def run(args):
     op = OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
-    params = default_params(args.preset)
-    if args.params:
-        params = load_params_file(args.params, params)
-    sets = parse_sets(args.set)
-    if sets:
-        params = params_from_dict(sets, params, where="--set")
+    params = resolve_params(args)
     rec, meta = synthesize(
         params, op, args.cycles,
         noise=_opt(args.noise_mm, MM), resolution=_opt(args.resolution_mm, MM),
