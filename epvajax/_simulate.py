@@ -302,26 +302,23 @@ def _batched_solver(cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
     """A batched (params, drive) -> Trace solver, one function object per setting (so that
     the sharded compilation is cached)."""
 
-    def one(params, drive):
-        y0 = rest_state(params, drive)
-        trace, _, _ = _simulate_drive.__wrapped__(
-            params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
-        )
-        return trace
-
-    return lambda batch: jax.vmap(one)(*batch)
+    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps)
+    return lambda batch: jax.vmap(lambda p, d: _from_rest(p, d, *settings))(*batch)
 
 
 @functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
 def _simulate_drives(params, drives, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
-    def one(drive):
-        y0 = rest_state(params, drive)
-        trace, _, _ = _simulate_drive.__wrapped__(
-            params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
-        )
-        return trace
+    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps)
+    return jax.vmap(lambda drive: _from_rest(params, drive, *settings))(drives)
 
-    return jax.vmap(one)(drives)
+
+def _from_rest(params, drive, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+    """One point's trace from rest (the body shared by the batched solvers)."""
+    y0 = rest_state(params, drive)
+    trace, _, _ = _simulate_drive.__wrapped__(
+        params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
+    )
+    return trace
 
 
 def thesis_matrix() -> list[OperatingPoint]:
