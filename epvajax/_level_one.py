@@ -195,9 +195,13 @@ def _lock_rate(y, yd, y_lock, s1):
     return s1 * held + (1.0 - s1) * free
 
 
-def observe(t, y, p: Params, drive: Drive):
-    """Algebraic quantities at a state: commands, spool fractions, oil and cup pressures."""
-    c1, c2 = commands(t, drive)
+def observe(t, y, p: Params, drive: Drive, cmds=None):
+    """Algebraic quantities at a state: commands, spool fractions, oil and cup pressures.
+
+    ``cmds``, when given, is the pair (c1, c2) of solenoid commands to use instead of
+    ``commands(t, drive)`` (a solver that knows which segment between edges it is in).
+    """
+    c1, c2 = commands(t, drive) if cmds is None else cmds
     s1 = _smoothstep(y[X1] / p.spool_travel)
     s2 = _smoothstep(y[X2] / p.spool_travel)
     p_oil = oil_pressure(y[Y], y[YD], y[Y_LOCK], s1, drive.oil, p)
@@ -206,7 +210,7 @@ def observe(t, y, p: Params, drive: Drive):
     return dict(c1=c1, c2=c2, s1=s1, s2=s2, p_oil=p_oil, p_cup_l=p_cup_l, p_cup_r=p_cup_r)
 
 
-def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0):
+def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
     """The level-one vector field dy/dt (SI units), Eqs. (2.1)-(2.55).
 
     **Arguments:**
@@ -217,12 +221,14 @@ def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0):
     - `drive`: :class:`epvajax.Drive` (absolute supply and oil pressures, timing).
     - `f_ext`: extra force on the valve, N, positive opening (e.g. minus the cylinder
       back-pressure force of an exhaust valve, Eq. 4.1).
+    - `cmds`: optional (c1, c2) solenoid commands overriding ``commands(t, drive)``; used by
+      the time-scaled solve, which knows the segment between two edges it integrates.
 
     **Returns:** dy/dt, shape (18,).
     """
     p = params
     k, rg, pa, ta = p.gas_k, p.gas_r, p.p_atm, p.t_atm
-    obs = observe(t, y, p, drive)
+    obs = observe(t, y, p, drive, cmds)
     c1, c2, s1 = obs["c1"], obs["c2"], obs["s1"]
 
     # Solenoids and spools, Eqs. (2.53)-(2.55)
