@@ -24,7 +24,15 @@ entry:
  15    yd           valve velocity                                        m/s
  16    y_lock       latch lock position (memory of the check valve)       m
  17    m_in         cumulative air mass drawn from the supply             kg
+ 18    p_cup_r      inlet port valve cup pressure (P_cupR), Sec. 2.2      Pa
+ 19    p_cup_l      outlet port valve cup pressure (P_cupL), Sec. 2.2     Pa
 ====  ===========  ====================================================  ========
+
+The two cup pressures are states only where ``cup_volume > 0`` (the ``bench`` preset):
+each cup is an isothermal air volume behind its port valve, filled from the supply and
+vented to the atmosphere through the spool ports (``cup_rates``). With ``cup_volume = 0``
+(the ``chapter2`` preset) they are frozen and the cups follow the spools instantly, as
+the stage descriptions of Sec. 2.2 have it (the V -> 0 limit of the same model).
 
 The only discontinuities in time are the solenoid command edges (known times, handed to
 the step-size controller as jump times); everything else is continuous in the state. The
@@ -42,11 +50,12 @@ from ._flow import mass_flow
 from ._operating import Drive
 from ._params import Params
 
-(I1, I2, X1, V1, X2, V2, W, WD, Z, ZD, P_P, M_P, P_L, M_L, Y, YD, Y_LOCK, M_IN) = range(18)
-N_STATES = 18
+(I1, I2, X1, V1, X2, V2, W, WD, Z, ZD, P_P, M_P, P_L, M_L, Y, YD, Y_LOCK, M_IN, P_CR,
+ P_CL) = range(20)  # fmt: skip
+N_STATES = 20
 STATE_NAMES = (
     "i1", "i2", "x1", "v1", "x2", "v2", "w", "wd", "z", "zd",
-    "p_p", "m_p", "p_l", "m_l", "y", "yd", "y_lock", "m_in",
+    "p_p", "m_p", "p_l", "m_l", "y", "yd", "y_lock", "m_in", "p_cup_r", "p_cup_l",
 )  # fmt: skip
 LIFT_INDEX = Y
 VELOCITY_INDEX = YD
@@ -55,7 +64,7 @@ VELOCITY_INDEX = YD
 #: one relative and absolute tolerance serve every component.
 STATE_SCALE = np.array(
     [1.0, 1.0, 1e-3, 1.0, 1e-3, 1.0, 1e-3, 1.0, 1e-3, 1.0, 1e5, 1e-5, 1e5, 1e-6, 1e-3, 1.0,
-     1e-3, 1e-5]
+     1e-3, 1e-5, 1e5, 1e5]
 )  # fmt: skip
 
 # Contact model of the travel limits of the spools and port valves (not fitted): a stiff
@@ -205,9 +214,56 @@ def observe(t, y, p: Params, drive: Drive, cmds=None):
     s1 = _smoothstep(y[X1] / p.spool_travel)
     s2 = _smoothstep(y[X2] / p.spool_travel)
     p_oil = oil_pressure(y[Y], y[YD], y[Y_LOCK], s1, drive.oil, p)
-    p_cup_l = p.p_atm + s1 * (drive.supply - p.p_atm)
-    p_cup_r = drive.supply - s1 * (1.0 - s2) * (drive.supply - p.p_atm)
+    # Cups that follow the spools instantly (Sec. 2.2; cup_volume = 0), else the states
+    on = p.cup_volume > 0.0
+    p_cup_l = jnp.where(on, y[P_CL], p.p_atm + s1 * (drive.supply - p.p_atm))
+    p_cup_r = jnp.where(on, y[P_CR], drive.supply - s1 * (1.0 - s2) * (drive.supply - p.p_atm))
     return dict(c1=c1, c2=c2, s1=s1, s2=s2, p_oil=p_oil, p_cup_l=p_cup_l, p_cup_r=p_cup_r)
+
+
+def cup_rates(y, s1, s2, p: Params, drive: Drive):
+    """Pressure rates of the two port-valve cups and the supply air they draw (Sec. 2.2).
+
+    Each cup is an air volume behind its port valve, joined to the supply and to the
+    atmosphere through spool ports of effective area ``cup_port_area`` (C_d A), isothermal
+    at ``t_atm`` (small volume, large wall area), with the orifice law (2.7)-(2.9):
+
+    ``V dP/dt = R T (mdot_fill - mdot_vent) + P A_c qdot``,
+    ``V = cup_volume + A_c (q_max - q)`` (the valve moves into its cup as it opens).
+
+    The spools set the open fraction of each path, as the stage descriptions say:
+
+    - inlet cup (P_cupR): fed through spool 1 at rest or through spool 2 when it is
+      energised (check valve S2 then shuts the vent), vented through spool 1 when it is
+      energised: ``fill = 1 - s1 (1 - s2)``, ``vent = s1 (1 - s2)``;
+    - outlet cup (P_cupL): fed through spool 1 energised, vented through it at rest:
+      ``fill = s1``, ``vent = 1 - s1``.
+
+    The asymmetry Delta t_1 > Delta t_2 of Sec. 3.3.1 follows: to open, the inlet valve
+    waits until its cup gauge pressure has fallen below ``1 - (r1/r2)^2`` of the supply's
+    (27 % for r1 = 5.1 mm, r2 = 6 mm), a blow-down through the vent; to close, the cup
+    only has to fill back to that 27 % from the supply, a short choked charge. With ``cup_volume = 0`` the rates are zero (the
+    states are unused; ``observe`` then uses the instantaneous cup pressures).
+
+    Returns ``(dP_cupR/dt, dP_cupL/dt, supply mass flow into the cups)``.
+    """
+    k, rg, pa, ta = p.gas_k, p.gas_r, p.p_atm, p.t_atm
+    on = p.cup_volume > 0.0
+    a_c = jnp.pi * p.r2**2
+    area = p.cup_port_area
+    vent_r = s1 * (1.0 - s2)
+    fill_r, _ = mass_flow(area * (1.0 - vent_r), drive.supply, ta, y[P_CR], ta, k, rg)
+    out_r, _ = mass_flow(area * vent_r, y[P_CR], ta, pa, ta, k, rg)
+    fill_l, _ = mass_flow(area * s1, drive.supply, ta, y[P_CL], ta, k, rg)
+    out_l, _ = mass_flow(area * (1.0 - s1), y[P_CL], ta, pa, ta, k, rg)
+    vol = jnp.where(on, p.cup_volume, 1.0)  # double-where: no division by a zero volume
+    v_r = vol + a_c * (p.w_max - y[W])
+    v_l = vol + a_c * (p.z_max - y[Z])
+    dp_r = (rg * ta * (fill_r - out_r) + y[P_CR] * a_c * y[WD]) / v_r
+    dp_l = (rg * ta * (fill_l - out_l) + y[P_CL] * a_c * y[ZD]) / v_l
+    zero = jnp.zeros_like(dp_r)
+    return (jnp.where(on, dp_r, zero), jnp.where(on, dp_l, zero),
+            jnp.where(on, fill_r + fill_l, zero))  # fmt: skip
 
 
 def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
@@ -293,20 +349,22 @@ def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=No
         + f_ext
     )
     dlock = _lock_rate(y[Y], y[YD], y[Y_LOCK], s1)
+    dp_cup_r, dp_cup_l, md_cups = cup_rates(y, s1, obs["s2"], p, drive)
 
     return jnp.stack(
         [
             di1, di2, y[V1], a1, y[V2], a2,
             y[WD], f_w / p.m_cr, y[ZD], f_z / p.m_cl,
             dp_p, dm_p, dp_l, dm_l,
-            y[YD], f_y / p.mass, dlock, md_in,
+            y[YD], f_y / p.mass, dlock, md_in + md_cups, dp_cup_r, dp_cup_l,
         ]
     )  # fmt: skip
 
 
 def rest_state(params: Params, drive: Drive):
     """The actuator at rest: solenoids off, valves shut, chambers at ambient pressure,
-    the valve pressed on its seat by the spring preload less the oil force."""
+    the valve pressed on its seat by the spring preload less the oil force; the inlet
+    valve's cup at supply pressure, the outlet valve's at ambient (spool 1 at rest)."""
     p = params
     rg, pa, ta = p.gas_r, p.p_atm, p.t_atm
     seat_force = p.k_p * p.delta_p - (drive.oil - pa) * p.a_cap
@@ -316,5 +374,6 @@ def rest_state(params: Params, drive: Drive):
     zero = jnp.zeros(())
     return jnp.stack(
         [zero, zero, zero, zero, zero, zero, zero, zero, zero, zero,
-         pa + zero, m_p + zero, pa + zero, m_l + zero, y_seat, zero, y_seat, zero]
+         pa + zero, m_p + zero, pa + zero, m_l + zero, y_seat, zero, y_seat, zero,
+         drive.supply + zero, pa + zero]
     )  # fmt: skip

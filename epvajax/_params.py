@@ -51,6 +51,8 @@ PARAM_INFO: dict[str, tuple[str, str, str]] = {
     "k_cl": ("N/m", "outlet port valve spring", "as inlet"),
     "delta_cl": ("m", "outlet port valve spring preload compression", "keeps it seated at rest (0.5 N)"),
     "z_max": ("m", "outlet port valve travel", "1.5 mm"),
+    "cup_volume": ("m^3", "air volume of each port valve's cup (behind the poppet, with its passage to the spool) with the valve fully open; 0 = cups follow the spools instantly", "chapter2: 0 (the instantaneous cups of Sec. 2.2); bench: calibrated to Tables 5.1-5.3 (vent/fill asymmetry gives Delta t_1 > Delta t_2, Sec. 3.3.1)"),
+    "cup_port_area": ("m^2", "effective flow area C_d A of the spool port that fills or vents a port-valve cup (each path)", "bench: calibrated with cup_volume (a ~1.5 mm spool port at C_d 0.7); unused while cup_volume = 0"),
     # --- actuator chamber (Eqs. 2.1-2.22)
     "r_p": ("m", "actuator piston radius", "calibrated to the Sec. 2.4.2 lifts"),
     "v_dead_p": ("m^3", "chamber dead volume at y = 0", "ports and clearance; regularises Eq. (2.20) at y = 0"),
@@ -136,6 +138,8 @@ class Params(eqx.Module):
     k_cl: jnp.ndarray
     delta_cl: jnp.ndarray
     z_max: jnp.ndarray
+    cup_volume: jnp.ndarray
+    cup_port_area: jnp.ndarray
     r_p: jnp.ndarray
     v_dead_p: jnp.ndarray
     cd_in: jnp.ndarray
@@ -226,6 +230,8 @@ def _chapter2() -> dict[str, float]:
         k_cl=500.0,
         delta_cl=1.0e-3,
         z_max=1.5e-3,
+        cup_volume=0.0,
+        cup_port_area=1.2e-6,
         r_p=20.107e-3,
         v_dead_p=1.0e-6,
         cd_in=0.7,
@@ -261,23 +267,25 @@ def _chapter2() -> dict[str, float]:
 
 
 def _bench() -> dict[str, float]:
-    """The 3-valve head of chapters 3-5 (80 psi air, 90 psi oil), Tables 5.1 and 5.3."""
+    """The 3-valve head of chapters 3-5 (80 psi air, 90 psi oil), Tables 5.1-5.3."""
     v = _chapter2()
     v.update(
         r_valve=17.0e-3,  # m: 34 mm intake head (Ford 5.4 L 3V)
-        # The 3-valve head keeps a conventional-strength valve spring: 30 kN/m with a
-        # 393 N installed load (public lead: ~350 N), which at 80 psi air / 90 psi oil
-        # gives 9.0 mm at a 5 ms lag (Table 5.1 means 8.8-9.7 mm) and 8.7 mm at 24 ms
-        # (Table 5.2 means 8.6-9.1 mm). Calibrated by hand on these two points
-        # (experiments/calibrate_chapter2.py --preset bench reaches no physical optimum
-        # that also gives Table 5.3's 3.2 mm at 3.4 ms: the model gives 7.1 mm there; see
-        # docs/MODEL.md, "Known gaps").
+        # Port-valve cups with volume (docs/MODEL.md, "Port-valve cups"): the inlet valve
+        # opens only once its cup has blown down through spool 1 to 27 % of the supply's
+        # gauge pressure, and closes as soon as spool 2 has refilled it to that 27 %, so
+        # Delta t_1 - Delta t_2 is ~1.4 ms (Sec. 3.3.1) and the lift falls steeply with
+        # the lag (Table 5.3). 1 cm^3: a 12 mm cup bore 9 mm deep with its drilling.
+        # cup_port_area, delta_p and sol_r_off: experiments/calibrate_chapter2.py --preset
+        # bench (least squares on Tables 5.1-5.3: 9.0, 3.2 and 8.9 mm).
+        cup_volume=1.0e-6,  # m^3
+        cup_port_area=2.49e-6,  # m^2 (C_d A; a 2.1 mm port at C_d 0.7)
+        # The 3-valve head keeps a conventional-strength valve spring (30 kN/m).
         k_p=30000.0,  # N/m
-        delta_p=13.1e-3,  # m
-        # ohm: a slower release clamp than chapter 2's, so that at 5000 rpm (6 ms on-time)
-        # the lift is about what it is at 1200 rpm, as Tables 5.1-5.2 show (9.2 vs 9.0 mm);
-        # with chapter 2's 81 ohm the 24 ms lift would be cut to 8.0 mm.
-        sol_r_off=30.0,
+        delta_p=10.14e-3,  # m (304 N installed; public lead ~350 N)
+        # ohm: a slower release clamp than chapter 2's (L/R ~ 0.56 ms), so that at 5000 rpm
+        # (6 ms on-time) the lift is about what it is at 1200 rpm, as Tables 5.1-5.2 show.
+        sol_r_off=14.58,
     )
     return v
 

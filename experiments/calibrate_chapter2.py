@@ -8,7 +8,11 @@ solenoid clamp that sets the release delay) to those descriptions by least squar
 (SciPy, finite differences over the vmapped 18-point matrix), starting from the values in
 the preset, and prints the result with the achieved responses. The values it printed are
 the ones written into ``epvajax/_params.py`` (``chapter2`` preset) or, with ``--preset
-bench``, the bench preset's fit to Tables 5.1 and 5.3.
+bench``, the bench preset's fit to Tables 5.1-5.3: the spool-port area of the port-valve
+cups (which sets Delta t_1 - Delta t_2 and so the lift's fall with the lag), the valve
+spring preload and the release clamp (the 5000 rpm point), with the cup volume fixed at
+its geometric 1 cm^3. It also prints the level-one delays (solenoid command to the inlet
+port valve opening, Delta t_1, and solenoid 2 command to its closing, Delta t_2).
 
 Run: ``.venv/bin/python experiments/calibrate_chapter2.py [--preset chapter2|bench]``
 """
@@ -31,17 +35,20 @@ FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off", "v_dead_p", "mass")
 
 CH2_TARGETS = CH2_REPORTED  # Sec. 2.4.2, see epvajax/_thesis.py
 
-# Bench (Tables 5.1, 5.3): 80 psi air, 90 psi oil, 100 ms, 25 % duty: 5 ms lag -> ~9 mm
-# (Table 5.1 means 8.8-9.7 mm), 3.4 ms lag -> ~3.2 mm (Table 5.3 means 2.7-3.5 mm); at
-# 5000 rpm (24 ms, 25 %), 5 ms lag -> ~9 mm without holding (Table 5.2 means 8.6-9.1 mm).
+# Bench (Tables 5.1-5.3): 80 psi air, 90 psi oil, 100 ms, 25 % duty: 5 ms lag -> ~9 mm
+# (Table 5.1 means 8.83-9.55 mm), 3.4 ms lag -> ~3.2 mm (Table 5.3 means 2.68-3.51 mm); at
+# 5000 rpm (24 ms, 25 %), 5 ms lag -> ~9 mm without holding (Table 5.2 means 8.59-9.14 mm).
 BENCH_TARGETS = {
     (80.0, 100.0, 0.25, 5.0, 90.0): (9.0, None),
     (80.0, 100.0, 0.25, 3.4, 90.0): (3.2, None),
     (80.0, 24.0, 0.25, 5.0, 90.0): (8.9, None),
 }
-#: Relative weight of each bench target: the 3.4 ms point cannot be met together with the
-#: 9 mm points by this model (see docs/MODEL.md), so it is fitted with a low weight.
-BENCH_WEIGHTS = (1.0, 0.2, 1.0)
+#: Relative weight of each bench target (all alike since the port-valve cups made the
+#: 3.4 ms point reachable together with the 9 mm points; docs/MODEL.md).
+BENCH_WEIGHTS = (1.0, 1.0, 1.0)
+#: Free parameters of the bench fit (the cup volume stays at its geometric 1 cm^3: only
+#: its ratio to the port area sets the blow-down time, so fitting both is degenerate).
+BENCH_FREE = ("cup_port_area", "delta_p", "sol_r_off")
 
 
 #: Search range of each free parameter: a factor e^BOUND either side of the preset (log space).
@@ -87,7 +94,7 @@ def main():
     args = ap.parse_args()
     base = e.default_params(args.preset)
     targets = CH2_TARGETS if args.preset == "chapter2" else BENCH_TARGETS
-    free = FREE if args.preset == "chapter2" else ("r_p", "delta_p", "k_p", "c_f", "w_max")
+    free = FREE if args.preset == "chapter2" else BENCH_FREE
     weights = None if args.preset == "chapter2" else BENCH_WEIGHTS
     ops = _ops(targets)
     x0 = np.log([float(getattr(base, n)) for n in free])
@@ -112,7 +119,25 @@ def main():
             f" peak {pk:5.2f} mm (thesis {t[0]}), rise {rs:4.2f} ms (thesis {t[1]}),"
             f" seat {vs:4.2f} m/s"
         )
+    if args.preset == "bench":
+        print_delays(params, all_ops)
     _ = jnp  # keep jax imported first for x64
+
+
+def print_delays(params, ops, open_at=0.05e-3):
+    """Level-one Delta t_1 (solenoid 1 command -> inlet port valve open by ``open_at``) and
+    Delta t_2 (solenoid 2 command -> inlet port valve shut again), ms, per point."""
+    tr = simulate_matrix(params, ops)
+    for k, op in enumerate(ops):
+        t = np.asarray(tr.t[k])
+        w = np.asarray(tr.inlet_valve[k])
+        i_open = int(np.argmax(w > open_at))
+        i_shut = i_open + int(np.argmax(w[i_open:] < open_at))
+        dt1, dt2 = t[i_open] * 1e3, t[i_shut] * 1e3 - op.lag_ms
+        print(
+            f"  {op.period_ms:5.0f} ms lag {op.lag_ms:3.1f}: Delta t_1 {dt1:4.2f} ms,"
+            f" Delta t_2 {dt2:4.2f} ms, Delta t_1 - Delta t_2 {dt1 - dt2:4.2f} ms"
+        )
 
 
 if __name__ == "__main__":

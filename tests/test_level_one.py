@@ -225,16 +225,61 @@ def test_every_parameter_documented():
         assert np.all(np.isfinite(vals)) and np.all(vals >= 0), preset
 
 
-def test_bench_preset_tables_5_1_and_5_2():
-    """bench preset: 80 psi air, 90 psi oil, 25 % duty, 5 ms lag -> about 9 mm (Table 5.1
-    means 8.8-9.7 mm at 1200 rpm, Table 5.2 8.6-9.1 mm at 5000 rpm)."""
-    pb = e.default_params("bench")
-    ops = [e.OperatingPoint(80, 100, 0.25, 5, 90), e.OperatingPoint(80, 24, 0.25, 5, 90),
-           e.OperatingPoint(80, 100, 0.25, 3.4, 90)]  # fmt: skip
-    m = e.metrics.trace_metrics(e.simulate_matrix(pb, ops))
+# ---- bench preset (the 3-valve head of chapters 3-5): Tables 5.1-5.3
+BENCH_OPS = [e.OperatingPoint(80, 100, 0.25, 5, 90), e.OperatingPoint(80, 24, 0.25, 5, 90),
+             e.OperatingPoint(80, 100, 0.25, 3.4, 90)]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def bench():
+    tr = e.simulate_matrix(e.default_params("bench"), BENCH_OPS)
+    return tr, e.metrics.trace_metrics(tr)
+
+
+def test_bench_preset_tables_5_1_to_5_3(bench):
+    """80 psi air, 90 psi oil, 25 % duty: the peak lift inside the range of the five group
+    means of each table, and within 10 % of the issue's "about 9 mm" / "about 3.2 mm"."""
+    tr, m = bench
+    assert np.all(np.asarray(tr.result) == 0)
     peak = np.asarray(m.peak_lift) * 1e3
+    assert 8.83 <= peak[0] <= 9.69  # Table 5.1: 1200 rpm, 5 ms lag, means 8.83-9.69 mm
     assert peak[0] == pytest.approx(9.0, rel=0.10)
-    assert peak[1] == pytest.approx(9.0, rel=0.10)
-    # Table 5.3 reports 3.2 mm at 3.4 ms; this model gives ~7 mm (a known gap, docs/MODEL.md)
-    assert peak[2] < peak[0] - 1.0
+    assert 8.59 <= peak[1] <= 9.14  # Table 5.2: 5000 rpm, 5 ms lag, means 8.59-9.14 mm
+    assert 2.68 <= peak[2] <= 3.51  # Table 5.3: 1200 rpm, 3.4 ms lag, means 2.68-3.51 mm
+    assert peak[2] == pytest.approx(3.2, rel=0.10)
     assert np.all(np.asarray(m.seating_velocity) < 0.5)
+
+
+def test_bench_delays_and_damper(bench):
+    """Delta t_1 > Delta t_2 (Sec. 3.3.1) from the cups' blow-down, and a working damper."""
+    tr, m = bench
+    t = np.asarray(tr.t[0])
+    w = np.asarray(tr.inlet_valve[0])
+    i_open = int(np.argmax(w > 0.05e-3))
+    i_shut = i_open + int(np.argmax(w[i_open:] < 0.05e-3))
+    dt1, dt2 = t[i_open], t[i_shut] - 5e-3
+    assert dt1 > dt2 + 1e-3  # the inlet valve waits for its cup to vent, closes on a refill
+    assert 2e-3 < dt2 < dt1 < 6e-3  # inside the 6 ms on-time of Table 5.2
+    y, v = np.asarray(tr.lift[0]), np.asarray(tr.velocity[0])
+    ret = (t > 0.025) & (y > 0)
+    near_seat = ret & (y < 0.3e-3)
+    assert np.max(-v[near_seat]) < 0.3 * np.max(-v[ret])  # the damper slows the return
+
+
+def test_cups_instantaneous_without_volume():
+    """cup_volume = 0 (chapter2): the cup states do not move and the cups follow the
+    spools (Sec. 2.2); cup_volume > 0 (bench): the cup pressures are the states."""
+    from epvajax._level_one import P_CL, P_CR, X1, observe
+
+    d = OP.drive()
+    y = e.rest_state(P, d).at[X1].set(0.5 * float(P.spool_travel))
+    dy = e.level_one_derivatives(0.001, y, P, d)
+    assert float(dy[P_CR]) == 0.0 and float(dy[P_CL]) == 0.0
+    obs = observe(0.001, y, P, d)
+    assert float(obs["p_cup_r"]) == pytest.approx(float(d.supply - 0.5 * (d.supply - P.p_atm)))
+    pb = e.default_params("bench")
+    yb = e.rest_state(pb, d).at[X1].set(float(pb.spool_travel))
+    dyb = e.level_one_derivatives(0.001, yb, pb, d)
+    assert float(dyb[P_CR]) < -1e6  # spool 1 open: the inlet cup blows down (Pa/s)
+    assert float(dyb[P_CL]) > 1e6  # and the outlet cup fills
+    assert float(observe(0.001, yb, pb, d)["p_cup_r"]) == float(d.supply)
