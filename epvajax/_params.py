@@ -28,7 +28,7 @@ PARAM_INFO: dict[str, tuple[str, str, str]] = {
     # --- solenoids (Eqs. 2.54-2.55), both alike
     "sol_v": ("V", "driver supply voltage", "12 V automotive driver (thesis: IGBT/MOSFET switch)"),
     "sol_r": ("ohm", "coil resistance incl. 0.5 ohm sense resistor", "small push-pull solenoid class of the STP2416; gives ~2 A hold"),
-    "sol_r_off": ("ohm", "extra resistance of the flyback clamp while off", "fast-release driver (thesis Sec. 3.4.2); sets the ~0.5 ms release"),
+    "sol_r_off": ("ohm", "extra resistance of the flyback clamp while off", "fast-release driver (thesis Sec. 3.4.2); sets the ~0.5 ms release; bench: calibrated to Table 5.2"),
     "sol_l0": ("H", "coil inductance at the open gap", "tau = L/R ~ 2 ms: electrical part of the 2-3 ms delay (Sec. 2.3.2)"),
     "sol_a": ("m", "force-law gap constant a of Eq. (2.55)", "calibrated to the 2-3 ms solenoid delay"),
     "sol_b": ("N/A^2", "force-law gain b of Eq. (2.55)", "calibrated: a few N at ~1.5 A, class of small push-pull solenoids"),
@@ -51,8 +51,8 @@ PARAM_INFO: dict[str, tuple[str, str, str]] = {
     "k_cl": ("N/m", "outlet port valve spring", "as inlet"),
     "delta_cl": ("m", "outlet port valve spring preload compression", "keeps it seated at rest (0.5 N)"),
     "z_max": ("m", "outlet port valve travel", "1.5 mm"),
-    "cup_volume": ("m^3", "air volume of each port valve's cup (behind the poppet, with its passage to the spool) with the valve fully open; 0 = cups follow the spools instantly", "chapter2: 0 (the instantaneous cups of Sec. 2.2); bench: calibrated to Tables 5.1-5.3 (vent/fill asymmetry gives Delta t_1 > Delta t_2, Sec. 3.3.1)"),
-    "cup_port_area": ("m^2", "effective flow area C_d A of the spool port that fills or vents a port-valve cup (each path)", "bench: calibrated with cup_volume (a ~1.5 mm spool port at C_d 0.7); unused while cup_volume = 0"),
+    "cup_volume": ("m^3", "air volume of each port valve's cup (behind the poppet, with its passage to the spool) with the valve fully open; 0 = cups follow the spools instantly", "chapter2: 0 (the instantaneous cups of Sec. 2.2); bench: 1 cm^3 chosen (12 mm cup bore 9 mm deep with its drilling); the cup's blow-down gives Delta t_1 > Delta t_2 (Sec. 3.3.1; docs/MODEL.md)"),
+    "cup_port_area": ("m^2", "effective flow area C_d A of the spool port that fills or vents a port-valve cup (each path)", "calibrated on the bench to Tables 5.1-5.3 (a 2.1 mm spool port at C_d 0.7; cup time constant 2.0 ms); unused while cup_volume = 0"),
     # --- actuator chamber (Eqs. 2.1-2.22)
     "r_p": ("m", "actuator piston radius", "calibrated to the Sec. 2.4.2 lifts"),
     "v_dead_p": ("m^3", "chamber dead volume at y = 0", "ports and clearance; regularises Eq. (2.20) at y = 0"),
@@ -231,7 +231,7 @@ def _chapter2() -> dict[str, float]:
         delta_cl=1.0e-3,
         z_max=1.5e-3,
         cup_volume=0.0,
-        cup_port_area=1.2e-6,
+        cup_port_area=2.49e-6,
         r_p=20.107e-3,
         v_dead_p=1.0e-6,
         cd_in=0.7,
@@ -278,8 +278,7 @@ def _bench() -> dict[str, float]:
         # the lag (Table 5.3). 1 cm^3: a 12 mm cup bore 9 mm deep with its drilling.
         # cup_port_area, delta_p and sol_r_off: experiments/calibrate_chapter2.py --preset
         # bench (least squares on Tables 5.1-5.3: 9.0, 3.2 and 8.9 mm).
-        cup_volume=1.0e-6,  # m^3
-        cup_port_area=2.49e-6,  # m^2 (C_d A; a 2.1 mm port at C_d 0.7)
+        cup_volume=1.0e-6,  # m^3 (cup_port_area 2.49e-6 m^2 = C_d A of a 2.1 mm port)
         # The 3-valve head keeps a conventional-strength valve spring (30 kN/m).
         k_p=30000.0,  # N/m
         delta_p=10.14e-3,  # m (304 N installed; public lead ~350 N)
