@@ -27,14 +27,16 @@ def add_parsers(control_subparsers) -> None:
         "exhaust",
         help="closed-loop exhaust lift control: Kalman + ICP + PDC feedforward with a PI (ch. 4)",
         description="Model-based predictive exhaust-valve lift control (thesis Secs. 4.3-4.4, "
-        "5.4) on the level-two exhaust plant with in-cylinder or chamber back pressure.",
+        "5.4) on the level-two or level-one exhaust plant with in-cylinder or chamber back "
+        "pressure.",
     )
     p.add_argument("--rpm", type=float, default=600.0, help="engine speed, rpm (default 600)")
     p.add_argument("--supply-psi", type=float, default=120.0, help="air and oil supply, psi gauge")
     p.add_argument("--reference", default="11,6,8,11", help="reference lifts, mm (comma list)")
     p.add_argument("--cycles-per-step", type=int, default=20, help="cycles per reference value")
-    p.add_argument("--plant", choices=("level_two",), default="level_two",
-                   help="plant model (level_one is not built for the exhaust yet)")  # fmt: skip
+    p.add_argument("--plant", choices=("level_two", "level_one"), default="level_two",
+                   help="plant: the level-two exhaust actuator (default) or the chapter-2 "
+                   "level-one model with the back-pressure force")  # fmt: skip
     p.add_argument("--back-pressure", choices=("blowdown", "chamber"), default="blowdown",
                    help="in-cylinder blowdown with cycle-to-cycle variation, or the bench chamber")  # fmt: skip
     p.add_argument("--noise-mm", type=float, default=0.1,

@@ -11,11 +11,9 @@ import numpy as np
 from .._errors import EpvaError
 from .._params import default_params
 from .._units import MM, MS, PSI
-from ._control import make_config, run_jit
+from ._control import PLANTS, make_config, run_jit
 from ._lags import lag_table
 from ._settings import default_settings, replace_settings
-
-PLANTS = ("level_two",)
 
 
 def _check_list(name, values, lo=0.0, hi=30.0):
@@ -68,7 +66,7 @@ def control_exhaust(
     s = default_settings() if settings is None else settings
     s = replace_settings(s, noise=noise_mm * MM)
     cfg = make_config(params, s, rpm=rpm, supply_psi=supply_psi, kind=back_pressure,
-                      source=source, use_icp=use_icp)  # fmt: skip
+                      source=source, use_icp=use_icp, plant=plant)  # fmt: skip
     out = run_jit(cfg, refs, jax.random.PRNGKey(int(seed)))
     return summarise(out, steps), out
 
@@ -94,6 +92,7 @@ def summarise(out, steps):
             prediction_max_abs_error_mm=float(out.pred_err_x[i] / MM),
             prediction_max_abs_error_m_s=float(out.pred_err_v[i]),
             fired_by_prediction=bool(out.fired_by_prediction[i]),
+            solver_failed=bool(out.solver_failed[i]),
         ))  # fmt: skip
     # per step: first-cycle error, cycles to 0.5 mm, steady state (second half of the step)
     per_step = []
@@ -125,6 +124,7 @@ def summarise(out, steps):
             back_pressure_psi_range=[float(np.min(out.back_pressure) / PSI),
                                      float(np.max(out.back_pressure) / PSI)],
             fired_by_prediction=int(np.sum(np.asarray(out.fired_by_prediction))),
+            solver_failures=int(np.sum(np.asarray(out.solver_failed))),
         ),
     )  # fmt: skip
     return result

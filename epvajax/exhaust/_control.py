@@ -44,20 +44,23 @@ from ._cylinder import (
     gas_state,
 )
 from ._kalman import DiscreteObserver, design_observer, observer_step
+from . import _plant_l1 as l1
 from ._piecewise import BREAKS, SegmentModel, fit_segments, icp, pdc
 from ._plant import PlantState, Timing, plant_step
-from ._settings import ExhaustSettings
+from ._settings import ExhaustSettings, replace_settings
 
 _EPS_T = 1e-9
 N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
 N_ICP = 4  # ICP substeps over dt2
+PLANTS = ("level_two", "level_one")
 
 
 class ExhaustConfig(eqx.Module):
     """Everything one run needs (a pytree; the static fields choose the variant)."""
 
     params: object  # epvajax.Params
-    p2: LevelTwoParams
+    p2: LevelTwoParams  # the level-two plant, and the controller's model of the actuator
+    drive: Drive  # operating point (the level-one plant's supply, oil and on-time)
     settings: ExhaustSettings
     model: SegmentModel
     observers: DiscreteObserver  # stacked over the three segments (leading axis 3)
@@ -66,6 +69,7 @@ class ExhaustConfig(eqx.Module):
     omega: jnp.ndarray
     p_fit: jnp.ndarray  # Pa gauge: mean back pressure at t = 0 of the fitting cycles
     kind: str = eqx.field(static=True)
+    plant: str = eqx.field(static=True)  # "level_two" | "level_one"
     source: str = eqx.field(static=True)  # "kalman" | "true"
     use_icp: bool = eqx.field(static=True)
     closed: bool = eqx.field(static=True)  # predictive firing (False: fixed lag)
@@ -91,6 +95,7 @@ class CycleOut(eqx.Module):
     pred_err_x: jnp.ndarray
     pred_err_v: jnp.ndarray
     fired_by_prediction: jnp.ndarray
+    solver_failed: jnp.ndarray  # level-one plant: a diffrax solve did not succeed
     traces: dict
 
 
@@ -101,15 +106,19 @@ def _select_observer(obs: DiscreteObserver, j):
 def _noise_free_gas(cfg: ExhaustConfig, draw):
     s, params = cfg.settings, cfg.params
     if cfg.kind == "blowdown":
-        return blowdown_gas(draw, params.dt1, cfg.omega, params, s)
+        return blowdown_gas(draw, cfg.p2.dt1, cfg.omega, params, s)
     return chamber_gas(params, s, cfg.omega)
 
 
 def _cycle(cfg: ExhaustConfig, carry, inputs):
-    """One engine cycle. carry = (m_chamber, integ, trim); inputs = (ref, draw, lag_cmd, noise)."""
-    m_ch, integ, trim = carry
+    """One engine cycle. carry = (m_chamber, integ, trim, y_act); inputs = (ref, draw,
+    lag_cmd, noise). ``y_act`` is the level-one actuator's 18 states at the cycle start
+    (carried from the end of the last period; unused by the level-two plant, which
+    starts every cycle at rest)."""
+    m_ch, integ, trim, y_act = carry
     ref, draw, lag_cmd, noise = inputs
     params, s, p2, model = cfg.params, cfg.settings, cfg.p2, cfg.model
+    level_one = cfg.plant == "level_one"
     dt = s.dt
     gas: CycleGas = _noise_free_gas(cfg, draw)
     if cfg.kind == "blowdown":
@@ -117,7 +126,10 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     else:
         m0 = m_ch - draw * s.chamber_volume / (params.gas_r * s.chamber_temp)
     z = jnp.zeros(())
-    st0 = PlantState(x=z, v=z, m=m0, y_i=z, locked=jnp.asarray(False))
+    if level_one:
+        st0 = l1.with_gas(l1.initial_state(params, cfg.drive, m0), y_act, m0)
+    else:
+        st0 = PlantState(x=z, v=z, m=m0, y_i=z, locked=jnp.asarray(False))
     # the back pressure before opening, read by the pressure transducer (Sec. 5.2.1)
     p_before = gas_state(cfg.kind, m0, z, gas, params, s)[0] - params.p_atm
     if cfg.scale_pressure:
@@ -128,15 +140,22 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         observers = cfg.observers
     release = cfg.on_time + s.dt_off
     r_eff = ref + trim
+    dt1, dt2 = p2.dt1, p2.dt2  # the controller's delays (the level-two plant's own)
 
     def sample(c, k):
         st, xhat, fired, t_fire = c
         t = k * dt
-        y = st.x + noise[k]
-        active = t >= params.dt1 - _EPS_T
-        xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (st.x, st.v)
+        if level_one:
+            x_true, v_true = l1.lift(st)
+            f_act = l1.air_force(st, params)
+        else:
+            x_true, v_true = st.x, st.v
+            f_act = jnp.where((t >= dt1 - _EPS_T) & (t < t_fire + dt2 - _EPS_T), p2.f_air, 0.0)
+        y = x_true + noise[k]
+        active = t >= dt1 - _EPS_T
+        xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (x_true, v_true)
         if cfg.use_icp:
-            xq, vq = icp(model, xs, vs, params.dt2, N_ICP)
+            xq, vq = icp(model, xs, vs, dt2, N_ICP)
         else:
             xq, vq = xs, vs
         if cfg.closed:
@@ -148,8 +167,14 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         t_fire = jnp.where(fire, t, t_fire)
         by_pred = fire & hit
         fired = fired | fire
-        tm = Timing(pulse_on=params.dt1, pulse_off=t_fire + params.dt2, release=release)
-        st_new, p_gas = plant_step(cfg.kind, st, t, dt, N_SUB, tm, p2, gas, params, s)
+        tm = Timing(pulse_on=dt1, pulse_off=t_fire + dt2, release=release)
+        if level_one:
+            p_gas = l1.pressure(cfg.kind, t, st, gas, params, s)
+            c1 = t < cfg.on_time - _EPS_T
+            c2 = fired & (t >= t_fire - _EPS_T) & (t < t_fire + cfg.on_time - _EPS_T)
+            st_new = l1.step(cfg.kind, st, t, dt, c1, c2, params, cfg.drive, gas, s)
+        else:
+            st_new, p_gas = plant_step(cfg.kind, st, t, dt, N_SUB, tm, p2, gas, params, s)
         # estimator: input force of the segment of the estimate over this sample
         tmid = t + 0.5 * dt
         pulse = (tmid >= tm.pulse_on) & (tmid < tm.pulse_off)
@@ -157,10 +182,10 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         _, q_j, _ = model.by_index(j)
         u = jnp.where(pulse, p2.f_air, 0.0) + p2.f_oil - p2.k_p * p2.delta_p - q_j
         xh_new = observer_step(_select_observer(observers, j), xhat, u, y)
-        active_next = t + dt >= params.dt1 - _EPS_T
+        active_next = t + dt >= dt1 - _EPS_T
         xh_new = jnp.where(active_next, xh_new, jnp.zeros(2))
-        out = dict(x=st.x, v=st.v, xhat=xhat[0], vhat=xhat[1], xpred=xq, vpred=vq,
-                   p=p_gas, y=y, by_pred=by_pred)  # fmt: skip
+        out = dict(x=x_true, v=v_true, xhat=xhat[0], vhat=xhat[1], xpred=xq, vpred=vq,
+                   p=p_gas, y=y, by_pred=by_pred, f_air=f_act)  # fmt: skip
         return (st_new, xh_new, fired, t_fire), out
 
     c0 = (st0, jnp.zeros(2), jnp.asarray(False), jnp.asarray(jnp.inf))
@@ -169,9 +194,27 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
 
     traces = dict(window=w)
     peak = jnp.max(w["x"])
-    m_end = st_w.m
-    if cfg.full_cycle:
-        tm = Timing(pulse_on=params.dt1, pulse_off=t_fire + params.dt2, release=release)
+    failed = jnp.asarray(False)
+    if level_one:
+        m_end = st_w.u[-1] * l1.SCALE[-1]
+        y_end = st_w.u[:-1] * l1.SCALE[:-1]
+        failed = st_w.fail
+    else:
+        m_end = st_w.m
+        y_end = y_act
+    if cfg.full_cycle and level_one:
+        ks = jnp.arange(cfg.n_window, cfg.n_cycle)
+        st_r, ys = l1.rest(cfg.kind, st_w, cfg.n_window * dt, cfg.period, ks * dt, cfg.on_time,
+                           t_fire + cfg.on_time, params, cfg.drive, gas, s)  # fmt: skip
+        p_r = jax.vmap(lambda t, y: l1.pressure(cfg.kind, t, l1.L1State(
+            u=y / l1.SCALE, h=st_r.h, fail=st_r.fail), gas, params, s))(ks * dt, ys)  # fmt: skip
+        traces["rest"] = dict(x=ys[:, l1.Y], p=p_r)
+        peak = jnp.maximum(peak, jnp.max(ys[:, l1.Y]))
+        m_end = st_r.u[-1] * l1.SCALE[-1]
+        y_end = st_r.u[:-1] * l1.SCALE[:-1]
+        failed = st_r.fail
+    elif cfg.full_cycle:
+        tm = Timing(pulse_on=dt1, pulse_off=t_fire + dt2, release=release)
 
         def rest(st, k):
             t = k * dt
@@ -182,10 +225,12 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         traces["rest"] = r
         peak = jnp.maximum(peak, jnp.max(r["x"]))
         m_end = st_r.m
+    if level_one and not cfg.full_cycle:  # the next cycle starts at rest
+        y_end = y_act
 
     # errors over the prediction window [dt1, t_fire]
     tk = jnp.arange(cfg.n_window) * dt
-    mask = (tk >= params.dt1 - _EPS_T) & (tk <= t_fire + _EPS_T)
+    mask = (tk >= dt1 - _EPS_T) & (tk <= t_fire + _EPS_T)
     ex = jnp.max(jnp.where(mask, jnp.abs(w["xhat"] - w["x"]), 0.0))
     ev = jnp.max(jnp.where(mask, jnp.abs(w["vhat"] - w["v"]), 0.0))
     n2 = cfg.n_dt2 if cfg.use_icp else 0
@@ -214,9 +259,18 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     out = CycleOut(
         reference=ref, trim=trim, peak=peak, measured_peak=measured, lag=t_fire,
         back_pressure=bp, kalman_err_x=ex, kalman_err_v=ev, pred_err_x=px, pred_err_v=pv,
-        fired_by_prediction=jnp.any(w["by_pred"]), traces=traces,
+        fired_by_prediction=jnp.any(w["by_pred"]), solver_failed=failed, traces=traces,
     )  # fmt: skip
-    return (m_end, integ_new, trim_new), out
+    return (m_end, integ_new, trim_new, y_end), out
+
+
+def _actuator_rest(cfg: ExhaustConfig):
+    """The level-one actuator's 18 states at rest (zeros for the level-two plant)."""
+    from .._level_one import rest_state
+
+    if cfg.plant == "level_one":
+        return rest_state(cfg.params, cfg.drive)
+    return jnp.zeros(18)
 
 
 def run(cfg: ExhaustConfig, references, key, lags=None):
@@ -240,7 +294,7 @@ def run(cfg: ExhaustConfig, references, key, lags=None):
     m_ch0 = (cfg.params.p_atm + s.chamber_supply - 5.0 * PSI) * s.chamber_volume / (
         cfg.params.gas_r * s.chamber_temp
     )
-    carry0 = (m_ch0, jnp.zeros(()), jnp.zeros(()))
+    carry0 = (m_ch0, jnp.zeros(()), jnp.zeros(()), _actuator_rest(cfg))
     _, out = jax.lax.scan(lambda c, i: _cycle(cfg, c, i), carry0, (references, draws, lags, noise))
     return out
 
@@ -250,7 +304,7 @@ run_jit = eqx.filter_jit(run)
 
 def run_with_draws(cfg: ExhaustConfig, references, draws, noise, lags, m_ch0):
     """As :func:`run` with explicit back-pressure draws (n,), noise (n, n_window), lags (n,)."""
-    carry0 = (jnp.asarray(m_ch0), jnp.zeros(()), jnp.zeros(()))
+    carry0 = (jnp.asarray(m_ch0), jnp.zeros(()), jnp.zeros(()), _actuator_rest(cfg))
     _, out = jax.lax.scan(lambda c, i: _cycle(cfg, c, i), carry0, (references, draws, lags, noise))
     return out
 
@@ -271,8 +325,16 @@ def make_config(
     model: SegmentModel | None = None,
     p_fit: float | None = None,
     fit: bool = True,
+    plant: str = "level_two",
+    actuator: LevelTwoParams | None = None,
 ) -> ExhaustConfig:
     """Build a run configuration.
+
+    ``plant``: ``"level_two"`` (the exhaust actuator of :mod:`._plant`) or ``"level_one"``
+    (the chapter-2 model with the back pressure, :mod:`._plant_l1`). ``actuator``: the
+    controller's level-two model of the actuator; by default the level-two plant's own
+    parameters, and for the level-one plant the model reduction of its open-loop response
+    (:func:`level_one_actuator`).
 
     When ``model`` is None and ``fit`` is true, the segment model (Fig 4.18) is fitted from
     20 open-loop cycles of the same plant (:func:`fit_model`); ``p_fit`` is the gauge back
@@ -280,6 +342,8 @@ def make_config(
     """
     if kind not in KINDS:
         raise EpvaError(f"back pressure {kind!r} unknown; valid: {', '.join(KINDS)}")
+    if plant not in PLANTS:
+        raise EpvaError(f"plant {plant!r} unknown; valid: {', '.join(PLANTS)}")
     if source not in ("kalman", "true"):
         raise EpvaError(f"state source {source!r} unknown; valid: kalman, true")
     if not (rpm > 0 and np.isfinite(rpm)):
@@ -295,14 +359,15 @@ def make_config(
     if n_window >= n_cycle:
         raise EpvaError(f"rpm {rpm}: the period ({period / MS:g} ms) is shorter than the "
                         f"controlled window ({float(s.window) / MS:g} ms)")  # fmt: skip
-    if float(s.lag_max) + float(params.dt2) + 2 * MS > float(s.window):
-        raise EpvaError("settings: window must exceed lag_max + dt2 + 2 ms")
-    if abs(float(params.dt2) / dt - round(float(params.dt2) / dt)) > 1e-6:
-        raise EpvaError(f"params.dt2 must be a multiple of the {dt * 1e6:g} us sample period")
-    for name in ("dt1", "dt2"):
-        val = float(getattr(params, name)) / (dt / N_SUB)
-        if abs(val - round(val)) > 1e-6:
-            raise EpvaError(f"params.{name} must be a multiple of {dt / N_SUB * 1e6:g} us")
+    if plant == "level_two":
+        if float(s.lag_max) + float(params.dt2) + 2 * MS > float(s.window):
+            raise EpvaError("settings: window must exceed lag_max + dt2 + 2 ms")
+        if abs(float(params.dt2) / dt - round(float(params.dt2) / dt)) > 1e-6:
+            raise EpvaError(f"params.dt2 must be a multiple of the {dt * 1e6:g} us sample period")
+        for name in ("dt1", "dt2"):
+            val = float(getattr(params, name)) / (dt / N_SUB)
+            if abs(val - round(val)) > 1e-6:
+                raise EpvaError(f"params.{name} must be a multiple of {dt / N_SUB * 1e6:g} us")
     oil = supply_psi if oil_psi is None else oil_psi
     drive = Drive(
         supply=jnp.asarray(P_ATM + supply_psi * PSI),
@@ -311,25 +376,102 @@ def make_config(
         on_time=jnp.asarray(on_time),
         lag=jnp.asarray(4.0 * MS),
     )
-    p2 = level_two_params(params, drive, dt_off=s.dt_off)
+    if actuator is not None:
+        p2 = actuator
+    elif plant == "level_one":
+        p2 = level_one_actuator(params, drive, s)
+    else:
+        p2 = level_two_params(params, drive, dt_off=s.dt_off)
+    if plant == "level_one":  # the controller's delays on its sample grid
+        p2 = eqx.tree_at(lambda m: (m.dt1, m.dt2), p2,
+                         (jnp.round(p2.dt1 / dt) * dt, jnp.round(p2.dt2 / dt) * dt))  # fmt: skip
+        if float(s.lag_max) + float(p2.dt2) + 2 * MS > float(s.window):
+            s = replace_settings(s, window=float(s.lag_max + p2.dt2) + 3 * MS)
+            n_window = int(round(float(s.window) / dt))
+            if n_window >= n_cycle:
+                raise EpvaError(f"rpm {rpm}: the period is shorter than the controlled window")
     omega = jnp.asarray(4.0 * np.pi / period)
     if model is None:
         model = _blank_model(p2, jnp.zeros(3), jnp.zeros(3))
     cfg = ExhaustConfig(
-        params=params, p2=p2, settings=s, model=model,
+        params=params, p2=p2, drive=drive, plant=plant, settings=s, model=model,
         observers=_observers(model, s), period=jnp.asarray(period),
         on_time=jnp.asarray(on_time), omega=omega,
         p_fit=jnp.asarray(1.0 if p_fit is None else p_fit), kind=kind, source=source,
         use_icp=use_icp, closed=closed, n_window=n_window, n_cycle=n_cycle,
         full_cycle=full_cycle, scale_pressure=scale_pressure,
-        n_dt1=int(np.ceil(float(params.dt1) / dt - 1e-9)),
-        n_dt2=int(round(float(params.dt2) / dt)),
+        n_dt1=int(np.ceil(float(p2.dt1) / dt - 1e-9)),
+        n_dt2=int(round(float(p2.dt2) / dt)),
     )  # fmt: skip
     if fit and not np.any(np.asarray(model.q)):
         fitted, p_mean = fit_model(cfg)
         cfg = eqx.tree_at(lambda c: (c.model, c.p_fit), cfg, (fitted, p_mean))
         cfg = eqx.tree_at(lambda c: c.observers, cfg, _observers(cfg.model, s))
     return cfg
+
+
+def level_one_actuator(params, drive: Drive, settings: ExhaustSettings, lift=9.0e-3,
+                       back_psi=60.0):  # fmt: skip
+    """The controller's level-two model of the level-one actuator: its air pulse as the
+    equivalent rectangular pulse (f_air over [dt1, lag + dt2)).
+
+    Open-loop level-one cycles on the chamber at ``back_psi``, solenoid 2 at lags 2-9 ms
+    (0.25 ms apart); at the lag whose peak is nearest ``lift`` (the middle of the range
+    the controller works in), from the air force on the piston ``F(t) = (P_p - P_atm) A_p``
+    (Eq. 2.23): ``dt1`` and ``lag + dt2`` are where F crosses half its maximum (rising,
+    then falling after the solenoid-2 command), and ``f_air`` is the pulse's impulse over
+    that width (same impulse as the level-one pulse, so the chamber's expansion as the
+    valve rises is in it, as the air fraction of the level-two reduction). The damping
+    is the level-one piston's ``c_f``. The back pressure is not in this model: its
+    piecewise fit comes from the plant's open-loop cycles (:func:`fit_model`).
+    """
+    s = replace_settings_chamber(settings, back_psi)
+    p2 = level_two_params(params, drive, dt_off=s.dt_off, c_f1=params.c_f)
+    cfg = make_config(params, s, rpm=120.0 / float(drive.period), kind="chamber",
+                      closed=False, use_icp=False, source="true", fit=False, full_cycle=False,
+                      scale_pressure=False, plant="level_one", actuator=p2,
+                      supply_psi=float((drive.supply - P_ATM) / PSI),
+                      oil_psi=float((drive.oil - P_ATM) / PSI))  # fmt: skip
+    m0 = (params.p_atm + back_psi * PSI) * s.chamber_volume / (params.gas_r * s.chamber_temp)
+    lags = jnp.arange(2.0, 9.0 + 1e-9, 0.25) * MS
+    peaks, f_all = _open_loop_batch(cfg, lags, m0)
+    i = int(np.argmin(np.abs(np.asarray(peaks) - lift)))
+    lag = float(lags[i])
+    f = np.asarray(f_all[i])
+    t = np.arange(f.size) * float(s.dt)
+    half = 0.5 * f.max()
+    i_on = int(np.argmax(f >= half))
+    # the pulse ends after both its start and the solenoid-2 command (with the level-one
+    # delays the command can come before the inlet port valve has opened)
+    after = (t > max(lag, t[i_on])) & (f < half)
+    if f.max() <= 0.0 or i_on == 0 or not after.any():
+        raise EpvaError("level-one actuator: no complete air pulse inside the window at "
+                        f"{float(peaks[i]) * 1e3:.2f} mm lift")  # fmt: skip
+    i_off = int(np.argmax(after))
+    # linear interpolation of the half crossings between samples
+    t_on = t[i_on - 1] + (half - f[i_on - 1]) / (f[i_on] - f[i_on - 1]) * (t[i_on] - t[i_on - 1])
+    t_off = t[i_off - 1] + (f[i_off - 1] - half) / (f[i_off - 1] - f[i_off]) * float(s.dt)
+    impulse = float(np.trapezoid(f, t))
+    return eqx.tree_at(lambda m: (m.dt1, m.dt2, m.f_air), p2,
+                       (jnp.asarray(t_on), jnp.asarray(t_off - lag),
+                        jnp.asarray(impulse / (t_off - t_on))))  # fmt: skip
+
+
+@eqx.filter_jit
+def _open_loop_batch(cfg, lags, m0):
+    """Open-loop single cycles at each of ``lags``: (true peaks, air-force traces)."""
+
+    def one(lag):
+        out = run_with_draws(cfg, jnp.zeros(1), jnp.zeros(1), jnp.zeros((1, cfg.n_window)),
+                             lag[None], m0)  # fmt: skip
+        return out.peak[0], out.traces["window"]["f_air"][0]
+
+    return jax.vmap(one)(lags)
+
+
+def replace_settings_chamber(settings: ExhaustSettings, back_psi):
+    """Settings of a chamber that opens at exactly ``back_psi`` every cycle."""
+    return replace_settings(settings, chamber_var=0.0, chamber_supply=(back_psi + 5.0) * PSI)
 
 
 def _blank_model(p2, p, q):
@@ -369,7 +511,11 @@ def fit_model(cfg: ExhaustConfig, key=None, pulses_ms=FIT_PULSES_MS, per_lag: in
                           "closed": False, "use_icp": False, "source": "true",
                           "scale_pressure": False,
                           "full_cycle": cfg.kind == "chamber"})  # fmt: skip
-    offset = float(cfg.params.dt1) - float(cfg.params.dt2)
+    offset = float(cfg.p2.dt1) - float(cfg.p2.dt2)
+    if cfg.plant == "level_one" and offset < 0.0:
+        # the pulse outlasts the command by more than dt1: the shortest pulse starts
+        # with the command at dt1 (the controller cannot fire earlier); widen from there
+        offset = float(cfg.p2.dt1) - (pulses_ms[0] * MS)
     lags = jnp.repeat(jnp.asarray(pulses_ms) * MS + offset, per_lag)
     refs = jnp.zeros_like(lags)
     out = run_jit(ol, refs, key, lags)
