@@ -42,6 +42,7 @@ from ._simulate import Trace as Trace  # noqa: E402
 from ._simulate import check_trace as check_trace  # noqa: E402
 from ._simulate import simulate as simulate  # noqa: E402
 from ._simulate import simulate_cycle as simulate_cycle  # noqa: E402
+from ._simulate import simulate_batch as simulate_batch  # noqa: E402
 from ._simulate import simulate_matrix as simulate_matrix  # noqa: E402
 from ._simulate import thesis_matrix as thesis_matrix  # noqa: E402
 

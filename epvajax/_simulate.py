@@ -27,16 +27,18 @@ from ._level_one import (
     P_P,
     STATE_SCALE,
     VELOCITY_INDEX,
-    W,
     X1,
     X2,
+    W,
     Z,
+    commands,
     level_one_derivatives,
     observe,
     rest_state,
 )
 from ._operating import Drive, OperatingPoint, stack_drives
 from ._params import Params
+from ._rk import solve_segments
 from ._units import BENCH_DT
 
 #: Default tolerances on the scaled state (see the work-precision table in the README).
@@ -100,6 +102,79 @@ def _edges(drive: Drive, cycles: int):
     return (k + per[None, :]).reshape(-1)
 
 
+def _segments(drive: Drive, cycles: int):
+    """Segment edges and the solenoid commands in each segment, over ``cycles`` periods.
+
+    Returns ``(edges, cmds)``: ``edges`` of shape (4 cycles + 1,) from 0 to ``cycles *
+    period`` (each period cut at the sorted switching times lag, on_time, lag + on_time,
+    clipped into the period), and ``cmds`` of shape (4 cycles, 2), the commands (c1, c2) of
+    each segment. The edges are differentiable functions of the drive's timing.
+    """
+    per = drive.period
+    inner = jnp.sort(
+        jnp.clip(jnp.stack([drive.lag, drive.on_time, drive.lag + drive.on_time]), 0.0, per)
+    )
+    one = jnp.concatenate([jnp.zeros(1, dtype=inner.dtype), inner])
+    starts = (jnp.arange(cycles, dtype=inner.dtype)[:, None] * per + one[None, :]).reshape(-1)
+    edges = jnp.concatenate([starts, (cycles * per)[None]])
+    mids = jax.lax.stop_gradient(0.5 * (edges[:-1] + edges[1:]))
+    c1, c2 = commands(mids, jax.lax.stop_gradient(drive))
+    return edges, jnp.stack([c1, c2], axis=-1)
+
+
+def _segment_field(u, lane, cmd):
+    """The scaled vector field of one lane in one segment (the batched solver's field)."""
+    params, drive = lane
+    return level_one_derivatives(0.0, u * _SCALE, params, drive, cmds=(cmd[0], cmd[1])) / _SCALE
+
+
+def _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps):
+    """Many lanes at once with the batched Tsit5 (``epvajax._rk``); all leaves batched.
+
+    Returns ``(ys (B, n, 18) SI, y_end (B, 18) SI, result (B,), num_steps (B,))``.
+    """
+    edges, cmds = jax.vmap(lambda d: _segments(d, cycles))(drives)
+    ys, yend, result, nsteps = solve_segments(
+        _segment_field,
+        y0_b / _SCALE[None, :],
+        edges,
+        (params_b, drives),
+        cmds,
+        n_samples,
+        dt,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+    )
+    return ys * _SCALE[None, None, :], yend * _SCALE[None, :], result, nsteps
+
+
+def _broadcast_params(params, n_points):
+    """Give every leaf a leading batch axis of ``n_points`` (leaves that have one keep it)."""
+
+    def one(x):
+        x = jnp.asarray(x)
+        if x.ndim and x.shape[0] == n_points:
+            return x
+        return jnp.broadcast_to(x, (n_points,) + x.shape)
+
+    return jax.tree_util.tree_map(one, params)
+
+
+def _traces_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps):
+    """Batched traces (leading points axis) on a common grid, NaN past each lane's end."""
+    ys, yend, result, nsteps = _solve_batch(
+        params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps
+    )
+    grid = jnp.arange(n_samples, dtype=jnp.float64) * dt
+
+    def one(p, d, y, r):
+        valid = grid < cycles * d.period
+        return _trace_from_states(grid, y, p, d, r, valid)
+
+    return jax.vmap(one)(params_b, drives, ys, result), yend, nsteps
+
+
 def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps):
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1."""
     controller = diffrax.ClipStepSizeController(
@@ -144,9 +219,7 @@ def _trace_from_states(ts, ys, params, drive, result, valid=None):
         air_mass_in=ys[:, M_IN],
     )
     if valid is not None:
-        fields = {
-            k: (v if k == "t" else jnp.where(valid, v, jnp.nan)) for k, v in fields.items()
-        }
+        fields = {k: (v if k == "t" else jnp.where(valid, v, jnp.nan)) for k, v in fields.items()}
     return Trace(**fields, result=jnp.asarray(result))
 
 
@@ -156,6 +229,20 @@ def _sample_count(duration: float, dt: float) -> int:
 
 @functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
 def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+    if isinstance(adjoint, str) and adjoint == "forward":
+        lane = lambda x: jnp.asarray(x)[None]  # noqa: E731
+        traces, yend, nsteps = _traces_batch(
+            jax.tree_util.tree_map(lane, params),
+            jax.tree_util.tree_map(lane, drive),
+            jnp.asarray(y0)[None],
+            cycles,
+            n_samples,
+            dt,
+            rtol,
+            atol,
+            max_steps,
+        )
+        return jax.tree_util.tree_map(lambda x: x[0], traces), yend[0], nsteps[0]
     t1 = cycles * drive.period
     grid = jnp.arange(n_samples, dtype=jnp.float64) * dt
     valid = grid < t1
@@ -213,8 +300,10 @@ def simulate(
     - `op`: an :class:`epvajax.OperatingPoint` or an SI :class:`epvajax.Drive`.
     - `cycles`: number of solenoid periods, starting from rest (or from `y0`).
     - `dt`: sample period of the returned trace, s (default the bench's 40 us).
-    - `adjoint`: ``"reverse"`` (default; diffrax's checkpointed adjoint, for ``jax.grad``)
-      or ``"forward"`` (``diffrax.ForwardMode``, for ``jax.jacfwd``).
+    - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5 with its checkpointed adjoint, for
+      ``jax.grad``) or ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same
+      Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with
+      respect to the switching times ``drive.lag`` and ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
     - `max_steps`: solver step budget (default ``MAX_STEPS`` per period).
@@ -272,13 +361,18 @@ def simulate_matrix(
     max_steps: int | None = None,
     n_devices: int = 1,
 ) -> Trace:
-    """Simulate many operating points in one jitted, vmapped call.
+    """Simulate many operating points in one jitted, batched call.
 
     Every point is sampled on a common grid (``dt``) over the longest ``cycles * period``;
     samples past a point's own end are NaN. Returns a :class:`Trace` whose fields have a
     leading points axis (``lift`` of shape (points, samples)). With ``n_devices > 1`` the
     points are sharded over that many devices (``jax.sharding.Mesh``; padded to a multiple
     of it); the result equals the single-device one.
+
+    ``adjoint``: the default (``None`` or ``"forward"``) is the batched segment solver of
+    ``epvajax._rk`` (the fast path; forward-differentiable, including the switching
+    times); ``"reverse"`` is ``jax.vmap`` over diffrax's solve with its checkpointed
+    adjoint, for ``jax.grad`` through the whole matrix.
     """
     cycles = _check_cycles(cycles)
     ops = list(ops)
@@ -287,21 +381,106 @@ def simulate_matrix(
     drives = stack_drives([_as_drive(o) for o in ops])
     n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
     max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
+    batched = adjoint is None or (isinstance(adjoint, str) and adjoint == "forward")
+    if batched and n_devices == 1:
+        return _matrix_batch(
+            params, drives, cycles, n, float(dt), float(rtol), float(atol), max_steps
+        )
     if n_devices == 1:
         return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
     from ._sharding import shard_map_batch
 
-    fn = _batched_solver(cycles, n, float(dt), adjoint, float(rtol), float(atol), max_steps)
+    key = "batch" if batched else adjoint
+    fn = _batched_solver(cycles, n, float(dt), key, float(rtol), float(atol), max_steps)
     n_points = drives.period.shape[0]
-    tiled = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_points,) + x.shape), params)
-    return shard_map_batch(fn, (tiled, drives), n_devices)
+    return shard_map_batch(fn, (_broadcast_params(params, n_points), drives), n_devices)
+
+
+def simulate_batch(
+    params: Params,
+    drives: Drive,
+    y0=None,
+    *,
+    n_samples: int | None = None,
+    cycles: int = 1,
+    dt: float = BENCH_DT,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+    max_steps: int | None = None,
+):
+    """Many independent runs in one batched solve: the fast path for Monte-Carlo, sweeps and
+    fitting over many cycles.
+
+    **Arguments:**
+
+    - `params`: one :class:`Params` shared by all runs, or one whose leaves carry a leading
+      batch axis (per-run parameters; scalar leaves are shared).
+    - `drives`: a :class:`Drive` with a leading batch axis (see :func:`stack_drives`).
+    - `y0`: initial states (B, 18); default each run's :func:`rest_state`.
+    - `n_samples`: samples of the common ``dt`` grid (static; default ``cycles`` times the
+      longest period, which must then be concrete). Samples past a run's own end are NaN.
+    - `cycles`: periods per run, from ``t = 0`` (solenoid 1 switches on at the start of each).
+
+    **Returns:** ``(trace, y_end)``: a :class:`Trace` with a leading batch axis and the
+    states at each run's end, shape (B, 18). Jittable and forward-differentiable
+    (``jax.jvp``, ``jax.jacfwd``; also in the switching times); not reverse-differentiable
+    (use :func:`simulate` with ``adjoint="reverse"`` for ``jax.grad``).
+    """
+    cycles = _check_cycles(cycles)
+    if not isinstance(drives, Drive):
+        raise EpvaError(
+            f"drives must be a batched Drive (stack_drives), got {type(drives).__name__}"
+        )
+    if jnp.ndim(drives.period) != 1:
+        raise EpvaError(
+            "drives must have one leading batch axis, got period of shape "
+            f"{jnp.shape(drives.period)}"
+        )
+    n_points = drives.period.shape[0]
+    if n_samples is None:
+        try:
+            longest = float(jnp.max(drives.period))
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            raise EpvaError(
+                "simulate_batch needs n_samples under jit (the periods are traced)"
+            ) from None
+        n_samples = _sample_count(cycles * longest, dt)
+    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
+    params_b = _broadcast_params(params, n_points)
+    if y0 is None:
+        y0 = jax.vmap(rest_state)(params_b, drives)
+    y0 = jnp.asarray(y0)
+    if y0.shape != (n_points, len(STATE_SCALE)):
+        raise EpvaError(f"y0 must have shape ({n_points}, {len(STATE_SCALE)}), got {y0.shape}")
+    trace, yend, _ = _traces_batch_jit(
+        params_b, drives, y0, cycles, int(n_samples), float(dt), float(rtol), float(atol), max_steps
+    )
+    return trace, yend
+
+
+_traces_batch_jit = jax.jit(_traces_batch, static_argnames=("cycles", "n_samples", "max_steps"))
+
+
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "max_steps"))
+def _matrix_batch(params, drives, cycles, n_samples, dt, rtol, atol, max_steps):
+    params_b = _broadcast_params(params, drives.period.shape[0])
+    return _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps)
+
+
+def _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps):
+    """Batched traces from rest (the body of the plain and the sharded fast matrix)."""
+    y0 = jax.vmap(rest_state)(params_b, drives)
+    trace, _, _ = _traces_batch(params_b, drives, y0, cycles, n_samples, dt, rtol, atol, max_steps)
+    return trace
 
 
 @functools.lru_cache(maxsize=16)
 def _batched_solver(cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
     """A batched (params, drive) -> Trace solver, one function object per setting (so that
-    the sharded compilation is cached)."""
+    the sharded compilation is cached). ``adjoint == "batch"`` is the fast batched solver."""
 
+    if adjoint == "batch":
+        return lambda batch: _matrix_body(*batch, cycles, n_samples, dt, rtol, atol, max_steps)
     settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps)
     return lambda batch: jax.vmap(lambda p, d: _from_rest(p, d, *settings))(*batch)
 

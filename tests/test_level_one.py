@@ -86,12 +86,16 @@ def test_matrix_equals_point_by_point(matrix):
     ops, mat, _ = matrix
     assert mat.lift.shape == (18, 2500)
     for k in (1, 10, 17):  # a 100 ms, a 40 ms and a 24 ms point
-        one = e.simulate(P, ops[k])
+        # the same batched solver on one point: XLA fuses the batched and single programs
+        # differently, so accept/reject decisions can flip: equal to well within tolerance
+        one = e.simulate(P, ops[k], adjoint="forward")
         n = one.lift.shape[0]
-        # equal to within the solver's tolerance (XLA fuses the batched and single programs
-        # differently, so adaptive step decisions can differ in the last bits)
-        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(one.lift), atol=2e-7)
+        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(one.lift), atol=5e-7)
         assert np.all(np.isnan(np.asarray(mat.lift[k, n:])))
+        # diffrax's Tsit5 (the reverse-mode path): the same method, its own step sequence,
+        # so equal to within the tolerance (1e-6 on the scaled state: ~1 um of lift)
+        ref = e.simulate(P, ops[k])
+        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(ref.lift), atol=1e-6)
 
 
 def test_second_call_does_not_recompile():

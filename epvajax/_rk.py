@@ -1,0 +1,239 @@
+"""A batched, segment-aware Tsit5 integrator for many operating points at once.
+
+Why this exists beside diffrax: ``jax.vmap`` of ``diffrax.diffeqsolve`` runs a batched
+``while_loop`` whose carry (state, solver and controller state, and the whole saved-output
+buffer) is selected lane by lane at every step, with the batch axis first. For the
+18-state level-one model that costs more than the vector field itself: on the 18-point
+matrix, saving the 40 us grid was ~45 % of the time, and one vmapped vector-field call with
+the batch first costs ~3.7x the same call with the batch last (measured, see
+``benchmarks/level_one.py``). This module solves a batch of independent problems in one
+``lax.while_loop`` with a scalar predicate: every lane keeps its own time, step size and
+controller state, the state is held batch-last ``(18, B)``, and output samples are
+scattered into the buffer in place (no per-step select of the buffer).
+
+It is the same method as ``diffrax.Tsit5`` with ``diffrax.PIDController`` (the same Butcher
+tableau, imported from diffrax, the same dense output and the same PI step rule with
+``factor`` non-differentiable), and ``tests/test_batched.py`` checks it against diffrax. It is
+forward-differentiable (``jax.jvp``/``jax.jacfwd``; ``lax.while_loop`` has no reverse rule:
+reverse mode stays with diffrax's checkpointed adjoint).
+
+Segments: each lane's time axis is cut at known edges (solenoid switches, period ends); the
+vector field in a segment is given the segment's solenoid commands explicitly, no step
+straddles an edge, and a step that reaches an edge ends exactly on it. Because the edge
+times enter the arithmetic (the last step of a segment is ``edge - t``), forward-mode
+derivatives with respect to switching times (``drive.lag``, ``drive.on_time``) are
+propagated: for this piecewise-autonomous field they converge to the exact sensitivity
+``Phi(T, t_e) (f_before - f_after)`` at each edge.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from diffrax._solver.tsit5 import _tsit5_tableau
+
+_A = [np.asarray(a, dtype=np.float64) for a in _tsit5_tableau.a_lower]
+_B_SOL = np.asarray(_tsit5_tableau.b_sol, dtype=np.float64)
+_B_ERR = np.asarray(_tsit5_tableau.b_error, dtype=np.float64)
+#: Row i holds the weights of stages 1..i for stage i + 1 (zero-padded to 7 x 7).
+_A_PAD = np.zeros((7, 7))
+for _i, _row in enumerate(_A):
+    _A_PAD[_i + 1, : _row.size] = _row
+
+#: PI step-size rule (diffrax.PIDController with pcoeff 0.4, icoeff 0.3, error order 5).
+SAFETY, FACTOR_MIN, FACTOR_MAX = 0.9, 0.2, 10.0
+ERROR_ORDER = 5.0
+
+#: diffrax result codes reported per lane (so ``check_trace`` can name them).
+RESULT_OK = 0
+RESULT_MAX_STEPS = 1
+
+
+def _dense_weights(theta):
+    """Tsit5's dense-output weights b_i(theta), i = 1..7 (Tsitouras 2011, as in diffrax).
+
+    ``theta`` in [0, 1] is the fraction of the step; returns shape (7,) + theta.shape.
+    """
+    t = theta
+    b1 = (
+        -1.0530884977290216
+        * t
+        * (t - 1.3299890189751412)
+        * (t**2 - 1.4364028541716351 * t + 0.7139816917074209)
+    )
+    b2 = 0.1017 * t**2 * (t**2 - 2.1966568338249754 * t + 1.2949852507374631)
+    b3 = 2.490627285651252793 * t**2 * (t**2 - 2.38535645472061657 * t + 1.57803468208092486)
+    b4 = -16.54810288924490272 * (t - 1.21712927295533244) * (t - 0.61620406037800089) * t**2
+    b5 = 47.37952196281928122 * (t - 1.203071208372362603) * (t - 0.658047292653547382) * t**2
+    b6 = -34.87065786149660974 * (t - 1.2) * (t - 0.666666666666666667) * t**2
+    b7 = 2.5 * (t - 1) * (t - 0.6) * t**2
+    return jnp.stack([b1, b2, b3, b4, b5, b6, b7])
+
+
+def solve_segments(
+    field,
+    y0,
+    edges,
+    lane_args,
+    seg_args,
+    n_samples: int,
+    dt: float,
+    *,
+    rtol: float,
+    atol: float,
+    max_steps: int,
+    dt0: float = 1e-6,
+    block: int = 16,
+):
+    """Integrate B independent problems over their segments, sampling a uniform grid.
+
+    **Arguments:**
+
+    - `field`: ``field(y, lane_arg, seg_arg) -> dy/dt`` for ONE lane (``y`` of shape
+      (n,)); it is vmapped over the batch here. It must not depend on time except through
+      ``seg_arg`` (the model is autonomous between edges).
+    - `y0`: initial states, shape (B, n), at time ``edges[:, 0]``.
+    - `edges`: non-decreasing segment edges per lane, shape (B, S + 1); the solve runs from
+      ``edges[:, 0]`` to ``edges[:, -1]``. Zero-length segments are allowed.
+    - `lane_args`: a pytree whose leaves have shape (B, ...): each lane's fixed arguments
+      (e.g. its parameters and drive).
+    - `seg_args`: a pytree whose leaves have shape (B, S, ...): the argument of ``field``
+      in each segment (e.g. the solenoid commands).
+    - `n_samples`, `dt`: the output grid ``t_j = edges[:, 0] + j dt``, j < n_samples.
+      Samples past a lane's end hold extrapolated values: mask them.
+    - `rtol`, `atol`: tolerances of the RMS error norm (on the state as given).
+    - `max_steps`: step budget per lane (accepted and rejected steps).
+    - `block`: most samples one step may cover (the step is capped to keep it).
+
+    **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, n),
+    ``y_end`` (B, n), ``result`` (B,) int (0 ok, 1 step budget exhausted), ``num_steps``
+    (B,) int.
+    """
+    y0 = jnp.asarray(y0, dtype=jnp.float64)
+    edges = jnp.asarray(edges, dtype=jnp.float64)
+    nb, ny = y0.shape
+    n_seg = edges.shape[1] - 1
+    lanes = jnp.arange(nb)
+    t_start = edges[:, 0]
+    offs = jnp.arange(block)
+
+    def seg_arg_of(seg):
+        s = jnp.clip(seg, 0, n_seg - 1)
+        return jax.tree_util.tree_map(lambda a: a[lanes, s], seg_args)
+
+    batched_field = jax.vmap(field, in_axes=(1, 0, 0), out_axes=1)
+
+    def rhs(y, seg):
+        return batched_field(y, lane_args, seg_arg_of(seg))
+
+    # The output buffer: (B, n_samples + block, n); sample 0 is the initial state.
+    buf = jnp.zeros((nb, n_samples + block, ny), dtype=jnp.float64)
+    buf = buf.at[:, 0, :].set(y0)
+    yT = y0.T
+    seg0 = jnp.zeros(nb, dtype=jnp.int32)
+    f0 = rhs(yT, seg0)
+    state = dict(
+        t=t_start,
+        y=yT,
+        f=f0,
+        fsal=jnp.ones(nb, dtype=bool),
+        h=jnp.full(nb, dt0, dtype=jnp.float64),
+        seg=seg0,
+        jout=jnp.ones(nb, dtype=jnp.int32),
+        prev_inv=jnp.ones(nb, dtype=jnp.float64),
+        steps=jnp.zeros(nb, dtype=jnp.int32),
+        done=jnp.zeros(nb, dtype=bool),
+        buf=buf,
+    )
+
+    def cond(s):
+        return jnp.any(~s["done"])
+
+    def body(s):
+        t, y, h, seg = s["t"], s["y"], s["h"], s["seg"]
+        active = ~s["done"]
+        # Stage 1: FSAL, except after an edge (new commands) where it is recomputed.
+        k1 = jax.lax.cond(
+            jnp.any(~s["fsal"] & active),
+            lambda: jnp.where(s["fsal"][None, :], s["f"], rhs(y, seg)),
+            lambda: s["f"],
+        )
+        t_edge = edges[lanes, jnp.clip(seg + 1, 0, n_seg)]
+        # Cap the step so that it covers at most `block` output samples.
+        t_cap = t_start + (s["jout"] + block - 1).astype(jnp.float64) * dt
+        room = t_edge - t
+        h_try = jnp.minimum(jnp.minimum(h, room), t_cap - t)
+        hit = h_try >= room
+        h_try = jnp.where(hit, room, h_try)
+        h_safe = jnp.where(h_try > 0, h_try, 1.0)
+
+        # Stages 2..7 in a loop (one copy of the vector field in the compiled program).
+        kk = jnp.zeros((7,) + y.shape, dtype=y.dtype).at[0].set(k1)
+
+        def stage(i, kk):
+            yi = y + h_try[None, :] * jnp.tensordot(jnp.asarray(_A_PAD)[i], kk, axes=1)
+            return kk.at[i].set(rhs(yi, seg))
+
+        kk = jax.lax.fori_loop(1, 7, stage, kk)
+        y_new = y + h_try[None, :] * jnp.tensordot(_B_SOL, kk, axes=1)
+        y_err = h_try[None, :] * jnp.tensordot(_B_ERR, kk, axes=1)
+
+        bad = jnp.any(~jnp.isfinite(y_new), axis=0)
+        y_cmp = jnp.where(bad[None, :], y, y_new)
+        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y_cmp))
+        err = jnp.sqrt(jnp.mean((y_err / scale) ** 2, axis=0))
+        err = jnp.where(bad | ~jnp.isfinite(err), jnp.inf, err)
+        accept = (err < 1.0) | (h_try <= 0.0)
+        inv = jax.lax.stop_gradient(1.0 / jnp.maximum(err, 1e-300))
+        inv = jnp.where(jnp.isinf(err), 0.0, inv)
+        c1 = (0.4 + 0.3) / ERROR_ORDER
+        c2 = -0.4 / ERROR_ORDER
+        factor = SAFETY * inv**c1 * s["prev_inv"] ** c2
+        factor = jnp.clip(
+            factor,
+            jnp.where(accept, 1.0, FACTOR_MIN),
+            jnp.where(accept, FACTOR_MAX, SAFETY),
+        )
+        factor = jax.lax.stop_gradient(factor)
+        # An accepted step that was clipped (to an edge or to the output block, or of zero
+        # length) keeps the controller's own proposal for the next step (after an accepted
+        # step the factor is >= 1, so the proposal would not shrink anyway).
+        h_next = jax.lax.stop_gradient(jnp.where(accept & (h_try < h), h, h_try * factor))
+        inv_store = jnp.where((inv == 0) | jnp.isinf(inv), 1.0, inv)
+
+        take = active & accept
+        t_new = jnp.where(hit, t_edge, t + h_try)
+        # Dense output for the samples in (t, t_new]: a block starting at jout.
+        j = s["jout"][:, None] + offs[None, :]  # (B, block)
+        tj = t_start[:, None] + j.astype(jnp.float64) * dt
+        theta = (tj - t[:, None]) / h_safe[:, None]
+        w = _dense_weights(theta)  # (7, B, block)
+        vals = y.T[:, None, :] + h_try[:, None, None] * jnp.einsum("ibk,inb->bkn", w, kk)
+        row = jnp.where(take[:, None], j, n_samples + block)  # out of range: dropped
+        buf = s["buf"].at[lanes[:, None], row].set(vals, mode="drop")
+        count = jnp.sum((tj <= t_new[:, None]) & (j < n_samples), axis=1).astype(jnp.int32)
+
+        seg_new = jnp.where(take & hit, seg + 1, seg)
+        done_new = s["done"] | (take & hit & (seg_new >= n_seg))
+        steps = s["steps"] + active.astype(jnp.int32)
+        done_new = done_new | (steps >= max_steps)
+        f_next = jnp.where(take[None, :], kk[6], s["f"])
+        return dict(
+            t=jnp.where(take, t_new, t),
+            y=jnp.where(take[None, :], y_new, y),
+            f=f_next,
+            fsal=jnp.where(take, ~hit, s["fsal"]),
+            h=jnp.where(active, h_next, h),
+            seg=seg_new,
+            jout=jnp.where(take, s["jout"] + count, s["jout"]),
+            prev_inv=jnp.where(take, inv_store, s["prev_inv"]),
+            steps=steps,
+            done=done_new,
+            buf=buf,
+        )
+
+    out = jax.lax.while_loop(cond, body, state)
+    finished = out["seg"] >= n_seg
+    result = jnp.where(finished, RESULT_OK, RESULT_MAX_STEPS).astype(jnp.int32)
+    return out["buf"][:, :n_samples, :], out["y"].T, result, out["steps"]
