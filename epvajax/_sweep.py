@@ -427,12 +427,16 @@ class SweepModel:
     - `columns`: ``(key, csv column, scale)`` triples: the CSV column is
       ``value * scale`` (the edge conversion from SI to the column's unit).
     - `finite`: keys that must be finite for a point to count as solved.
+    - `make_batch_fn`: optional ``(cycles, dt, max_period) -> batch_fn`` solving a whole
+      chunk natively (``batch_fn((params, drives))``, leading batch axes, the same dict with
+      per-point arrays); used instead of ``jax.vmap(point_fn)`` when given.
     """
 
     name: str
     make_point_fn: Callable
     columns: tuple
     finite: tuple = ()
+    make_batch_fn: Callable | None = None
 
 
 #: The level-one model's CSV columns: (metric key, column, scale from SI to the column's unit).
@@ -453,6 +457,23 @@ LEVEL_ONE_COLUMNS = (
 _LEVEL_ONE_FNS: dict = {}
 
 
+def _level_one_row(tr, drive, first_bad, nonfinite):
+    """One point's CSV metrics from its last-period trace (see :func:`level_one_point_fn`)."""
+    from ._metrics import cycle_metrics
+
+    res = jnp.asarray(tr.result, dtype=jnp.int32)
+    inside = tr.t < drive.period
+    finite = jnp.isfinite(tr.lift) & jnp.isfinite(tr.velocity)
+    res = jnp.where((res == 0) & jnp.any(inside & ~finite), nonfinite, res)
+    res = jnp.where(first_bad != 0, first_bad, res)
+    m = cycle_metrics(tr.t, tr.lift, tr.velocity, tr.air_mass_in)
+    last = jnp.maximum(jnp.sum(inside) - 1, 0)
+    out = {k: getattr(m, k) for k, _, _ in LEVEL_ONE_COLUMNS if k != "end_lift"}
+    out["end_lift"] = tr.lift[last]
+    out["result"] = res
+    return out
+
+
 def level_one_point_fn(cycles: int, dt: float, max_period: float):
     """The per-point solve of the level-one model for a sweep (vmappable, jittable).
 
@@ -463,16 +484,16 @@ def level_one_point_fn(cycles: int, dt: float, max_period: float):
     sample of the period (nonzero: the valve had not closed when the next cycle began).
     ``result`` is the first nonzero diffrax result over the cycles, or ``nonfinite`` if
     the lift has a non-finite sample inside the period although the solver reported
-    success.
+    success. (Sweeps use :func:`level_one_batch_fn`, the same computation on the batched
+    solver; this per-point form is the reference it is tested against.)
     """
     import diffrax
 
-    from ._metrics import cycle_metrics
-    from ._simulate import _sample_count, simulate_cycle
     from ._level_one import rest_state
+    from ._simulate import _sample_count, simulate_cycle
 
     n = max(2, _sample_count(max_period, dt))
-    key = (int(cycles), float(dt), n)
+    key = ("point", int(cycles), float(dt), n)
     if key in _LEVEL_ONE_FNS:
         return _LEVEL_ONE_FNS[key]
     nonfinite = int(diffrax.RESULTS.nonfinite._value)
@@ -481,6 +502,7 @@ def level_one_point_fn(cycles: int, dt: float, max_period: float):
         y = rest_state(params, drive)
         first_bad = jnp.asarray(0, dtype=jnp.int32)
         if cycles > 1:
+
             def body(carry, _):
                 y, bad = carry
                 tr, y_end = simulate_cycle(params, drive, y, n, dt)
@@ -489,24 +511,61 @@ def level_one_point_fn(cycles: int, dt: float, max_period: float):
 
             (y, first_bad), _ = jax.lax.scan(body, (y, first_bad), None, length=cycles - 1)
         tr, _ = simulate_cycle(params, drive, y, n, dt)
-        res = jnp.asarray(tr.result, dtype=jnp.int32)
-        inside = tr.t < drive.period
-        finite = jnp.isfinite(tr.lift) & jnp.isfinite(tr.velocity)
-        res = jnp.where((res == 0) & jnp.any(inside & ~finite), nonfinite, res)
-        res = jnp.where(first_bad != 0, first_bad, res)
-        m = cycle_metrics(tr.t, tr.lift, tr.velocity, tr.air_mass_in)
-        last = jnp.maximum(jnp.sum(inside) - 1, 0)
-        out = {k: getattr(m, k) for k, _, _ in LEVEL_ONE_COLUMNS if k != "end_lift"}
-        out["end_lift"] = tr.lift[last]
-        out["result"] = res
-        return out
+        return _level_one_row(tr, drive, first_bad, nonfinite)
 
     _LEVEL_ONE_FNS[key] = point
     return point
 
 
+def level_one_batch_fn(cycles: int, dt: float, max_period: float):
+    """The level-one sweep solve for a whole chunk at once: ``batch_fn((params, drives))``
+    with leading batch axes -> dict of per-point arrays (the keys of
+    :func:`level_one_point_fn`). Each period is one call of the batched segment solver
+    (``epvajax.simulate_batch``'s kernel), periods chained in a ``lax.scan``."""
+    import diffrax
+
+    from ._level_one import rest_state
+    from ._simulate import ATOL, MAX_STEPS, RTOL, _sample_count, _traces_batch
+
+    n = max(2, _sample_count(max_period, dt))
+    key = ("batch", int(cycles), float(dt), n)
+    if key in _LEVEL_ONE_FNS:
+        return _LEVEL_ONE_FNS[key]
+    nonfinite = int(diffrax.RESULTS.nonfinite._value)
+
+    def batch_fn(batch):
+        params, drives = batch
+        y = jax.vmap(rest_state)(params, drives)
+        first_bad = jnp.zeros(drives.period.shape, dtype=jnp.int32)
+
+        def period(y):
+            tr, y_end, _ = _traces_batch(params, drives, y, 1, n, dt, RTOL, ATOL, MAX_STEPS)
+            return tr, y_end
+
+        if cycles > 1:
+
+            def body(carry, _):
+                y, bad = carry
+                tr, y_end = period(y)
+                res = jnp.asarray(tr.result, dtype=jnp.int32)
+                return (y_end, jnp.where(bad == 0, res, bad)), None
+
+            (y, first_bad), _ = jax.lax.scan(body, (y, first_bad), None, length=cycles - 1)
+        tr, _ = period(y)
+        return jax.vmap(lambda t, d, b: _level_one_row(t, d, b, nonfinite))(tr, drives, first_bad)
+
+    _LEVEL_ONE_FNS[key] = batch_fn
+    return batch_fn
+
+
 def _level_one_model() -> SweepModel:
-    return SweepModel("level_one", level_one_point_fn, LEVEL_ONE_COLUMNS, ("peak_lift",))
+    return SweepModel(
+        "level_one",
+        level_one_point_fn,
+        LEVEL_ONE_COLUMNS,
+        ("peak_lift",),
+        make_batch_fn=level_one_batch_fn,
+    )
 
 
 MODELS: dict[str, Callable[[], SweepModel]] = {"level_one": _level_one_model}
@@ -824,8 +883,12 @@ def sweep(
         max_period = float(np.max(table.inputs["period_ms"][valid_idx])) * MS
     else:
         max_period = 0.0
-    point_fn = model.make_point_fn(grid.cycles, grid.dt, max_period) if valid_idx.size else None
-    batched = _batched_cache(point_fn) if point_fn is not None else None
+    if not valid_idx.size:
+        batched = None
+    elif model.make_batch_fn is not None:
+        batched = model.make_batch_fn(grid.cycles, grid.dt, max_period)
+    else:
+        batched = _batched_cache(model.make_point_fn(grid.cycles, grid.dt, max_period))
 
     if chunk_req is not None:
         chunk = math.ceil(int(chunk_req) / n_dev) * n_dev
