@@ -26,15 +26,41 @@ from epvajax.exhaust._cylinder import draw_p_evo
 from epvajax.exhaust._kalman import observer_step
 
 
-def predictive_step(cfg, xhat, y, ref):
+def predictive_step(cfg, xhat, y, ref, parts=("kalman", "icp", "pdc")):
+    """One sample of the real-time loop: Kalman update, ICP over dt2, PDC, firing test."""
     m = cfg.model
     j = m.index(xhat[0])
     _, q, _ = m.by_index(j)
     u = cfg.p2.f_air + cfg.p2.f_oil - cfg.p2.k_p * cfg.p2.delta_p - q
     xhat = observer_step(_select_observer(cfg.observers, j), xhat, u, y)
-    xq, vq = icp(m, xhat[0], xhat[1], cfg.params.dt2, 4)
-    xp, _ = pdc(m, xq, vq)
+    xq, vq = xhat[0], xhat[1]
+    if "icp" in parts:
+        xq, vq = icp(m, xq, vq, cfg.p2.dt2)
+    xp = xq
+    if "pdc" in parts:
+        xp, _ = pdc(m, xq, vq)
     return xhat, xp >= ref
+
+
+def _time_scan(cfg, parts, n=20_000, reps=3):
+    ys = jnp.linspace(0.0, 8e-3, n)
+
+    @eqx.filter_jit
+    def many(cfg, ys):
+        def body(xh, y):
+            return predictive_step(cfg, xh, y, 10e-3, parts)
+
+        return jax.lax.scan(body, jnp.zeros(2), ys)[1]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(many(cfg, ys))
+    comp = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(many(cfg, ys))
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best, comp
 
 
 def main():
@@ -45,26 +71,11 @@ def main():
     params = ep.default_params("exhaust")
     cfg = make_config(params, default_settings(), full_cycle=False)
 
-    n = 20_000
-    ys = jnp.linspace(0.0, 8e-3, n)
-
-    @eqx.filter_jit
-    def many(cfg, ys):
-        def body(xh, y):
-            xh, fire = predictive_step(cfg, xh, y, 10e-3)
-            return xh, fire
-
-        return jax.lax.scan(body, jnp.zeros(2), ys)[1]
-
-    t0 = time.perf_counter()
-    jax.block_until_ready(many(cfg, ys))
-    c_scan = time.perf_counter() - t0
-    reps = 3
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        jax.block_until_ready(many(cfg, ys))
-    per_sample = (time.perf_counter() - t0) / reps / n
-
+    print("per-sample cost inside a lax.scan of 20,000 samples (best of 3), against 40 us:")
+    for parts in (("kalman",), ("kalman", "icp"), ("kalman", "icp", "pdc")):
+        per, comp = _time_scan(cfg, parts)
+        print(f"  {' + '.join(parts):22s} {per * 1e6:7.2f} us = {per / 40e-6:.3f} of the budget "
+              f"(compile {comp:.1f} s)")  # fmt: skip
     one = eqx.filter_jit(predictive_step)
     xh = jnp.array([3e-3, 2.0])
     t0 = time.perf_counter()
@@ -74,10 +85,8 @@ def main():
     t0 = time.perf_counter()
     for i in range(k):
         out = one(cfg, xh, jnp.asarray(3e-3 + 1e-6 * i), jnp.asarray(10e-3))
-    jax.block_until_ready(out)
+        jax.block_until_ready(out)
     per_call = (time.perf_counter() - t0) / k
-    print(f"predictive step (Kalman + ICP + PDC), per sample in a scan: {per_sample * 1e6:.2f} us "
-          f"= {per_sample / 40e-6:.3f} of the 40 us budget (compile {c_scan:.1f} s)")
     print(f"  as one jitted call per sample (incl. Python dispatch): {per_call * 1e6:.1f} us "
           f"= {per_call / 40e-6:.2f} of the budget (compile {c_one:.1f} s)")
 

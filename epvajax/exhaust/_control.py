@@ -32,8 +32,9 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import Drive
-from .._units import MS, PSI, P_ATM, rpm_to_period_s
+from .._units import MS, P_ATM, PSI, rpm_to_period_s
 from ..level_two import LevelTwoParams, level_two_params
+from . import _plant_l1 as l1
 from ._cylinder import (
     KINDS,
     CycleGas,
@@ -44,14 +45,12 @@ from ._cylinder import (
     gas_state,
 )
 from ._kalman import DiscreteObserver, design_observer, observer_step
-from . import _plant_l1 as l1
 from ._piecewise import BREAKS, SegmentModel, fit_segments, icp, pdc
 from ._plant import PlantState, Timing, plant_step
 from ._settings import ExhaustSettings, replace_settings
 
 _EPS_T = 1e-9
 N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
-N_ICP = 4  # ICP substeps over dt2
 PLANTS = ("level_two", "level_one")
 
 
@@ -155,7 +154,7 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         active = t >= dt1 - _EPS_T
         xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (x_true, v_true)
         if cfg.use_icp:
-            xq, vq = icp(model, xs, vs, dt2, N_ICP)
+            xq, vq = icp(model, xs, vs, dt2)
         else:
             xq, vq = xs, vs
         if cfg.closed:

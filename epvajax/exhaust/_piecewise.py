@@ -10,8 +10,8 @@ the oil on the cap stays, as in the level-two model, so Q here is $K_p\\delta_p 
   peak of the current segment is taken if it lies inside the segment; otherwise the time
   the valve reaches the break (Newton from below on the concave, rising x(t), safeguarded
   to [0, t_peak]) and the state there start the next segment.
-- :func:`icp`: the state after the solenoid-2 delay, in ``n_sub`` substeps each using the
-  segment of its starting state (the thesis uses one segment over the whole delay).
+- :func:`icp`: the state after the solenoid-2 delay, followed across the breaks exactly as
+  the PDC is (the thesis uses one segment over the whole delay).
 - :func:`fit_segments`: continuous three-segment least-squares fit of (x, F_b) samples.
 """
 
@@ -63,17 +63,67 @@ class SegmentModel(eqx.Module):
         return (k - self.k_p) * x + q
 
 
-def icp(model: SegmentModel, x0, v0, horizon, n_sub: int = 4):
-    """Predicted (x, v) after ``horizon`` s with the pulse on: the ICP of Sec. 4.3.2."""
-    h = horizon / n_sub
+def icp(model: SegmentModel, x0, v0, horizon, n_sub: int | None = None):
+    """Predicted (x, v) after ``horizon`` s with the pulse on: the ICP of Sec. 4.3.2.
 
-    def body(_, xv):
-        x, v = xv
-        k, q = model.select(x)
+    Follows the motion across the segment breaks exactly: in the segment of the current
+    state, the closed form (4.28) over the remaining horizon; if that ends above the
+    segment's upper break, the time the valve reaches the break (safeguarded Newton on the
+    bracket [0, remaining horizon]) and the state there start the next segment. At most
+    three stages (two breaks). ``n_sub`` (optional) splits the horizon into that many equal
+    substeps each in the segment of its starting state, the earlier scheme (kept for
+    comparison: at 3 m/s a 0.5 ms substep runs 1.5 mm past a break in the wrong segment).
+    """
+    if n_sub is not None:
+        h = horizon / n_sub
+
+        def body(_, xv):
+            x, v = xv
+            k, q = model.select(x)
+            w = q + model.k_p * model.delta_p - model.f_air - model.f_oil
+            return predict_state(model.mass, model.c_f, k, w, x, v, h)
+
+        return jax.lax.fori_loop(0, n_sub, body, (x0, v0))
+
+    x0, v0 = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
+    horizon = jnp.broadcast_to(jnp.asarray(horizon, jnp.float64), x0.shape)
+
+    def stage(_, c):
+        x, v, left, seg = c
+        k, q, upper = model.by_index(seg)
         w = q + model.k_p * model.delta_p - model.f_air - model.f_oil
-        return predict_state(model.mass, model.c_f, k, w, x, v, h)
+        xe, ve = predict_state(model.mass, model.c_f, k, w, x, v, left)
+        cross = (xe > upper) & (seg < 2) & (left > 0.0)
+        ub = jnp.where(cross, upper, x)
 
-    return jax.lax.fori_loop(0, n_sub, body, (x0, v0))
+        def newton(_, b):
+            lo, hi, tb = b
+            xb, vb = predict_state(model.mass, model.c_f, k, w, x, v, tb)
+            above = xb > ub
+            lo, hi = jnp.where(above, lo, tb), jnp.where(above, tb, hi)
+            step = tb - (xb - ub) / jnp.where(vb > 0.0, vb, 1.0)
+            ok = (vb > 0.0) & (step > lo) & (step < hi)
+            return lo, hi, jnp.where(ok, step, 0.5 * (lo + hi))
+
+        z = jnp.zeros_like(x)
+        _, _, tb = jax.lax.cond(
+            jnp.any(cross),
+            lambda: jax.lax.fori_loop(0, _NEWTON, newton, (z, left, left)),
+            lambda: (z, left, left),
+        )
+        xb, vb = predict_state(model.mass, model.c_f, k, w, x, v, tb)
+        x = jnp.where(cross, ub, xe)
+        v = jnp.where(cross, vb, ve)
+        left = jnp.where(cross, left - tb, 0.0)
+        return x, v, left, jnp.where(cross, seg + 1, seg)
+
+    c0 = (x0, v0, horizon, model.index(x0))
+
+    def maybe_stage(i, c):
+        return jax.lax.cond(jnp.all(c[2] <= 0.0), lambda c: c, lambda c: stage(i, c), c)
+
+    out = jax.lax.fori_loop(0, 3, maybe_stage, c0)
+    return out[0], out[1]
 
 
 def pdc(model: SegmentModel, x0, v0):

@@ -26,7 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._level_one import N_STATES, P_P, STATE_SCALE, Y, YD, level_one_derivatives, rest_state
+from .._level_one import N_STATES, P_P, STATE_SCALE, YD, Y, level_one_derivatives, rest_state
 from ._cylinder import CycleGas, back_force, gas_rate
 
 #: Scale of the back-pressure gas mass, kg (cylinder ~0.9 g at EVO, chamber ~3 g).
@@ -103,7 +103,8 @@ def step(kind: str, st: L1State, t, h, c1, c2, params, drive, gas, s):
     # corrects it; diffrax does not return the step it proposed last)
     n_acc = jnp.maximum(sol.stats["num_accepted_steps"], 1)
     h_next = jnp.clip(1.5 * h / n_acc, 1e-9, h)
-    return L1State(u=sol.ys[-1], h=h_next, fail=st.fail | (sol.result != diffrax.RESULTS.successful))
+    ok = sol.result == diffrax.RESULTS.successful
+    return L1State(u=sol.ys[-1], h=h_next, fail=st.fail | ~ok)
 
 
 def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas, s):

@@ -1,0 +1,100 @@
+"""The piecewise ICP across the segment breaks, and the level-one exhaust plant (issue 5)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import epvajax as ep
+from epvajax._units import MM, MS, P_ATM, PSI
+from epvajax.exhaust import SegmentModel, icp
+from epvajax.exhaust import _plant_l1 as l1
+from epvajax.exhaust._cylinder import chamber_gas
+from epvajax.exhaust._settings import default_settings, replace_settings
+
+
+def _model():
+    return SegmentModel(
+        mass=jnp.asarray(0.1), c_f=jnp.asarray(74.0), k_p=jnp.asarray(16195.0),
+        delta_p=jnp.asarray(4.7e-3), f_air=jnp.asarray(690.0), f_oil=jnp.asarray(65.0),
+        p=jnp.array([-60000.0, -15000.0, -5000.0]), q=jnp.array([400.0, 300.0, 220.0]),
+        breaks=jnp.array([2e-3, 8e-3]),
+    )  # fmt: skip
+
+
+def test_icp_follows_the_piecewise_model_across_the_breaks():
+    m = _model()
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(0.0, 10e-3, 16)
+    v0 = rng.uniform(0.0, 4.0, 16)
+    xe, ve = jax.jit(lambda a, b: icp(m, a, b, 2e-3))(jnp.asarray(x0), jnp.asarray(v0))
+
+    pp, qq, br = np.asarray(m.p), np.asarray(m.q), np.asarray(m.breaks)
+    mass, cf, kp = float(m.mass), float(m.c_f), float(m.k_p)
+    f0 = float(m.f_air + m.f_oil - m.k_p * m.delta_p)
+
+    def rhs(_, s):
+        j = int(s[0] > br[0]) + int(s[0] > br[1])
+        return [s[1], (f0 - qq[j] - cf * s[1] - (kp + pp[j]) * s[0]) / mass]
+
+    crossed = 0
+    for i in range(x0.size):
+        sol = solve_ivp(rhs, (0, 2e-3), [x0[i], v0[i]], method="DOP853", rtol=1e-11,
+                        atol=[1e-13, 1e-10], max_step=1e-5)  # fmt: skip
+        assert abs(float(xe[i]) - sol.y[0, -1]) < 1e-8
+        assert abs(float(ve[i]) - sol.y[1, -1]) < 2e-5
+        crossed += int(np.searchsorted(br, x0[i]) != np.searchsorted(br, sol.y[0, -1]))
+    assert crossed >= 5  # the draw exercises the break crossings
+    # the earlier 4-substep scheme is off by far more on the same states
+    x4, v4 = icp(m, jnp.asarray(x0), jnp.asarray(v0), 2e-3, 4)
+    assert np.max(np.abs(np.asarray(v4) - np.asarray(ve))) > 10 * 2e-5
+
+
+@pytest.mark.slow
+def test_level_one_plant_sample_by_sample_matches_one_solve():
+    """Per-sample solves with the commands held (the closed loop's scheme) against
+    epvajax.simulate's one solve with the edges as jump times, without back pressure
+    (a chamber at ambient pressure: F_b = 0, no flow)."""
+    p = ep.default_params("exhaust")
+    s = replace_settings(default_settings(), chamber_supply=0.0)
+    lag, on, n = 4.0 * MS, 50 * MS, 300  # 12 ms
+    sup = jnp.asarray(P_ATM + 120 * PSI)
+    d = ep.Drive(supply=sup, oil=sup, period=jnp.asarray(0.2), on_time=jnp.asarray(on),
+                 lag=jnp.asarray(lag))  # fmt: skip
+    gas = chamber_gas(p, s, jnp.asarray(1.0))
+    m0 = P_ATM * s.chamber_volume / (p.gas_r * s.chamber_temp)
+    dt = float(s.dt)
+
+    @jax.jit
+    def run():
+        def body(st, k):
+            t = k * dt
+            c2 = t >= lag - 1e-9
+            st2 = l1.step("chamber", st, t, dt, 1.0, c2, p, d, gas, s)
+            x, _ = l1.lift(st)
+            return st2, (x, l1.pressure("chamber", t, st, gas, p, s), st.fail)
+
+        return jax.lax.scan(body, l1.initial_state(p, d, m0), jnp.arange(n))[1]
+
+    x, pg, fail = run()
+    ref = ep.simulate(p, d, dt=dt)
+    xr = np.asarray(ref.lift[:n])
+    assert not np.any(np.asarray(fail))
+    assert np.max(xr) > 3 * MM  # the valve opens in this span
+    assert np.max(np.abs(np.asarray(x) - xr)) < 0.01 * MM
+    assert np.max(np.abs(np.asarray(pg) - P_ATM)) < 1.0  # no back pressure
+
+
+@pytest.mark.slow
+def test_level_one_closed_loop_runs_and_reports():
+    from epvajax.exhaust import control_exhaust
+
+    res, out = control_exhaust(reference_mm=[14.0], cycles_per_step=3, plant="level_one",
+                               back_pressure="chamber", seed=1)  # fmt: skip
+    assert res["summary"]["solver_failures"] == 0
+    pk = np.array([c["peak_lift_mm"] for c in res["cycles"]])
+    assert np.all(np.isfinite(pk)) and np.all(pk > 5.0)
+    assert res["kalman"]["max_abs_error_mm"] < 0.3
+    # the estimator and the plant agree on the valve's motion over the prediction window
+    assert np.all(np.asarray(out.lag) >= float(out.lag[0]) - 1e-12)
