@@ -210,8 +210,10 @@ def solve_segments(
         theta = (tj - t[:, None]) / h_safe[:, None]
         w = _dense_weights(theta)  # (7, B, block)
         vals = y.T[:, None, :] + h_try[:, None, None] * jnp.einsum("ibk,inb->bkn", w, kk)
-        row = jnp.where(take[:, None], j, n_samples + block)  # out of range: dropped
-        buf = s["buf"].at[lanes[:, None], row].set(vals, mode="drop")
+        # Rows of lanes that did not take a step point past the buffer (dropped); they stay
+        # distinct, so the scatter is declared unique (its JVP is then a plain scatter).
+        row = jnp.where(take[:, None], j, n_samples + block + offs[None, :])
+        buf = s["buf"].at[lanes[:, None], row].set(vals, mode="drop", unique_indices=True)
         count = jnp.sum((tj <= t_new[:, None]) & (j < n_samples), axis=1).astype(jnp.int32)
 
         seg_new = jnp.where(take & hit, seg + 1, seg)

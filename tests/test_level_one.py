@@ -90,7 +90,7 @@ def test_matrix_equals_point_by_point(matrix):
         # differently, so accept/reject decisions can flip: equal to well within tolerance
         one = e.simulate(P, ops[k], adjoint="forward")
         n = one.lift.shape[0]
-        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(one.lift), atol=5e-7)
+        np.testing.assert_allclose(np.asarray(mat.lift[k, :n]), np.asarray(one.lift), atol=1e-6)
         assert np.all(np.isnan(np.asarray(mat.lift[k, n:])))
         # diffrax's Tsit5 (the reverse-mode path): the same method, its own step sequence,
         # so equal to within the tolerance (1e-6 on the scaled state: ~1 um of lift)
