@@ -2,7 +2,12 @@
 the per-sample cost of the MRAS update against the bench's 40 us real-time budget.
 
 Run: .venv/bin/python benchmarks/intake.py [--cycles 2500] [--runs 1000] [--mc-cycles 200]
-Compile time is reported apart from run time; each timing is the best of ``--repeat``.
+[--chunk 100] [--max-s 300]
+Compile time is reported apart from run time; each timing is the best of ``--repeat``. The
+Monte Carlo runs ``--runs`` in vmapped chunks of ``--chunk`` runs (one compiled function,
+called once per chunk) and stops after the chunk that passes ``--max-s`` seconds: the
+report gives the runs done, the time per chunk and, when stopped early, the time the rest
+would take at that rate (chunks are sequential, so it scales linearly).
 """
 
 from __future__ import annotations
@@ -67,6 +72,8 @@ def main():
     ap.add_argument("--cycles", type=int, default=2500)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--mc-cycles", type=int, default=200)
+    ap.add_argument("--chunk", type=int, default=100)
+    ap.add_argument("--max-s", type=float, default=300.0)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "intake.json"))
     a = ap.parse_args()
@@ -84,14 +91,28 @@ def main():
                              if bool(jnp.any(rec["closed"])) else None)
     print(json.dumps(res["single_run"]))
 
-    # 2. vmapped Monte Carlo
+    # 2. vmapped Monte Carlo, in chunks of one compiled vmapped function
     g = eqx.filter_jit(jax.vmap(
         lambda k: run_loop(plant, p2, settings, sched, k, on, a.mc_cycles)["peak"]))
-    keys = jax.random.split(jax.random.PRNGKey(1), a.runs)
-    comp, run, peaks = _time(g, keys, repeat=a.repeat)
-    res["monte_carlo"] = dict(runs=a.runs, cycles=a.mc_cycles, compile_s=comp, run_s=run,
-                              us_per_cycle=run / (a.runs * a.mc_cycles) * 1e6,
-                              finite=bool(jnp.all(jnp.isfinite(peaks))))
+    chunk = min(a.chunk, a.runs)
+    n_chunks = -(-a.runs // chunk)
+    keys = jax.random.split(jax.random.PRNGKey(1), n_chunks * chunk).reshape(n_chunks, chunk, 2)
+    comp, first_run, peaks = _time(g, keys[0], repeat=a.repeat)
+    times, finite = [first_run], bool(jnp.all(jnp.isfinite(peaks)))
+    t_mc = time.perf_counter()
+    for i in range(1, n_chunks):
+        if time.perf_counter() - t_mc + first_run > a.max_s:
+            break
+        t0 = time.perf_counter()
+        peaks = jax.block_until_ready(g(keys[i]))
+        times.append(time.perf_counter() - t0)
+        finite = finite and bool(jnp.all(jnp.isfinite(peaks)))
+    done = len(times) * chunk
+    per_chunk = sum(times) / len(times)
+    res["monte_carlo"] = dict(runs_requested=a.runs, runs_done=done, chunk=chunk,
+                              cycles=a.mc_cycles, compile_s=comp, run_s=sum(times),
+                              chunk_s=times, us_per_cycle=per_chunk / (chunk * a.mc_cycles) * 1e6,
+                              all_runs_s_estimated=per_chunk * n_chunks, finite=finite)
     print(json.dumps(res["monte_carlo"]))
 
     # 3. the MRAS update per 40 us sample: one opening window of 400 samples, and 10000

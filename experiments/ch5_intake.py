@@ -29,7 +29,12 @@ import numpy as np
 import epvajax as ej
 from epvajax.intake import intake_run
 from epvajax.intake._plots import save_atomic
-from epvajax.intake._variation import calibrate_variation, level_one_model, level_one_settings
+from epvajax.intake._variation import (
+    LOOP_GAIN,
+    calibrate_variation,
+    level_one_model,
+    level_one_settings,
+)
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
 THESIS = {
@@ -50,6 +55,16 @@ def _stats(x):
     return float(np.mean(x)), float(3 * np.std(x, ddof=1))
 
 
+def _ideal_integrator(y, a=LOOP_GAIN):
+    """Open-loop peaks through the ideal integrator u_{k+1} = u_k - a (y_k + u_k - mean)."""
+    y = np.asarray(y, float) - np.nanmean(y)
+    out, u = np.empty_like(y), 0.0
+    for k, yk in enumerate(y):
+        out[k] = yk + u
+        u -= a * out[k]
+    return out
+
+
 def run_speed(p, rpm, per_step, n_stats, seed):
     t0 = time.time()
     var, vinfo = calibrate_variation(p, rpm)
@@ -57,22 +72,26 @@ def run_speed(p, rpm, per_step, n_stats, seed):
     model, minfo = level_one_model(p, rpm, 80.0, 90.0, 0.25, lag_ms)
     settings = level_one_settings(minfo, lag_init=vinfo["lag"])
     common = dict(rpm=rpm, lag_ms=lag_ms, plant="level_one", variation=var, model=model)
-    # 3. open loop: the detector may never switch
-    s_open = level_one_settings(minfo, lag_init=vinfo["lag"], min_open_cycles=10**6)
-    res_open, rec_open = intake_run(p, references_mm=[9.0], cycles=n_stats, settings=s_open,
-                                    seed=seed, **common)
-    pk_o = rec_open["peak"]
-    li_o = rec_open["lift_integral"] / np.nanmean(rec_open["lift_integral"])
-    # 4. reference steps
-    res_steps, _ = intake_run(p, references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step,
-                              settings=settings, seed=seed + 1, **common)
-    # 5. closed loop at 9 mm
+    # 5. closed loop at 9 mm: n_stats cycles after the switch
     res_cl, rec_cl = intake_run(p, references_mm=[9.0], cycles_per_step=n_stats,
                                 settings=settings, seed=seed + 2, **common)
     cl = rec_cl["closed"].astype(bool)
+    # 3. open loop at the 9 mm lag with the same random numbers (common random numbers: the
+    # plant draws the same supply, jitter and noise in cycle k of both runs), statistics over
+    # the same cycles as the closed loop's, so that the reduction is not a sampling accident
+    s_open = level_one_settings(minfo, lag_init=vinfo["lag"], min_open_cycles=10**6)
+    res_open, rec_open = intake_run(p, references_mm=[9.0], cycles=int(cl.size),
+                                    settings=s_open, seed=seed + 2, **common)
+    pk_o = rec_open["peak"][cl]
+    li_o = rec_open["lift_integral"][cl] / np.nanmean(rec_open["lift_integral"][cl])
+    # 4. reference steps
+    res_steps, _ = intake_run(p, references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step,
+                              settings=settings, seed=seed + 1, **common)
     pk_c = rec_cl["peak"][cl]
     li_c = rec_cl["lift_integral"][cl] / np.nanmean(rec_cl["lift_integral"][cl])
     mo, so = _stats(pk_o)
+    # the ideal per-cycle integrator (loop gain LOOP_GAIN, linear plant) on this realization
+    ideal = _ideal_integrator(rec_open["peak"])[cl]
     mc, sc = _stats(pk_c)
     _, sio = _stats(li_o)
     _, sic = _stats(li_c)
@@ -86,6 +105,7 @@ def run_speed(p, rpm, per_step, n_stats, seed):
                              integral_three_sigma_pct=sic * 100, cycles=int(cl.sum())),
         reduction_three_sigma_pct=100 * (1 - sc / so),
         reduction_integral_pct=100 * (1 - sic / sio),
+        ideal_integrator_reduction_pct=100 * (1 - _stats(ideal)[1] / so),
         steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
                     max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
                     peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],

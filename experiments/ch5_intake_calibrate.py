@@ -2,8 +2,10 @@
 
 For 1200 rpm and 5000 rpm (80 psi air, 90 psi oil, 25 % duty, bench preset): the lag at
 which the level-one model peaks at 9 mm, the peak's sensitivities to supply pressure and
-solenoid delays, and the supply and jitter sigmas that give the target open-loop 3 sigma
-with the chosen correlated share (epvajax.intake._variation.calibrate_variation).
+solenoid delays; the slow supply drift and the solenoid jitter from the 1200 rpm point
+(3 sigma 0.65 mm over 200 cycles, the correlated share that gives the thesis's 45 %
+reduction), the plenum fluctuation that gives 29 % at 5000 rpm, and the open-loop 3 sigma
+that the mix then predicts (epvajax.intake._variation.calibrate_variation).
 
 Run: .venv/bin/python experiments/ch5_intake_calibrate.py   (about a minute)
 Writes experiments/out/ch5_calibration.json.
@@ -33,9 +35,13 @@ def main():
             d_peak_d_supply_mm_per_psi=info["d_peak_d_supply"] * PSI * 1e3,
             d_peak_d_dt1_mm_per_ms=info["d_peak_d_dt1"],
             d_peak_d_dt2_mm_per_ms=info["d_peak_d_dt2"],
-            target_three_sigma_mm=info["three_sigma_target"] * 1e3,
-            correlated_share=info["correlated_share"],
+            supply_tau_s=info["supply_tau"], supply_rho_per_cycle=info["supply_rho"],
             supply_sigma_psi=info["supply_sigma"] / PSI, jitter_sigma_us=info["jitter_sigma"] * 1e6,
+            plenum_sigma_psi=info["plenum_sigma"] / PSI,
+            correlated_share=info["correlated_share"],
+            reduction_target=info["reduction_target"],
+            predicted_ideal_reduction=info["predicted_ideal_reduction"],
+            predicted_open_three_sigma_mm=info["predicted_three_sigma"] * 1e3,
         )
         result[str(int(rpm))] = row
         print(int(rpm), json.dumps(row))

@@ -12,8 +12,19 @@ exist there, so the two are compared with each other: see docs/CONTROL.md.)
   sensitivities of the same window models): fitted on the first 5 and 20 cycles.
 
 Compute: the MIT's cost per cycle (two windows, and the two energy passes) and the
-gradient fit's total. Run: .venv/bin/python experiments/mit_vs_gradient.py (a few min).
-Writes experiments/out/mit_vs_gradient.json and .png.
+gradient fit's total.
+
+Tracking (``--tracking``): each feeds the same feedforward and PI on the same plant (level
+two, C_f1 = 80, C_f2 = 85, the ripple and jitter above, 15 um noise), reference 9 -> 6 ->
+10 -> 7 -> 9 mm, 20 closed-loop cycles a step, the switch after the same 20 open-loop
+cycles: the MIT rule identifies online in those cycles (from 60 / 60) and keeps adapting
+at the low closed-loop gain; the gradient fit is made on a 20-cycle open-loop recording of
+the same plant (another noise realisation) and its values are held fixed. Per step: cycles
+to within 0.5 mm, maximum steady error, 3 sigma.
+
+Run: .venv/bin/python experiments/mit_vs_gradient.py [--tracking] (a few min each part).
+Writes experiments/out/mit_vs_gradient.json and .png (accuracy), mit_vs_gradient_tracking.json
+and .png (tracking).
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import epvajax as ej
 from epvajax.intake import (
@@ -37,6 +49,7 @@ from epvajax.intake import (
     bench_air_fraction,
     identify_gradient,
     identify_mit,
+    intake_run,
 )
 from epvajax.intake._plots import save_atomic
 from epvajax.level_two import level_two_params
@@ -45,10 +58,14 @@ OUT = os.path.join(os.path.dirname(__file__), "out")
 K = 40
 
 
+def _variation(noise):
+    return Variation(supply_sigma=jnp.float64(0.5 * 6894.76), dt1_sigma=jnp.float64(10e-6),
+                     dt2_sigma=jnp.float64(10e-6), noise=jnp.float64(noise),
+                     current_noise=jnp.float64(0.005))
+
+
 def recording(p2, p, fr, noise, seed):
-    var = Variation(supply_sigma=jnp.float64(0.5 * 6894.76), dt1_sigma=jnp.float64(10e-6),
-                    dt2_sigma=jnp.float64(10e-6), noise=jnp.float64(noise),
-                    current_noise=jnp.float64(0.005))
+    var = _variation(noise)
     plant = LevelTwoPlant(p2=p2, a_p=p.a_p, air_fraction=jnp.float64(fr), variation=var,
                           shape=CurrentShape(), n_samples=2500, dt=40e-6)
     cmd = Command(t_on1=jnp.float64(0.0), lag=jnp.float64(5e-3), t_off1=jnp.float64(25e-3))
@@ -64,7 +81,105 @@ def recording(p2, p, fr, noise, seed):
                      lag=f(5e-3), t_off1=f(25e-3), has_current=True)
 
 
+def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
+    """Tracking with the MIT rule and with the gradient fit feeding the same loop."""
+    t00 = time.time()
+    p = ej.replace_params(ej.default_params("bench"), c_f1=80.0, c_f2=85.0)
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    fr = bench_air_fraction(p)
+    p2 = level_two_params(p, d, air_fraction=fr)
+    est = eqx.tree_at(lambda q: (q.c_f1, q.c_f2), p2, (jnp.float64(60.0), jnp.float64(60.0)))
+    refs = [9.0, 6.0, 10.0, 7.0, 9.0]
+    cd = eqx.filter_jit(recording)(p2, p, fr, noise, seed + 100)
+    t0 = time.perf_counter()
+    g1, g2, *_ = jax.block_until_ready(identify_gradient(est, IntakeSettings(), cd, n_open))
+    fit_s = time.perf_counter() - t0
+    # the switch after n_open cycles for both (conv_rate 1: the estimates count as settled)
+    runs = {
+        "mit": IntakeSettings(min_open_cycles=n_open, conv_rate=1.0),
+        "gradient": IntakeSettings(min_open_cycles=n_open, conv_rate=1.0,
+                                   c1_init=float(g1), c2_init=float(g2), gamma1_open=0.0,
+                                   gamma2_open=0.0, gamma1_closed=0.0, gamma2_closed=0.0),
+    }
+    out = dict(truth=dict(c_f1=80.0, c_f2=85.0), noise_um=noise * 1e6, n_open=n_open,
+               per_step=per_step, gradient_fit=dict(c_f1=float(g1), c_f2=float(g2),
+                                                    fit_s_with_compile=fit_s),
+               methods={})
+    traces = {}
+    for name, s in runs.items():
+        res, rec = intake_run(p, references_mm=refs, cycles_per_step=per_step, settings=s,
+                              variation=_variation(noise), seed=seed, model=est,
+                              air_fraction=fr)
+        sm = res["summary"]
+        cl = rec["closed"].astype(bool)
+        err = (rec["reference"] - rec["peak"])[cl]
+        out["methods"][name] = dict(
+            switch_cycle=res["switch_cycle"], c_f1_at_switch=sm["c_f1"],
+            c_f2_at_switch=sm["c_f2"], c_f1_final=sm["c_f1_final"], c_f2_final=sm["c_f2_final"],
+            rms_error_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
+            steps=[dict(reference_mm=st["reference_mm"], cycles_to_0p5mm=st["cycles_to_0p5mm"],
+                        first_error_mm=_f(rec["reference"][st["first_cycle"] - 1]
+                                          - rec["peak"][st["first_cycle"] - 1]),
+                        max_abs_steady_error_mm=st["max_abs_steady_error_mm"],
+                        peak_three_sigma_mm=st["peak_three_sigma_mm"]) for st in sm["steps"]],
+        )
+        traces[name] = rec
+        print(name, json.dumps(out["methods"][name]))
+    out["wall_s"] = time.time() - t00
+    os.makedirs(OUT, exist_ok=True)
+    path = os.path.join(OUT, "mit_vs_gradient_tracking.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(out, f, indent=2)
+    os.replace(path + ".tmp", path)
+    _plot_tracking(traces, os.path.join(OUT, "mit_vs_gradient_tracking.png"))
+    return out
+
+
+def _f(x):
+    return round(float(x) * 1e3, 4)
+
+
+def _plot_tracking(traces, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for name, ls in (("mit", "-"), ("gradient", "--")):
+        r = traces[name]
+        k = np.arange(1, r["peak"].size + 1)
+        cl = r["closed"].astype(bool)
+        ax[0].plot(k, r["peak"] * 1e3, ls, label=f"peak lift, {name}")
+        ax[1].plot(k[cl], (r["reference"] - r["peak"])[cl] * 1e3, ls, label=name)
+        ax[2].plot(k, r["c_f1"], ls, label=f"C_f1, {name}")
+        ax[2].plot(k, r["c_f2"], ls, label=f"C_f2, {name}")
+    r = traces["mit"]
+    cl = r["closed"].astype(bool)
+    ax[0].plot(np.arange(1, cl.size + 1)[cl], r["reference"][cl] * 1e3, "k:", label="reference")
+    ax[0].set_ylabel("mm")
+    ax[1].axhline(0.5, color="0.6", lw=0.5)
+    ax[1].axhline(-0.5, color="0.6", lw=0.5)
+    ax[1].set_ylabel("error, mm")
+    ax[2].axhline(80, color="0.6", lw=0.5)
+    ax[2].axhline(85, color="0.6", lw=0.5)
+    ax[2].set_ylabel("N s/m")
+    ax[2].set_xlabel("cycle")
+    for a in ax:
+        a.legend(fontsize=7)
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    save_atomic(fig, path)
+
+
 def main():
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tracking", action="store_true", help="only the tracking comparison")
+    if ap.parse_args().tracking:
+        tracking()
+        return
     t00 = time.time()
     p = ej.replace_params(ej.default_params("bench"), c_f1=80.0, c_f2=85.0)
     d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()

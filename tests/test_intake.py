@@ -175,3 +175,83 @@ def test_loop_identifies_switches_and_tracks(loop):
     assert np.all(np.abs(loop["peak"][first:] - 5e-3) < 1e-5)
     # the feedforward at the measured lift recovers the open-loop lag (Fig. 3.9)
     assert loop["delta1o_measured"][first - 1] == pytest.approx(5e-3, abs=20e-6)
+
+
+def test_integrator_variance_factors_match_the_closed_forms():
+    from epvajax.intake._variation import window_factors
+
+    a = 0.5
+    # a window far longer than the correlation: the stationary forms of the module doc
+    wo, wc = window_factors(0.0, a, n=20000)
+    assert wo == pytest.approx(1.0, abs=1e-12)
+    assert wc == pytest.approx(2.0 / (2.0 - a), rel=1e-3)
+    rho = 0.95
+    co, cc = window_factors(rho, a, n=20000)
+    assert co == pytest.approx(1.0, rel=5e-3)
+    assert cc == pytest.approx(2.0 / (2.0 - a) * (1 - rho) / (1 - (1 - a) * rho), rel=5e-3)
+    # over 200 cycles a slow process shows only part of its variance
+    co200, _ = window_factors(rho, a, n=200)
+    assert 0.7 < co200 < 0.9
+
+
+def test_correlated_share_gives_the_reduction_of_an_ideal_integrator():
+    """The share derived for a 45 % reduction, simulated through the ideal integrator."""
+    from epvajax.intake._variation import correlated_share, predicted_reduction, window_factors
+
+    rho, a, n = 0.95, 0.5, 200
+    share = correlated_share(0.45, rho, a, n)
+    co, _ = window_factors(rho, a, n)
+    var_slow = share / co  # stationary, for a unit windowed variance
+    var_ind = 1.0 - share
+    assert predicted_reduction(var_slow, var_ind, rho, a, n) == pytest.approx(0.45, abs=1e-9)
+    rng = np.random.default_rng(0)
+    runs, burn = 400, 300
+    w = rng.standard_normal((runs, burn + n))
+    d = np.zeros_like(w)
+    d[:, 0] = w[:, 0]
+    for k in range(1, burn + n):
+        d[:, k] = rho * d[:, k - 1] + np.sqrt(1 - rho**2) * w[:, k]
+    y = np.sqrt(var_slow) * d + np.sqrt(var_ind) * rng.standard_normal((runs, burn + n))
+    u = np.zeros(runs)
+    out = np.empty_like(y)
+    for k in range(burn + n):
+        out[:, k] = y[:, k] + u
+        u = u - a * out[:, k]
+    ratio = np.mean(np.var(out[:, burn:], axis=1, ddof=1)) / np.mean(
+        np.var(y[:, burn:], axis=1, ddof=1))
+    assert 1.0 - np.sqrt(ratio) == pytest.approx(0.45, abs=0.03)
+
+
+def test_plenum_fluctuation_is_new_every_cycle():
+    from epvajax.intake._plant import _draws, initial_noise_state
+
+    var = Variation(supply_sigma=jnp.float64(0.0), plenum_sigma=jnp.float64(100.0))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+
+    def body(s, k):
+        s, supply, *_ = _draws(k, var, s, 4)
+        return s, supply
+
+    _, sup = jax.lax.scan(body, initial_noise_state(keys[0], var), keys)
+    sup = np.asarray(sup)
+    assert np.std(sup) == pytest.approx(100.0, rel=0.05)
+    assert abs(np.corrcoef(sup[1:], sup[:-1])[0, 1]) < 0.05
+
+
+def test_free_return_start_skips_a_stall():
+    from epvajax.intake._detect import free_return_start
+
+    t = np.arange(2500) * DT
+    # top at 9 mm until 28 ms, a 1.5 mm drop, a stall at 7.5 mm until 33 ms, the fall
+    y = np.full_like(t, 9e-3)
+    y = np.where(t > 28e-3, 9e-3 - 1.5e-3 * np.minimum((t - 28e-3) / 2e-3, 1.0), y)
+    fall = np.clip((t - 33e-3) / 3e-3, 0.0, 1.0)
+    y = np.where(t > 33e-3, 7.5e-3 * (1 - fall**2), y)
+    t4 = 33e-3 + 3e-3 * np.sqrt(0.5)  # y = 3.75 mm
+    ts, ys = free_return_start(jnp.asarray(t), jnp.asarray(y), 27e-3, t4)
+    assert 32.5e-3 < float(ts) < 33.5e-3
+    assert float(ys) == pytest.approx(7.5e-3, abs=0.05e-3)
+    # no stall: the end of the top
+    y2 = np.where(t > 28e-3, 9e-3 * (1 - np.clip((t - 28e-3) / 4e-3, 0, 1) ** 2), 9e-3)
+    ts2, _ = free_return_start(jnp.asarray(t), jnp.asarray(y2), 27e-3, 28e-3 + 4e-3 * 0.7)
+    assert 27e-3 <= float(ts2) < 29e-3

@@ -204,6 +204,29 @@ def detect_points(
     )
 
 
+def free_return_start(t, lift, t_top, t_point4, *, rest_fraction: float = 0.1,
+                      width: int = 9):
+    """Where the free return that ends at point 4 starts: the last time before
+    ``t_point4`` (and not before ``t_top``) that the valve was nearly at rest, i.e. its speed
+    (smoothed lift, central differences) below ``rest_fraction`` of its speed at point 4.
+
+    On a plant whose return is held part way down (the level-one chamber's residual air
+    until the outlet port valve opens: a stall of several ms with the bench preset's port
+    cups) this is the end of the stall; without a stall it is the end of the top (the return
+    point). **Returns** ``(t, y)``: the time and the smoothed lift there.
+    """
+    dt = t[1] - t[0]
+    n = t.shape[0]
+    idx = jnp.arange(n)
+    ys = smooth(lift, width)
+    v = jnp.gradient(ys, dt)
+    k4 = jnp.clip(jnp.round(t_point4 / dt).astype(jnp.int32), 1, n - 1)
+    k_top = jnp.clip(jnp.floor(t_top / dt).astype(jnp.int32), 0, n - 1)
+    slow = (idx >= k_top) & (idx < k4) & (jnp.abs(v) < rest_fraction * jnp.abs(v[k4]))
+    k = jnp.where(jnp.any(slow), n - 1 - jnp.argmax(slow[::-1]), k_top)
+    return t[k], ys[k]
+
+
 def state_at_drop(t, lift, y_top, t_top, drop):
     """Measured state where the return has fallen ``drop`` below ``y_top`` (after t_top).
 

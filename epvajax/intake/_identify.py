@@ -21,7 +21,7 @@ import numpy as np
 import optimistix as optx
 
 from ..level_two import LevelTwoParams
-from ._detect import detect_points, solenoid_delay, state_at_drop
+from ._detect import detect_points, free_return_start, solenoid_delay, state_at_drop
 from ._feedforward import delta1_exact, delta1_hat, return_time_exact
 from ._loop import IntakeSettings
 from ._mit import mit_window
@@ -90,8 +90,8 @@ def _windows(model, settings, cd: CycleData, lift, i2, t_on1, lag, t_off1):
     ow = dict(t0=pts.t_start, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + d2,
               y0=jnp.float64(0.0), f_pulse=model.f_pulse, f_free=model.f_free,
               mass=model.mass, k_p=model.k_p)
-    tc0, yc0, vc0 = state_at_drop(cd.t, lift, pts.y_return, pts.t_return,
-                                  settings.close_start_drop)
+    t_fr, y_fr = free_return_start(cd.t, lift, pts.t_return, pts.t_point4)
+    tc0, yc0, vc0 = state_at_drop(cd.t, lift, y_fr, t_fr, settings.close_start_drop)
     late = settings.close_start_drop > 0
     tc0 = jnp.where(late, tc0, pts.t_return)
     cw = dict(t0=tc0, t_end=pts.t_point4, t_pulse_end=tc0,

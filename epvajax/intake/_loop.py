@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from ..level_two import LevelTwoParams, peak_after_pulse
-from ._detect import detect_points, solenoid_delay, state_at_drop
+from ._detect import detect_points, free_return_start, solenoid_delay, state_at_drop
 from ._feedforward import (
     delta1_exact,
     delta1_first_order,
@@ -230,7 +230,10 @@ def controller_update(
         c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free, n_window=s.n_open_window,
         mass=model.mass, k_p=model.k_p,
     )
-    tc0, yc0, vc0 = state_at_drop(t, meas.lift, pts.y_return, pts.t_return, s.close_start_drop)
+    # (a late start: from the measured state, close_start_drop below where the final free
+    # return starts, after any stall part way down)
+    t_fr, y_fr = free_return_start(t, meas.lift, pts.t_return, pts.t_point4)
+    tc0, yc0, vc0 = state_at_drop(t, meas.lift, y_fr, t_fr, s.close_start_drop)
     late = s.close_start_drop > 0
     tc0 = jnp.where(late, tc0, t_r)
     yc0 = jnp.where(late, yc0, pts.y_return)

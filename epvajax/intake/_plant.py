@@ -5,14 +5,15 @@ sensor noise, both coil currents at the 40 us sample rate) and the true per-cycl
 
 Cycle-to-cycle variation (:class:`Variation`), the same mechanism for both plants:
 
-- a **slow, correlated** part: the supply pressure's drift and ripple over many cycles, an
-  AR(1) process per cycle ``s_{k+1} = rho s_k + sqrt(1 - rho^2) sigma w_k`` (a regulator
-  hunting, the supply line's plenum emptying and refilling, oil temperature);
-- an **independent** part: each solenoid's delay jitter (per cycle, Gaussian) and the
-  sensor noise (per sample).
+- a **slow, correlated** part: the supply pressure's drift over many cycles (the
+  regulator and compressor), an AR(1) process per cycle
+  ``s_{k+1} = rho s_k + sqrt(1 - rho^2) sigma w_k``;
+- an **independent** part: the supply plenum's cycle-to-cycle fluctuation (``plenum_sigma``,
+  new every cycle: the plenum refills within a cycle), each solenoid's delay jitter (per
+  cycle, Gaussian) and the sensor noise (per sample).
 
 A per-cycle integrator can only remove the first (the second is new every cycle); the
-calibration of the mix is in ``experiments/ch5_intake.py`` and ``docs/CONTROL.md``.
+calibration of the mix is in :mod:`._variation` and ``docs/CONTROL.md``.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Variation(eqx.Module):
     supply_rho: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.95))  # per cycle
     dt1_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # s
     dt2_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # s
+    plenum_sigma: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # Pa
     noise: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # m, sensor
     current_noise: jnp.ndarray = eqx.field(default_factory=lambda: jnp.float64(0.0))  # A
 
@@ -65,16 +67,19 @@ class _Noise(eqx.Module):
 
 
 def _draws(key, var: Variation, state: _Noise, n):
-    k1, k2, k3, k4, k5, k6 = jax.random.split(key, 6)
+    """One cycle's draws: the new AR(1) state, the cycle's total supply deviation (slow
+    plus plenum, Pa), the solenoid jitters (s), sensor and current noise."""
+    k1, k2, k3, k4, k5, k6, k7 = jax.random.split(key, 7)
     w = jax.random.normal(k1)
     innovation = jnp.sqrt(1.0 - var.supply_rho**2) * var.supply_sigma * w
-    supply = var.supply_rho * state.supply + innovation
+    slow = var.supply_rho * state.supply + innovation
+    supply = slow + var.plenum_sigma * jax.random.normal(k7)
     j1 = var.dt1_sigma * jax.random.normal(k2)
     j2 = var.dt2_sigma * jax.random.normal(k3)
     sensor = var.noise * jax.random.normal(k4, (n,))
     ci1 = var.current_noise * jax.random.normal(k5, (n,))
     ci2 = var.current_noise * jax.random.normal(k6, (n,))
-    return _Noise(supply), j1, j2, sensor, ci1, ci2
+    return _Noise(slow), supply, j1, j2, sensor, ci1, ci2
 
 
 def initial_noise_state(key, var: Variation):
@@ -103,11 +108,12 @@ class LevelTwoPlant(eqx.Module):
 
     def step(self, state, cmd: Command, key):
         t = jnp.arange(self.n_samples) * self.dt
-        state, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, state, self.n_samples)
+        state, supply, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, state,
+                                                         self.n_samples)
         p2 = self.p2
         dt1 = p2.dt1 + j1
         dt2 = p2.dt2 + j2
-        f_air = p2.f_air + self.air_fraction * self.a_p * state.supply
+        f_air = p2.f_air + self.air_fraction * self.a_p * supply
         pk = eqx.tree_at(lambda q: (q.dt1, q.dt2, q.f_air), p2, (dt1, dt2, f_air))
         on_time = cmd.t_off1 - cmd.t_on1
         cyc = level_two_cycle(pk, cmd.lag, on_time)
@@ -124,7 +130,7 @@ class LevelTwoPlant(eqx.Module):
             true_opening=opening,
             true_closing=closing,
             true_integral=integral,
-            supply_dev=state.supply,
+            supply_dev=supply,
             ok=jnp.isfinite(peak),
         )
 
@@ -155,11 +161,12 @@ class LevelOnePlant(eqx.Module):
         from .. import simulate_cycle
 
         noise, y = state
-        noise, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, noise, self.n_samples)
+        noise, supply, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, noise,
+                                                         self.n_samples)
         t = jnp.arange(self.n_samples) * self.dt
         on_time = cmd.t_off1 - cmd.t_on1
         drive = Drive(
-            supply=self.drive.supply + noise.supply,
+            supply=self.drive.supply + supply,
             oil=self.drive.oil,
             period=self.drive.period,
             on_time=on_time - j1,
@@ -184,6 +191,6 @@ class LevelOnePlant(eqx.Module):
             true_opening=opening,
             true_closing=closing,
             true_integral=integral,
-            supply_dev=noise.supply,
+            supply_dev=supply,
             ok=ok,
         )

@@ -1,22 +1,35 @@
 """Cycle-to-cycle variation calibrated to the bench (Tables 5.1, 5.2), and the estimator
 model for the level-one plant.
 
-**The mix.** The thesis's closed loop cut the worst 3 sigma of the peak lift by about 45 %
-at 1200 rpm and 29 % at 5000 rpm (Tables 5.1/5.5, 5.2/5.7). A once-per-cycle integrator
-cannot remove variation that is new every cycle (it even amplifies it, by
-``2/(2 - a)`` in variance for a loop gain ``a``), only the slowly varying part. So the bench
-had a correlated part. We take:
+**The mix, from the thesis's reductions.** The closed loop cut the worst 3 sigma of the peak
+lift by about 45 % at 1200 rpm and 29 % at 5000 rpm (Tables 5.1/5.5, 5.2/5.7). Behind a
+once-per-cycle integrator of loop gain ``a`` (``u_{k+1} = u_k - a e_k``) the lift is
+``H(z) w``, ``H(z) = (1 - z^-1)/(1 - (1 - a) z^-1)``: variation that is new every cycle is
+amplified (variance x ``2/(2 - a)``), an AR(1) part of per-cycle correlation ``rho`` is
+reduced to ``2/(2 - a) (1 - rho)/(1 - (1 - a) rho)`` of its variance. Both taken over the
+bench's 200-cycle window (the sample variance of a correlated process over a finite window
+is smaller than its stationary variance: :func:`window_factors`), the reduction fixes the
+share of the correlated part in the open-loop variance (:func:`correlated_share`).
 
-- correlated: the supply pressure as an AR(1) per cycle with ``rho = 0.95`` (a correlation
-  time of 20 cycles, 2 s at 1200 rpm: a regulator hunting and the supply plenum, which the
-  thesis names for its 5000 rpm undershoot);
-- independent: solenoid delay jitter, equal on both solenoids, and 15 um of sensor noise.
+The bench we model, one set of physical sources for both speeds:
 
-The share of the correlated part in the open-loop variance of the peak lift is 80 % at
-1200 rpm and 60 % at 5000 rpm: what a loop gain of ~0.5 needs to give the thesis's
-reductions (variance ratio 0.30 = 0.2 x 4/3 + residual, and 0.50 = 0.4 x 4/3 + residual).
-The total is set to the middle of the bench's range of 3 sigma over its five data groups:
-0.65 mm at 1200 rpm (Table 5.1: 0.44-0.86), 0.40 mm at 5000 rpm (Table 5.2: 0.17-0.63).
+- **slow supply drift** (regulator and compressor): AR(1) with a correlation time of
+  ``SUPPLY_TAU`` = 2 s, ``rho = exp(-T/tau)`` per cycle (0.951 at 1200 rpm, 0.988 at 5000);
+- **solenoid delay jitter** (driver and armature), equal on both solenoids, the same in us at
+  both speeds;
+- **supply plenum fluctuation**: new every cycle (the plenum refills within a cycle); the
+  thesis names it at 5000 rpm (Sec. 5.3.2: the supply pressure near the actuator falls with
+  the air demand, which is four times the 1200 rpm demand per second); zero at 1200 rpm;
+- **sensor noise** 15 um (per sample).
+
+The 1200 rpm point fixes the first two: 3 sigma over 200 cycles ``THREE_SIGMA_1200`` = 0.65
+mm (the middle of Table 5.1, 0.44-0.86) with the correlated share that gives 45 % (87 % with
+``a`` = 0.5). At 5000 rpm the same drift and jitter go through that point's sensitivities
+(the drift shows less within 200 cycles: the window is 4.8 s, 2.4 correlation times), and the
+plenum's sigma is what makes the 29 % (a correlated share of 66 %); the open-loop 3 sigma at
+5000 rpm is then a prediction, checked against Table 5.2 (0.17-0.63 mm). Slower drifts (oil
+temperature, minutes) are constant within a 200-cycle window: they move the mean between
+the bench's data groups (Table 5.1's means span 8.83-9.69 mm), not the 3 sigma.
 
 The sigmas are computed by :func:`calibrate_variation` from the level-one plant's own
 sensitivities of the peak lift to the supply pressure and to each solenoid's delay, at the
@@ -26,7 +39,11 @@ lag that gives 9 mm open loop, so they follow the preset (``epvajax control inta
 
 from __future__ import annotations
 
+import math
+
+import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .._operating import OperatingPoint
 from .._units import BENCH_DT, MS, PSI, rpm_to_period_s
@@ -34,43 +51,79 @@ from ._plant import Variation
 
 #: Sensor noise of the laser displacement sensor, m (1 sigma; issue: 10-20 um).
 SENSOR_NOISE = 15e-6
-#: Per-cycle correlation of the supply deviation.
-SUPPLY_RHO = 0.95
-#: Target open-loop 3 sigma of the peak lift (m) and correlated share of its variance.
-TARGETS = {1200.0: (0.65e-3, 0.80), 5000.0: (0.40e-3, 0.60)}
+#: Correlation time of the slow supply drift, s.
+SUPPLY_TAU = 2.0
+#: The bench's statistics window, cycles (Tables 5.1, 5.2, 5.5, 5.7: 200 cycles a group).
+WINDOW = 200
+#: Open-loop 3 sigma of the peak lift at 9 mm, 1200 rpm, over the window, m (Table 5.1).
+THREE_SIGMA_1200 = 0.65e-3
+#: The thesis's reductions of the worst 3 sigma by the closed loop (Sec. 5.3.2).
+REDUCTIONS = {1200.0: 0.45, 5000.0: 0.29}
+#: Lags (times the open-loop lag) of the level-one cycles the estimator's model is reduced
+#: from (see level_one_model).
+REDUCTION_LAGS = (1.0,)
+#: Loop gain of the per-cycle lift integrator the mix is derived for (IntakeSettings.ki_lift).
+LOOP_GAIN = 0.5
 
-def mix_sigmas(s_supply, s_dt1, s_dt2, three_sigma, share):
-    """Supply and jitter sigmas for a target 3 sigma and correlated share.
 
-    ``s_supply`` m/Pa, ``s_dt1``, ``s_dt2`` m/s: sensitivities of the peak lift.
+def window_factors(rho, a=LOOP_GAIN, n=WINDOW):
+    """Expected sample variance over ``n`` cycles of a unit AR(1) (``rho``; 0: white),
+    open loop and behind the integrator ``H(z)`` of loop gain ``a`` (module doc).
+
+    ``E[s^2] = c_0 - 2/(n(n-1)) sum_{k=1}^{n-1} (n-k) c_k`` from the autocovariance ``c_k``
+    (the closed loop's by FFT of the impulse response). **Returns** ``(open, closed)``.
     """
-    var = (three_sigma / 3.0) ** 2
-    sig_p = jnp.sqrt(share * var) / jnp.abs(s_supply)
-    sig_j = jnp.sqrt((1.0 - share) * var / (s_dt1**2 + s_dt2**2))
-    return float(sig_p), float(sig_j)
+    big = 1 << 15
+    k = np.arange(big)
+    g = np.sqrt(1.0 - rho**2) * rho**k if rho > 0 else (k == 0).astype(float)
+    h = np.r_[1.0, -a * (1.0 - a) ** np.arange(big - 1)]
+    f = np.fft.irfft(np.fft.rfft(g, 2 * big) * np.fft.rfft(h, 2 * big))[:big]
+    ff = np.fft.rfft(f, 2 * big)
+    c_closed = np.fft.irfft(ff * np.conj(ff))[:big]
+    c_open = rho**k if rho > 0 else (k == 0).astype(float)
+    j = np.arange(1, n)
+
+    def win(c):
+        return float(c[0] - 2.0 / (n * (n - 1)) * np.sum((n - j) * c[1:n]))
+
+    return win(c_open), win(c_closed)
 
 
-def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.25,
-                        lift=9e-3, target=None):
-    """Calibrate the level-one plant's variation at ``rpm`` to the bench (see module doc).
-
-    Finds the lag at which the level-one model peaks at ``lift`` (bisection), measures the
-    peak's sensitivity to the supply pressure and to each solenoid's delay (central
-    differences), and splits the target 3 sigma (``TARGETS``, interpolated in rpm, or
-    ``target = (three_sigma_m, correlated_share)``) between them.
-
-    **Returns:** ``(Variation, info)``; ``info`` holds the lag (s), the sensitivities and the
-    sigmas.
+def correlated_share(reduction, rho, a=LOOP_GAIN, n=WINDOW):
+    """Share of an AR(1) part (``rho``) in the open-loop windowed variance that makes the
+    integrator reduce 3 sigma by ``reduction`` (the rest new every cycle); clipped to [0, 1].
     """
+    co, cc = window_factors(rho, a, n)
+    wo, wc = window_factors(0.0, a, n)
+    q = (1.0 - reduction) ** 2
+    # stationary share s: s cc + (1 - s) wc = q (s co + (1 - s) wo)
+    s = (q * wo - wc) / ((cc - wc) - q * (co - wo))
+    s = min(max(s, 0.0), 1.0)
+    return s * co / (s * co + (1.0 - s) * wo)
+
+
+def predicted_reduction(var_slow, var_indep, rho, a=LOOP_GAIN, n=WINDOW):
+    """Reduction of the windowed 3 sigma by the ideal integrator, for stationary variances
+    ``var_slow`` (AR(1), ``rho``) and ``var_indep`` (new every cycle)."""
+    co, cc = window_factors(rho, a, n)
+    wo, wc = window_factors(0.0, a, n)
+    return 1.0 - math.sqrt((var_slow * cc + var_indep * wc) / (var_slow * co + var_indep * wo))
+
+
+def _reduction_at(rpm):
+    w = min(max((rpm - 1200.0) / 3800.0, 0.0), 1.0)
+    return (1 - w) * REDUCTIONS[1200.0] + w * REDUCTIONS[5000.0]
+
+
+def sensitivities(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.25, lift=9e-3):
+    """The lag at which the level-one model peaks at ``lift`` (bisection; the longest lag if
+    it cannot), and the peak's sensitivities there (central differences): to the supply
+    pressure (m/Pa) and to each solenoid's delay (m/s). **Returns** a dict (SI)."""
     import jax
 
     from .. import rest_state, simulate_cycle
     from .._operating import Drive
 
-    if target is None:
-        (t_lo, s_lo), (t_hi, s_hi) = TARGETS[1200.0], TARGETS[5000.0]
-        w = min(max((rpm - 1200.0) / 3800.0, 0.0), 1.0)
-        target = ((1 - w) * t_lo + w * t_hi, (1 - w) * s_lo + w * s_hi)
     period_ms = rpm_to_period_s(rpm) / MS
     n = int(round(period_ms * MS / BENCH_DT))
     base = OperatingPoint(supply_psi, period_ms, duty, 0.1 * duty * period_ms,
@@ -102,44 +155,124 @@ def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, du
     # solenoid 1 later by j: lag - j and on-time - j; solenoid 2 later by j: lag + j
     s_j1 = (peak(lag=lag - dj, on_time=on - dj) - peak(lag=lag + dj, on_time=on + dj)) / (2 * dj)
     s_j2 = (peak(lag=lag + dj) - peak(lag=lag - dj)) / (2 * dj)
-    sig_p, sig_j = mix_sigmas(s_sup, s_j1, s_j2, target[0], target[1])
+    return dict(lag=lag, peak=peak(lag=lag), d_peak_d_supply=s_sup, d_peak_d_dt1=s_j1,
+                d_peak_d_dt2=s_j2, period=period_ms * MS)
+
+
+def bench_sources(params, *, supply_psi=80.0, oil_psi=90.0, duty=0.25, lift=9e-3,
+                  three_sigma=THREE_SIGMA_1200, sens=None):
+    """The slow supply drift's stationary sigma (Pa) and the solenoid jitter's sigma (s),
+    from the 1200 rpm point: ``three_sigma`` over the window with the correlated share that
+    gives the 1200 rpm reduction (module doc). **Returns** ``(sigma_supply, sigma_jitter,
+    info)``."""
+    s = sens or sensitivities(params, 1200.0, supply_psi=supply_psi, oil_psi=oil_psi,
+                              duty=duty, lift=lift)
+    rho = math.exp(-s["period"] / SUPPLY_TAU)
+    share = correlated_share(REDUCTIONS[1200.0], rho)
+    co, _ = window_factors(rho)
+    var = (three_sigma / 3.0) ** 2  # windowed
+    sig_p = math.sqrt(share * var / co) / abs(s["d_peak_d_supply"])
+    sig_j = math.sqrt((1.0 - share) * var / (s["d_peak_d_dt1"] ** 2 + s["d_peak_d_dt2"] ** 2))
+    return sig_p, sig_j, dict(share_1200=share, rho_1200=rho, sensitivities_1200=s)
+
+
+def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.25,
+                        lift=9e-3, target=None):
+    """Calibrate the level-one plant's variation at ``rpm`` to the bench (see module doc).
+
+    The slow supply drift and the solenoid jitter from the 1200 rpm point
+    (:func:`bench_sources`); at ``rpm`` the drift's per-cycle correlation
+    ``exp(-T/SUPPLY_TAU)`` and the plenum sigma that gives the thesis's reduction
+    (interpolated in rpm between 45 % at 1200 and 29 % at 5000; zero when the drift and the
+    jitter alone already reduce no more). ``target = (three_sigma_1200_m, reduction)``
+    overrides the two bench figures.
+
+    **Returns:** ``(Variation, info)``; ``info`` holds the lag (s), the sensitivities, the
+    sigmas, the shares, the predicted open-loop 3 sigma over the window and the ideal
+    integrator's predicted reduction.
+    """
+    three = THREE_SIGMA_1200 if target is None else target[0]
+    red = _reduction_at(rpm) if target is None else target[1]
+    kw = dict(supply_psi=supply_psi, oil_psi=oil_psi, duty=duty, lift=lift)
+    s = sensitivities(params, rpm, **kw)
+    s12 = s if abs(rpm - 1200.0) < 1e-9 else None
+    sig_p, sig_j, binfo = bench_sources(params, three_sigma=three, sens=s12, **kw)
+    rho = math.exp(-s["period"] / SUPPLY_TAU)
+    var_slow = (s["d_peak_d_supply"] * sig_p) ** 2  # stationary
+    var_jit = (s["d_peak_d_dt1"] ** 2 + s["d_peak_d_dt2"] ** 2) * sig_j**2
+    co, _ = window_factors(rho)
+    share = correlated_share(red, rho)
+    # independent (windowed = stationary) variance the reduction asks for
+    var_indep = var_slow * co * (1.0 - share) / share if share > 0 else var_jit
+    var_plenum = max(var_indep - var_jit, 0.0)
+    sig_plenum = math.sqrt(var_plenum) / abs(s["d_peak_d_supply"])
+    var_window = var_slow * co + var_jit + var_plenum
     f = lambda x: jnp.float64(x)  # noqa: E731
-    var = Variation(supply_sigma=f(sig_p), supply_rho=f(SUPPLY_RHO), dt1_sigma=f(sig_j),
-                    dt2_sigma=f(sig_j), noise=f(SENSOR_NOISE), current_noise=f(0.005))
-    info = dict(lag=lag, peak=peak(lag=lag), d_peak_d_supply=s_sup, d_peak_d_dt1=s_j1,
-                d_peak_d_dt2=s_j2, three_sigma_target=target[0], correlated_share=target[1],
-                supply_sigma=sig_p, jitter_sigma=sig_j)
+    var = Variation(supply_sigma=f(sig_p), supply_rho=f(rho), dt1_sigma=f(sig_j),
+                    dt2_sigma=f(sig_j), plenum_sigma=f(sig_plenum), noise=f(SENSOR_NOISE),
+                    current_noise=f(0.005))
+    info = dict(
+        s, supply_tau=SUPPLY_TAU, supply_rho=rho, supply_sigma=sig_p, jitter_sigma=sig_j,
+        plenum_sigma=sig_plenum, reduction_target=red, three_sigma_1200=three,
+        correlated_share=var_slow * co / var_window,
+        predicted_three_sigma=3.0 * math.sqrt(var_window),
+        predicted_ideal_reduction=predicted_reduction(var_slow, var_jit + var_plenum, rho),
+        share_1200=binfo["share_1200"],
+    )
     return var, info
 
 
-def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms):
-    """The estimator's level-two model for the level-one plant: model reduction of one
-    nominal level-one cycle at the open-loop operating point.
+def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=REDUCTION_LAGS):
+    """The estimator's level-two model for the level-one plant: model reduction of nominal
+    level-one cycles at the open-loop operating point.
+
+    One cycle at each lag ``lag_ms x lag_factors``, reduced together
+    (:func:`epvajax.level_two.reduce_level_one`). The default is the one cycle at the
+    open-loop lag: reduced on three lags (0.75, 1, 1.1: 6-10 mm) the model's lift against
+    the lag follows the plant's over the references, but the MIT rule then drove C_f1 to
+    ~390 N s/m, the switch came at cycle 118 and the first cycle after 9 -> 6 mm was worse
+    (4.40 against 4.73 mm; measured, docs/CONTROL.md).
 
     **Returns:** ``(model, info)``: the reduced :class:`LevelTwoParams` and a dict with the
-    reduction (``rms`` m, fitted values) and ``pulse_end_extra`` (s): the reduced ``dt2``
-    minus the delay the current detector sees on the level-one coil (the port valve and the
-    chamber's expansion lag the solenoid-2 armature).
+    reduction (``rms`` m, fitted values, the traces' peaks) and ``pulse_end_extra`` (s): the
+    reduced ``dt2`` minus the delay the current detector sees on the level-one coil (the
+    port valve and the chamber's expansion lag the solenoid-2 armature).
     """
     import jax
 
     from .. import rest_state, simulate_cycle
     from ..level_two import reduce_level_one
+    from ._detect import solenoid_delay
 
     period_ms = rpm_to_period_s(rpm) / MS
     d = OperatingPoint(supply_psi, period_ms, duty, lag_ms, oil_psi=oil_psi).drive()
     n = int(round(period_ms * MS / BENCH_DT))
-    tr, _ = jax.jit(simulate_cycle, static_argnums=3)(params, d, rest_state(params, d), n)
-    t = jnp.where(jnp.isfinite(tr.lift), tr.t, 0.0)
-    red = reduce_level_one(params, d, t, tr.lift)
-    from ._detect import solenoid_delay
+    sim = jax.jit(simulate_cycle, static_argnums=3)
+    lags = [float(d.lag) * f for f in lag_factors]
+    lifts, peaks, tr0 = [], [], None
+    for lag in lags:
+        dk = eqx.tree_at(lambda q: q.lag, d, jnp.float64(lag))
+        tr, _ = sim(params, dk, rest_state(params, dk), n)
+        if tr0 is None or abs(lag - float(d.lag)) < 1e-12:
+            tr0 = tr
+        lifts.append(tr.lift)
+        peaks.append(float(jnp.nanmax(tr.lift)))
+    t = jnp.where(jnp.isfinite(tr0.lift), tr0.t, 0.0)
+    # start the fit from the trace's own detected delays (the bench preset's port cups
+    # delay the opening by several ms, far from the solenoid's dt1)
+    from ._detect import detect_points
 
-    d2, _ = solenoid_delay(t, tr.sol2_current, d.lag)
+    pts = detect_points(t, jnp.nan_to_num(tr0.lift), d.on_time, params.damper_p1)
+    dt1_0 = float(pts.t_start)
+    init = dict(dt1=dt1_0, dt2=dt1_0, dt_off=max(float(pts.t_return - d.on_time), 0.3e-3))
+    red = reduce_level_one(params, d, t, jnp.stack(lifts), lags=jnp.asarray(lags), init=init)
+    d2, _ = solenoid_delay(t, tr0.sol2_current, d.lag)
     info = dict(
         rms=float(red.rms), c_f1=float(red.c_f1), c_f2=float(red.c_f2),
         air_fraction=float(red.air_fraction), dt1=float(red.dt1), dt2=float(red.dt2),
         dt_off=float(red.dt_off), current_dt2=float(d2),
-        pulse_end_extra=float(red.dt2 - d2), peak=float(jnp.nanmax(tr.lift)),
+        pulse_end_extra=float(red.dt2 - d2), peak=float(jnp.nanmax(tr0.lift)),
+        lags=lags, peaks=peaks,
     )
     return red.params(params, d), info
 

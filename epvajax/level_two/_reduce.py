@@ -6,11 +6,17 @@ level-one (or a measured) lift by least squares on the closed-form trace:
 ``c_f1``, ``c_f2``, ``air_fraction`` (the effective share of the supply pressure over the
 pulse) and the delays ``dt1``, ``dt2``, ``dt_off``. Levenberg-Marquardt (optimistix) on
 forward-mode sensitivities, in an unconstrained space (logs for the positive parameters).
+
+One trace fixes the model at one operating point; several traces at different lags (``lift``
+of shape ``(K, n)`` with their ``lags``) fit one set of parameters to all of them, so that
+the model's lift against the lag, which the lift feedforward inverts, follows the level-one
+model over the reference range and not only at the point of one trace.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import optimistix as optx
 
@@ -53,15 +59,21 @@ def _unpack(x):
 
 
 @eqx.filter_jit
-def reduce_level_one(params, drive, t, lift, *, init=None, max_steps: int = 200):
-    """Fit the level-two parameters to one cycle's lift trace (model reduction).
+def reduce_level_one(params, drive, t, lift, *, lags=None, init=None, max_steps: int = 200):
+    """Fit the level-two parameters to one cycle's lift trace, or to several (model reduction).
 
     **Arguments:** level-one `params`, the `drive` the trace was made with, sample times
-    `t` (s, from the solenoid-1 command) and `lift` (m, NaN samples ignored); `init` a
-    dict of starting values (SI) for any of ``FIT_NAMES``.
+    `t` (s, from the solenoid-1 command) and `lift` (m, NaN samples ignored): one trace
+    ``(n,)``, or ``(K, n)`` traces made with the solenoid lags `lags` ``(K,)`` (s; the rest of
+    the drive as `drive`); `init` a dict of starting values (SI) for any of ``FIT_NAMES``.
 
-    **Returns:** a :class:`Reduction`.
+    **Returns:** a :class:`Reduction` (``rms`` over all traces, ``peak_error`` the largest
+    in magnitude).
     """
+    lift = jnp.asarray(lift)
+    multi = lift.ndim == 2
+    lags = jnp.atleast_1d(jnp.asarray(drive.lag if lags is None else lags, dtype=jnp.float64))
+    lift2 = lift if multi else lift[None, :]
     start = dict(
         c_f1=params.c_f1, c_f2=params.c_f2, air_fraction=0.6, dt1=params.dt1,
         dt2=params.dt2, dt_off=DEFAULT_DT_OFF,
@@ -76,8 +88,8 @@ def reduce_level_one(params, drive, t, lift, *, init=None, max_steps: int = 200)
         jnp.asarray(start["dt2"], dtype=jnp.float64) / _MS,
         jnp.asarray(start["dt_off"], dtype=jnp.float64) / _MS,
     ])
-    valid = jnp.isfinite(lift)
-    y_obs = jnp.where(valid, lift, 0.0)
+    valid = jnp.isfinite(lift2)
+    y_obs = jnp.where(valid, lift2, 0.0)
 
     def model(x):
         v = _unpack(x)
@@ -85,13 +97,16 @@ def reduce_level_one(params, drive, t, lift, *, init=None, max_steps: int = 200)
             params, drive, dt_off=v["dt_off"], air_fraction=v["air_fraction"],
             c_f1=v["c_f1"], c_f2=v["c_f2"], dt1=v["dt1"], dt2=v["dt2"],
         )
-        cyc = level_two_cycle(p2, drive.lag, drive.on_time)
-        y, _ = cycle_trace(p2, cyc, t)
-        return y, cyc
+
+        def one(lag):
+            cyc = level_two_cycle(p2, lag, drive.on_time)
+            return cycle_trace(p2, cyc, t)[0], cyc.y_max
+
+        return jax.vmap(one)(lags)
 
     def residuals(x, _):
         y, _ = model(x)
-        return jnp.where(valid, (y - y_obs) / 1e-3, 0.0)
+        return jnp.where(valid, (y - y_obs) / 1e-3, 0.0).ravel()
 
     solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)
     sol = optx.least_squares(
@@ -99,13 +114,15 @@ def reduce_level_one(params, drive, t, lift, *, init=None, max_steps: int = 200)
         options=dict(jac="fwd"),
     )
     x = sol.value
-    y, cyc = model(x)
+    y, y_max = model(x)
     n = jnp.maximum(jnp.sum(valid), 1)
     rms = jnp.sqrt(jnp.sum(jnp.where(valid, (y - y_obs) ** 2, 0.0)) / n)
     v = _unpack(x)
+    pe = y_max - jnp.max(jnp.where(valid, lift2, -jnp.inf), axis=1)
+    peak_error = pe[jnp.argmax(jnp.abs(pe))]
     return Reduction(
         rms=rms,
-        peak_error=cyc.y_max - jnp.max(jnp.where(valid, lift, -jnp.inf)),
+        peak_error=peak_error,
         steps=sol.stats["num_steps"],
         **v,
     )
