@@ -24,31 +24,35 @@ from epvajax.exhaust import default_settings, icp, make_config, pdc
 from epvajax.exhaust._control import _select_observer, run_with_draws
 from epvajax.exhaust._cylinder import draw_p_evo
 from epvajax.exhaust._kalman import observer_step
+from epvajax.exhaust._piecewise import icp_sampled, pdc_sampled, transitions
 
 
-def predictive_step(cfg, xhat, y, ref, parts=("kalman", "icp", "pdc")):
-    """One sample of the real-time loop: Kalman update, ICP over dt2, PDC, firing test."""
+def predictive_step(cfg, xhat, y, ref, parts=("kalman", "icp", "pdc"), sampled=True):
+    """One sample of the real-time loop: Kalman update, ICP over dt2, PDC, firing test
+    (``sampled``: the per-segment one-sample transitions the loop uses; else the closed
+    forms with the break crossings)."""
     m = cfg.model
     j = m.index(xhat[0])
     _, q, _ = m.by_index(j)
     u = cfg.p2.f_air + cfg.p2.f_oil - cfg.p2.k_p * cfg.p2.delta_p - q
     xhat = observer_step(_select_observer(cfg.observers, j), xhat, u, y)
     xq, vq = xhat[0], xhat[1]
+    tr = transitions(m, cfg.settings.dt)  # per cycle in the loop; constant-folded here
     if "icp" in parts:
-        xq, vq = icp(m, xq, vq, cfg.p2.dt2)
+        xq, vq = icp_sampled(tr, m, xq, vq, cfg.n_dt2) if sampled else icp(m, xq, vq, cfg.p2.dt2)
     xp = xq
     if "pdc" in parts:
-        xp, _ = pdc(m, xq, vq)
+        xp = pdc_sampled(tr, m, xq, vq, cfg.n_pdc) if sampled else pdc(m, xq, vq)[0]
     return xhat, xp >= ref
 
 
-def _time_scan(cfg, parts, n=20_000, reps=3):
+def _time_scan(cfg, parts, n=20_000, reps=3, sampled=True):
     ys = jnp.linspace(0.0, 8e-3, n)
 
     @eqx.filter_jit
     def many(cfg, ys):
         def body(xh, y):
-            return predictive_step(cfg, xh, y, 10e-3, parts)
+            return predictive_step(cfg, xh, y, 10e-3, parts, sampled)
 
         return jax.lax.scan(body, jnp.zeros(2), ys)[1]
 
@@ -72,10 +76,13 @@ def main():
     cfg = make_config(params, default_settings(), full_cycle=False)
 
     print("per-sample cost inside a lax.scan of 20,000 samples (best of 3), against 40 us:")
-    for parts in (("kalman",), ("kalman", "icp"), ("kalman", "icp", "pdc")):
-        per, comp = _time_scan(cfg, parts)
-        print(f"  {' + '.join(parts):22s} {per * 1e6:7.2f} us = {per / 40e-6:.3f} of the budget "
-              f"(compile {comp:.1f} s)")  # fmt: skip
+    for sampled in (True, False):
+        print("  ICP/PDC " + ("by per-segment one-sample transitions (the loop's)" if sampled
+                              else "in closed form with the break crossings"))  # fmt: skip
+        for parts in (("kalman",), ("kalman", "icp"), ("kalman", "icp", "pdc")):
+            per, comp = _time_scan(cfg, parts, sampled=sampled)
+            print(f"    {' + '.join(parts):22s} {per * 1e6:7.2f} us = {per / 40e-6:.3f} of the "
+                  f"budget (compile {comp:.1f} s)")  # fmt: skip
     one = eqx.filter_jit(predictive_step)
     xh = jnp.array([3e-3, 2.0])
     t0 = time.perf_counter()

@@ -49,6 +49,7 @@ def control_exhaust(
     settings=None,
     source="kalman",
     use_icp=True,
+    predictor="sampled",
 ):
     """Run the closed-loop exhaust lift control (Secs. 4.3-4.4, 5.4).
 
@@ -66,7 +67,8 @@ def control_exhaust(
     s = default_settings() if settings is None else settings
     s = replace_settings(s, noise=noise_mm * MM)
     cfg = make_config(params, s, rpm=rpm, supply_psi=supply_psi, kind=back_pressure,
-                      source=source, use_icp=use_icp, plant=plant)  # fmt: skip
+                      source=source, use_icp=use_icp, plant=plant,
+                      predictor=predictor)  # fmt: skip
     out = run_jit(cfg, refs, jax.random.PRNGKey(int(seed)))
     return summarise(out, steps), out
 

@@ -45,13 +45,24 @@ from ._cylinder import (
     gas_state,
 )
 from ._kalman import DiscreteObserver, design_observer, observer_step
-from ._piecewise import BREAKS, SegmentModel, fit_segments, icp, pdc
+from ._piecewise import (
+    BREAKS,
+    SegmentModel,
+    fit_segments,
+    icp,
+    icp_sampled,
+    pdc,
+    pdc_sampled,
+    transitions,
+)
 from ._plant import PlantState, Timing, plant_step
 from ._settings import ExhaustSettings, replace_settings
 
 _EPS_T = 1e-9
 N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
 PLANTS = ("level_two", "level_one")
+PREDICTORS = ("sampled", "closed_form")
+PDC_HORIZON = 10e-3  # s: a valve still rising this long after the pulse "never stops"
 
 
 class ExhaustConfig(eqx.Module):
@@ -69,6 +80,7 @@ class ExhaustConfig(eqx.Module):
     p_fit: jnp.ndarray  # Pa gauge: mean back pressure at t = 0 of the fitting cycles
     kind: str = eqx.field(static=True)
     plant: str = eqx.field(static=True)  # "level_two" | "level_one"
+    predictor: str = eqx.field(static=True)  # "sampled" | "closed_form" ICP and PDC
     source: str = eqx.field(static=True)  # "kalman" | "true"
     use_icp: bool = eqx.field(static=True)
     closed: bool = eqx.field(static=True)  # predictive firing (False: fixed lag)
@@ -78,6 +90,7 @@ class ExhaustConfig(eqx.Module):
     scale_pressure: bool = eqx.field(static=True)  # scale F_b fit by this cycle's pressure
     n_dt1: int = eqx.field(static=True)  # samples to the first sample at or after dt1
     n_dt2: int = eqx.field(static=True)  # dt2 in samples
+    n_pdc: int = eqx.field(static=True)  # PDC horizon in samples (sampled predictor)
 
 
 class CycleOut(eqx.Module):
@@ -139,6 +152,7 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         observers = cfg.observers
     release = cfg.on_time + s.dt_off
     r_eff = ref + trim
+    tr = transitions(model, dt) if cfg.predictor == "sampled" else None
     dt1, dt2 = p2.dt1, p2.dt2  # the controller's delays (the level-two plant's own)
 
     def sample(c, k):
@@ -153,12 +167,17 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         y = x_true + noise[k]
         active = t >= dt1 - _EPS_T
         xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (x_true, v_true)
-        if cfg.use_icp:
+        if cfg.use_icp and cfg.predictor == "sampled":
+            xq, vq = icp_sampled(tr, model, xs, vs, cfg.n_dt2)
+        elif cfg.use_icp:
             xq, vq = icp(model, xs, vs, dt2)
         else:
             xq, vq = xs, vs
         if cfg.closed:
-            xpk, _ = pdc(model, xq, vq)
+            if cfg.predictor == "sampled":
+                xpk = pdc_sampled(tr, model, xq, vq, cfg.n_pdc)
+            else:
+                xpk, _ = pdc(model, xq, vq)
             hit = xpk >= r_eff
         else:
             hit = jnp.asarray(False)
@@ -326,6 +345,7 @@ def make_config(
     fit: bool = True,
     plant: str = "level_two",
     actuator: LevelTwoParams | None = None,
+    predictor: str = "sampled",
 ) -> ExhaustConfig:
     """Build a run configuration.
 
@@ -333,7 +353,9 @@ def make_config(
     (the chapter-2 model with the back pressure, :mod:`._plant_l1`). ``actuator``: the
     controller's level-two model of the actuator; by default the level-two plant's own
     parameters, and for the level-one plant the model reduction of its open-loop response
-    (:func:`level_one_actuator`).
+    (:func:`level_one_actuator`). ``predictor``: ``"sampled"`` (ICP and PDC by the exact
+    per-segment one-sample transitions, :func:`._piecewise.icp_sampled`, ~1 us) or
+    ``"closed_form"`` (:func:`._piecewise.icp` and :func:`._piecewise.pdc`).
 
     When ``model`` is None and ``fit`` is true, the segment model (Fig 4.18) is fitted from
     20 open-loop cycles of the same plant (:func:`fit_model`); ``p_fit`` is the gauge back
@@ -343,6 +365,8 @@ def make_config(
         raise EpvaError(f"back pressure {kind!r} unknown; valid: {', '.join(KINDS)}")
     if plant not in PLANTS:
         raise EpvaError(f"plant {plant!r} unknown; valid: {', '.join(PLANTS)}")
+    if predictor not in PREDICTORS:
+        raise EpvaError(f"predictor {predictor!r} unknown; valid: {', '.join(PREDICTORS)}")
     if source not in ("kalman", "true"):
         raise EpvaError(f"state source {source!r} unknown; valid: kalman, true")
     if not (rpm > 0 and np.isfinite(rpm)):
@@ -393,7 +417,8 @@ def make_config(
     if model is None:
         model = _blank_model(p2, jnp.zeros(3), jnp.zeros(3))
     cfg = ExhaustConfig(
-        params=params, p2=p2, drive=drive, plant=plant, settings=s, model=model,
+        params=params, p2=p2, drive=drive, plant=plant, predictor=predictor, settings=s,
+        model=model,
         observers=_observers(model, s), period=jnp.asarray(period),
         on_time=jnp.asarray(on_time), omega=omega,
         p_fit=jnp.asarray(1.0 if p_fit is None else p_fit), kind=kind, source=source,
@@ -401,6 +426,7 @@ def make_config(
         full_cycle=full_cycle, scale_pressure=scale_pressure,
         n_dt1=int(np.ceil(float(p2.dt1) / dt - 1e-9)),
         n_dt2=int(round(float(p2.dt2) / dt)),
+        n_pdc=int(round(PDC_HORIZON / dt)),
     )  # fmt: skip
     if fit and not np.any(np.asarray(model.q)):
         fitted, p_mean = fit_model(cfg)

@@ -196,3 +196,80 @@ def fit_segments(x, f, weights=None, breaks=BREAKS):
     p = jnp.stack([c1, c1 + c2, c1 + c2 + c3])
     q = jnp.stack([c0, c0 - c2 * b1, c0 - c2 * b1 - c3 * b2])
     return p, q
+
+
+class Transitions(eqx.Module):
+    """Exact one-sample transitions of the three segments' linear models (4.10), pulse on
+    and off: ``[x, v]_{k+1} = phi_j [x, v]_k + gam_j`` over one period h (constant force
+    in a segment, so exact there). Built from the closed form :func:`predict_state`
+    (linear in x0, v0 and W)."""
+
+    phi_on: jnp.ndarray  # (3, 2, 2)
+    gam_on: jnp.ndarray  # (3, 2)
+    phi_off: jnp.ndarray
+    gam_off: jnp.ndarray
+    h: jnp.ndarray
+
+
+def transitions(model: SegmentModel, h) -> Transitions:
+    """The per-segment transitions over h s (see :class:`Transitions`)."""
+
+    def seg(j, pulse):
+        k = model.k_p + model.p[j]
+        w = model.q[j] + model.k_p * model.delta_p - model.f_oil - pulse * model.f_air
+        m, c = model.mass, model.c_f
+        xa, va = predict_state(m, c, k, 0.0, 1.0, 0.0, h)
+        xb, vb = predict_state(m, c, k, 0.0, 0.0, 1.0, h)
+        xg, vg = predict_state(m, c, k, w, 0.0, 0.0, h)
+        return jnp.stack([jnp.stack([xa, xb]), jnp.stack([va, vb])]), jnp.stack([xg, vg])
+
+    on = [seg(j, 1.0) for j in range(3)]
+    off = [seg(j, 0.0) for j in range(3)]
+    return Transitions(
+        phi_on=jnp.stack([a for a, _ in on]), gam_on=jnp.stack([b for _, b in on]),
+        phi_off=jnp.stack([a for a, _ in off]), gam_off=jnp.stack([b for _, b in off]),
+        h=jnp.asarray(h, jnp.float64),
+    )  # fmt: skip
+
+
+def _advance(phi, gam, model, x, v):
+    j = model.index(x)
+    p, g = phi[j], gam[j]
+    x2 = p[..., 0, 0] * x + p[..., 0, 1] * v + g[..., 0]
+    return x2, p[..., 1, 0] * x + p[..., 1, 1] * v + g[..., 1]
+
+
+def icp_sampled(tr: Transitions, model: SegmentModel, x0, v0, n: int):
+    """ICP over ``n`` samples (horizon n h) with the pulse on: exact per sample, each in
+    the segment of its starting state (at 3 m/s the state runs at most 0.12 mm past a
+    break for one 40 us sample: about 2 mm/s of velocity error)."""
+
+    def body(_, xv):
+        return _advance(tr.phi_on, tr.gam_on, model, *xv)
+
+    xv = (jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
+    return jax.lax.fori_loop(0, n, body, xv)
+
+
+def pdc_sampled(tr: Transitions, model: SegmentModel, x0, v0, n_max: int):
+    """PDC by exact per-sample transitions with the pulse off: the valve is stepped until
+    its velocity changes sign (at most ``n_max`` samples; +inf if it has not stopped by
+    then), the peak taken in that sample with the velocity linear over it. Returns x_peak.
+    ``x_peak = x0`` when ``v0 <= 0``."""
+    x0 = jnp.asarray(x0, jnp.float64)
+    v0 = jnp.asarray(v0, jnp.float64)
+
+    def body(c):
+        i, x, v, done, xp = c
+        x2, v2 = _advance(tr.phi_off, tr.gam_off, model, x, v)
+        stop = ~done & (v2 <= 0.0)
+        frac = v / jnp.where(v - v2 > 0.0, v - v2, 1.0)
+        xp = jnp.where(stop, x + 0.5 * v * frac * tr.h, xp)
+        return i + 1, x2, v2, done | stop, xp
+
+    def more(c):  # stops when every element has peaked (a real exit for one valve)
+        return (c[0] < n_max) & ~jnp.all(c[3])
+
+    c0 = (jnp.asarray(0), x0, v0, v0 <= 0.0, x0)
+    _, _, _, done, xp = jax.lax.while_loop(more, body, c0)
+    return jnp.where(done, xp, jnp.inf)
