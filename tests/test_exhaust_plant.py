@@ -98,3 +98,25 @@ def test_level_one_closed_loop_runs_and_reports():
     assert res["kalman"]["max_abs_error_mm"] < 0.3
     # the estimator and the plant agree on the valve's motion over the prediction window
     assert np.all(np.asarray(out.lag) >= float(out.lag[0]) - 1e-12)
+
+
+def test_sampled_icp_and_pdc_match_the_closed_forms():
+    """The loop's one-sample transitions against the exact piecewise ICP and PDC."""
+    from epvajax.exhaust._piecewise import icp_sampled, pdc, pdc_sampled, transitions
+
+    m = _model()
+    tr = transitions(m, 40e-6)
+    rng = np.random.default_rng(5)
+    x0 = jnp.asarray(rng.uniform(0.0, 10e-3, 64))
+    v0 = jnp.asarray(rng.uniform(0.0, 4.0, 64))
+    xe, ve = icp(m, x0, v0, 2e-3)
+    xs, vs = icp_sampled(tr, m, x0, v0, 50)
+    assert np.max(np.abs(np.asarray(xs - xe))) < 10e-6
+    assert np.max(np.abs(np.asarray(vs - ve))) < 5e-3
+    pe, _ = pdc(m, xe, ve)
+    ps = pdc_sampled(tr, m, xe, ve, 250)
+    assert np.all(np.isfinite(np.asarray(pe))) and np.all(np.isfinite(np.asarray(ps)))
+    assert np.max(np.abs(np.asarray(ps - pe))) < 2e-6
+    # not moving up: the peak is where it is; a valve that does not stop in time: +inf
+    assert float(pdc_sampled(tr, m, 3e-3, -0.5, 250)) == 3e-3
+    assert np.isinf(float(pdc_sampled(tr, m, 3e-3, 4.0, 2)))
