@@ -13,8 +13,9 @@ At 1200 rpm (100 ms) and 5000 rpm (24 ms), 80 psi air, 90 psi oil, 25 % duty, be
 6. histograms of peak lift and lift integral, open against closed (Figs 5.7-5.10).
 
 Run: .venv/bin/python experiments/ch5_intake.py [--per-step N] [--stats N] [--rpm R ...]
-(defaults 40 cycles per step and 200 cycles of statistics; about 5 min per speed on one
-core). Writes experiments/out/ch5_intake.json and ch5_histograms_<rpm>.png.
+[--groups G] [--open-only] (defaults 40 cycles per step, 200 cycles of statistics, one data
+group; about 5 min per speed and group on one core). Writes experiments/out/ch5_intake.json
+and ch5_histograms_<rpm>.png.
 """
 
 from __future__ import annotations
@@ -65,55 +66,93 @@ def _ideal_integrator(y, a=LOOP_GAIN):
     return out
 
 
-def run_speed(p, rpm, per_step, n_stats, seed):
+def _group(p, rpm, n_stats, seed, settings, s_open, common, open_only):
+    """One data group (Tables 5.1/5.5): closed loop at 9 mm for n_stats cycles after the
+    switch, and the open loop at the 9 mm lag with the same random numbers (common random
+    numbers: the plant draws the same supply, jitter and noise in cycle k of both runs),
+    statistics over the same cycles, so that the reduction is not a sampling accident."""
+    if open_only:
+        _, rec_open = intake_run(p, references_mm=[9.0], cycles=n_stats, settings=s_open,
+                                 seed=seed, **common)
+        cl = np.ones(n_stats, bool)
+        rec_cl = None
+    else:
+        res_cl, rec_cl = intake_run(p, references_mm=[9.0], cycles_per_step=n_stats,
+                                    settings=settings, seed=seed, **common)
+        cl = rec_cl["closed"].astype(bool)
+        _, rec_open = intake_run(p, references_mm=[9.0], cycles=int(cl.size), settings=s_open,
+                                 seed=seed, **common)
+    pk_o = rec_open["peak"][cl]
+    li_o = rec_open["lift_integral"][cl] / np.nanmean(rec_open["lift_integral"][cl])
+    mo, so = _stats(pk_o)
+    _, sio = _stats(li_o)
+    g = dict(seed=seed, open_loop=dict(peak_mean_mm=mo * 1e3, peak_three_sigma_mm=so * 1e3,
+                                        integral_three_sigma_pct=sio * 100))
+    hist = dict(pk_o=pk_o, li_o=li_o)
+    if rec_cl is not None and cl.any():
+        pk_c = rec_cl["peak"][cl]
+        li_c = rec_cl["lift_integral"][cl] / np.nanmean(rec_cl["lift_integral"][cl])
+        mc, sc = _stats(pk_c)
+        _, sic = _stats(li_c)
+        # the ideal per-cycle integrator (loop gain LOOP_GAIN, linear plant), same draws
+        ideal = _ideal_integrator(rec_open["peak"])[cl]
+        g.update(switch_cycle=res_cl["switch_cycle"],
+                 closed_loop_9mm=dict(peak_mean_mm=mc * 1e3, peak_three_sigma_mm=sc * 1e3,
+                                      integral_three_sigma_pct=sic * 100, cycles=int(cl.sum())),
+                 reduction_three_sigma_pct=100 * (1 - sc / so),
+                 reduction_integral_pct=100 * (1 - sic / sio),
+                 ideal_integrator_reduction_pct=100 * (1 - _stats(ideal)[1] / so))
+        hist.update(pk_c=pk_c, li_c=li_c)
+    return g, hist
+
+
+def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
     t0 = time.time()
     var, vinfo = calibrate_variation(p, rpm)
     lag_ms = vinfo["lag"] * 1e3
     model, minfo = level_one_model(p, rpm, 80.0, 90.0, 0.25, lag_ms)
     settings = level_one_settings(minfo, lag_init=vinfo["lag"])
-    common = dict(rpm=rpm, lag_ms=lag_ms, plant="level_one", variation=var, model=model)
-    # 5. closed loop at 9 mm: n_stats cycles after the switch
-    res_cl, rec_cl = intake_run(p, references_mm=[9.0], cycles_per_step=n_stats,
-                                settings=settings, seed=seed + 2, **common)
-    cl = rec_cl["closed"].astype(bool)
-    # 3. open loop at the 9 mm lag with the same random numbers (common random numbers: the
-    # plant draws the same supply, jitter and noise in cycle k of both runs), statistics over
-    # the same cycles as the closed loop's, so that the reduction is not a sampling accident
     s_open = level_one_settings(minfo, lag_init=vinfo["lag"], min_open_cycles=10**6)
-    res_open, rec_open = intake_run(p, references_mm=[9.0], cycles=int(cl.size),
-                                    settings=s_open, seed=seed + 2, **common)
-    pk_o = rec_open["peak"][cl]
-    li_o = rec_open["lift_integral"][cl] / np.nanmean(rec_open["lift_integral"][cl])
-    # 4. reference steps
-    res_steps, _ = intake_run(p, references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step,
-                              settings=settings, seed=seed + 1, **common)
-    pk_c = rec_cl["peak"][cl]
-    li_c = rec_cl["lift_integral"][cl] / np.nanmean(rec_cl["lift_integral"][cl])
-    mo, so = _stats(pk_o)
-    # the ideal per-cycle integrator (loop gain LOOP_GAIN, linear plant) on this realization
-    ideal = _ideal_integrator(rec_open["peak"])[cl]
-    mc, sc = _stats(pk_c)
-    _, sio = _stats(li_o)
-    _, sic = _stats(li_c)
-    steps = res_steps["summary"].get("steps", [])
-    out = dict(
-        rpm=rpm, lag_for_9mm_ms=lag_ms, calibration=vinfo, model_reduction=minfo,
-        switch_cycle_steps=res_steps["switch_cycle"], switch_cycle_stats=res_cl["switch_cycle"],
-        open_loop=dict(peak_mean_mm=mo * 1e3, peak_three_sigma_mm=so * 1e3,
-                       integral_three_sigma_pct=sio * 100),
-        closed_loop_9mm=dict(peak_mean_mm=mc * 1e3, peak_three_sigma_mm=sc * 1e3,
-                             integral_three_sigma_pct=sic * 100, cycles=int(cl.sum())),
-        reduction_three_sigma_pct=100 * (1 - sc / so),
-        reduction_integral_pct=100 * (1 - sic / sio),
-        ideal_integrator_reduction_pct=100 * (1 - _stats(ideal)[1] / so),
-        steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
-                    max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
-                    peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],
-        c_f1_c_f2_at_switch=(res_steps["summary"].get("c_f1"), res_steps["summary"].get("c_f2")),
-        thesis=THESIS[int(rpm)], per_step=per_step, stats_cycles=n_stats,
-        wall_s=time.time() - t0,
-    )
-    _hist(pk_o, pk_c, li_o, li_c, rpm, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
+    common = dict(rpm=rpm, lag_ms=lag_ms, plant="level_one", variation=var, model=model)
+    grp, hists = [], []
+    for k in range(groups):
+        g, h = _group(p, rpm, n_stats, seed + 2 + 10 * k, settings, s_open, common, open_only)
+        grp.append(g)
+        hists.append(h)
+        print(json.dumps(g), flush=True)
+    out = dict(rpm=rpm, lag_for_9mm_ms=lag_ms, calibration=vinfo, model_reduction=minfo,
+               groups=grp, thesis=THESIS[int(rpm)], per_step=per_step, stats_cycles=n_stats)
+    so = [g["open_loop"]["peak_three_sigma_mm"] for g in grp]
+    sio = [g["open_loop"]["integral_three_sigma_pct"] for g in grp]
+    out["open_loop_worst"] = dict(peak_three_sigma_mm=max(so), integral_three_sigma_pct=max(sio))
+    if all("closed_loop_9mm" in g for g in grp):
+        sc = [g["closed_loop_9mm"]["peak_three_sigma_mm"] for g in grp]
+        sic = [g["closed_loop_9mm"]["integral_three_sigma_pct"] for g in grp]
+        out["closed_loop_worst"] = dict(peak_three_sigma_mm=max(sc),
+                                        integral_three_sigma_pct=max(sic))
+        # the thesis's measure: worst closed-loop group against worst open-loop group
+        out["reduction_of_worst_pct"] = dict(peak=100 * (1 - max(sc) / max(so)),
+                                             integral=100 * (1 - max(sic) / max(sio)))
+        out["reduction_mean_pct"] = dict(
+            peak=float(np.mean([g["reduction_three_sigma_pct"] for g in grp])),
+            ideal_integrator=float(np.mean([g["ideal_integrator_reduction_pct"] for g in grp])))
+    if not open_only:
+        # 4. reference steps
+        res_steps, _ = intake_run(p, references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step,
+                                  settings=settings, seed=seed + 1, **common)
+        steps = res_steps["summary"].get("steps", [])
+        out.update(
+            switch_cycle_steps=res_steps["switch_cycle"],
+            steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
+                        max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
+                        peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],
+            c_f1_c_f2_at_switch=(res_steps["summary"].get("c_f1"),
+                                 res_steps["summary"].get("c_f2")),
+        )
+    out["wall_s"] = time.time() - t0
+    h = hists[0]
+    _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm,
+          os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
     return out
 
 
@@ -124,6 +163,8 @@ def _hist(pk_o, pk_c, li_o, li_c, rpm, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+    if pk_c is None:  # open loop only
+        pk_c, li_c = np.full(2, np.nan), np.full(2, np.nan)
     lo = np.nanmin(np.r_[pk_o, pk_c]) * 1e3
     hi = np.nanmax(np.r_[pk_o, pk_c]) * 1e3
     bins = np.linspace(lo, hi, 25)
@@ -146,6 +187,8 @@ def main():
     ap.add_argument("--stats", type=int, default=200)
     ap.add_argument("--rpm", type=float, nargs="+", default=[1200.0, 5000.0])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--groups", type=int, default=1, help="data groups (thesis: 5)")
+    ap.add_argument("--open-only", action="store_true", help="open-loop statistics only")
     a = ap.parse_args()
     p = ej.default_params("bench")
     os.makedirs(OUT, exist_ok=True)
@@ -155,8 +198,9 @@ def main():
         with open(path) as f:
             results = json.load(f)
     for rpm in a.rpm:
-        r = run_speed(p, rpm, a.per_step, a.stats, a.seed)
-        results[str(int(rpm))] = r
+        r = run_speed(p, rpm, a.per_step, a.stats, a.seed, a.groups, a.open_only)
+        key = str(int(rpm)) + ("_open" if a.open_only else "")
+        results[key] = r
         skip = ("calibration", "model_reduction", "thesis")
         print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))
         with open(path + ".tmp", "w") as f:

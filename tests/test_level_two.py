@@ -202,3 +202,25 @@ def test_no_recompile_on_new_values(plant):
     f(p2, 4e-3)
     f(eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(70.0)), 3e-3)
     assert n["count"] == 1
+
+
+@pytest.mark.slow
+def test_model_reduction_recovers_level_two_parameters_from_two_lags():
+    """Level-two traces at two lags, one parameter set fitted to both (reduce_level_one)."""
+    from epvajax.level_two import reduce_level_one
+
+    p = ej.default_params("bench")
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    truth = dict(c_f1=80.0, c_f2=85.0, air_fraction=0.9, dt1=4.0e-3, dt2=2.5e-3, dt_off=1.0e-3)
+    p2 = level_two_params(p, d, dt_off=truth["dt_off"], air_fraction=truth["air_fraction"],
+                          c_f1=truth["c_f1"], c_f2=truth["c_f2"], dt1=truth["dt1"],
+                          dt2=truth["dt2"])
+    t = jnp.arange(2500) * 40e-6
+    lags = jnp.array([4.0e-3, 5.5e-3])
+    lifts = jnp.stack([cycle_trace(p2, level_two_cycle(p2, lag, d.on_time), t)[0]
+                       for lag in lags])
+    init = dict(c_f1=60.0, c_f2=60.0, air_fraction=0.8, dt1=3.6e-3, dt2=2.2e-3, dt_off=0.8e-3)
+    red = reduce_level_one(p, d, t, lifts, lags=lags, init=init)
+    assert float(red.rms) < 1e-7
+    for k, v in truth.items():
+        assert float(getattr(red, k)) == pytest.approx(v, rel=1e-4), k

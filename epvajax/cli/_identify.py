@@ -49,6 +49,7 @@ def run(args):
         identify_mit,
         solenoid_delay,
     )
+    from epvajax.intake._variation import reduction_start
     from epvajax.level_two import reduce_level_one
 
     if args.plot:
@@ -64,7 +65,9 @@ def run(args):
     drive = rec.op.drive()
     drive = eqx.tree_at(lambda d: (d.lag, d.on_time), drive,
                         (cd.lag[0], cd.t_off1[0] - cd.t_on1[0]))
-    red = reduce_level_one(params, drive, cd.t - cd.t_on1[0], cd.lift[0])
+    t0 = cd.t - cd.t_on1[0]
+    red = reduce_level_one(params, drive, t0, cd.lift[0],
+                           init=reduction_start(params, t0, cd.lift[0], drive.on_time))
     model = red.params(params, drive)
     extra = 0.0
     if cd.has_current:

@@ -222,6 +222,19 @@ def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, du
     return var, info
 
 
+def reduction_start(params, t, lift, on_time):
+    """Starting delays for the model reduction from one trace's detected points (s from the
+    solenoid-1 command): the lift start for ``dt1`` and ``dt2``, the return after the
+    solenoid-1 off command for ``dt_off``. The bench preset's port cups delay the opening by
+    several ms, far from the solenoid's own ``dt1``: from that the fit can end in a wrong
+    minimum (measured at 5000 rpm: 4 mm RMS, C_f2 = 4e5)."""
+    from ._detect import detect_points
+
+    pts = detect_points(t, jnp.nan_to_num(lift), on_time, params.damper_p1)
+    dt1_0 = float(pts.t_start)
+    return dict(dt1=dt1_0, dt2=dt1_0, dt_off=max(float(pts.t_return - on_time), 0.3e-3))
+
+
 def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=REDUCTION_LAGS):
     """The estimator's level-two model for the level-one plant: model reduction of nominal
     level-one cycles at the open-loop operating point.
@@ -258,13 +271,7 @@ def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=
         lifts.append(tr.lift)
         peaks.append(float(jnp.nanmax(tr.lift)))
     t = jnp.where(jnp.isfinite(tr0.lift), tr0.t, 0.0)
-    # start the fit from the trace's own detected delays (the bench preset's port cups
-    # delay the opening by several ms, far from the solenoid's dt1)
-    from ._detect import detect_points
-
-    pts = detect_points(t, jnp.nan_to_num(tr0.lift), d.on_time, params.damper_p1)
-    dt1_0 = float(pts.t_start)
-    init = dict(dt1=dt1_0, dt2=dt1_0, dt_off=max(float(pts.t_return - d.on_time), 0.3e-3))
+    init = reduction_start(params, t, tr0.lift, d.on_time)
     red = reduce_level_one(params, d, t, jnp.stack(lifts), lags=jnp.asarray(lags), init=init)
     d2, _ = solenoid_delay(t, tr0.sol2_current, d.lag)
     info = dict(
