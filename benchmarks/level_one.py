@@ -1,4 +1,5 @@
-"""Level-one benchmark: epvajax (diffrax Tsit5) against SciPy solve_ivp, at matched accuracy.
+"""Level-one benchmark: epvajax (diffrax Tsit5, and the batched segment solver) against SciPy
+solve_ivp, at matched accuracy.
 
 What it measures, in one run on this machine:
 
@@ -8,8 +9,9 @@ What it measures, in one run on this machine:
    (LSODA, BDF, Radau on the exported vector field, with a jitted right-hand side and a
    jitted Jacobian, restarting at the solenoid edges) at the loosest SciPy tolerance that
    is at least as accurate as ours against the reference.
-3. The 18-point thesis matrix: one vmapped call against SciPy point by point (the best
-   SciPy method at its matched tolerance).
+3. The 18-point thesis matrix: one batched call (``simulate_matrix``: the batched segment
+   solver of ``epvajax._rk``; and, for comparison, ``jax.vmap`` over diffrax) against SciPy
+   point by point (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
    reverse mode (jax.grad) and forward mode (jax.jacfwd), against one forward solve.
 
@@ -23,6 +25,7 @@ import argparse
 import platform
 import time
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,8 +48,8 @@ def best_time(fn, repeats=5):
     return min(times), out
 
 
-def ours(rtol, op=OP, max_steps=None):
-    tr = e.simulate(P, op, rtol=rtol, atol=rtol, max_steps=max_steps)
+def ours(rtol, op=OP, max_steps=None, adjoint=None):
+    tr = e.simulate(P, op, rtol=rtol, atol=rtol, max_steps=max_steps, adjoint=adjoint)
     return tr.lift
 
 
@@ -96,8 +99,13 @@ def main():
     compile_s = time.perf_counter() - t0
     t_ours, lift = best_time(lambda: ours(RTOL), reps)
     e_ours = np.max(np.abs(np.asarray(lift) - ref))
+    jax.block_until_ready(ours(RTOL, adjoint="forward"))
+    t_kern, lift_k = best_time(lambda: ours(RTOL, adjoint="forward"), reps)
+    e_kern = np.max(np.abs(np.asarray(lift_k) - ref))
     print(f"\n## one 100 ms cycle\n\nepvajax Tsit5 tol {RTOL:g}: {t_ours * 1e3:.2f} ms, "
-          f"error {e_ours * 1e6:.3f} um (compile + first call {compile_s:.2f} s)\n")
+          f"error {e_ours * 1e6:.3f} um (compile + first call {compile_s:.2f} s); batched "
+          f"segment solver on one point: {t_kern * 1e3:.2f} ms, error {e_kern * 1e6:.3f} um\n")
+    e_ours = max(e_ours, e_kern)  # SciPy must match the less accurate of the two
     print("| method | matched tolerance | error (um) | RHS evals | time (ms) | ratio to epvajax |")
     print("|---|---|---|---|---|---|")
     best = None
@@ -126,8 +134,13 @@ def main():
     jax.block_until_ready(e.simulate_matrix(P, ops).lift)
     compile_m = time.perf_counter() - t0
     t_mat, _ = best_time(lambda: e.simulate_matrix(P, ops).lift, reps)
-    print(f"\n## 18-point matrix\n\nepvajax vmapped: {t_mat * 1e3:.1f} ms "
-          f"(compile + first call {compile_m:.1f} s)")
+    t0 = time.perf_counter()
+    jax.block_until_ready(e.simulate_matrix(P, ops, adjoint="reverse").lift)
+    compile_v = time.perf_counter() - t0
+    t_vmap, _ = best_time(lambda: e.simulate_matrix(P, ops, adjoint="reverse").lift, reps)
+    print(f"\n## 18-point matrix\n\nepvajax batched segment solver: {t_mat * 1e3:.1f} ms "
+          f"(compile + first call {compile_m:.1f} s); jax.vmap over diffrax: "
+          f"{t_vmap * 1e3:.1f} ms (compile + first call {compile_v:.1f} s)")
     if best is not None:
         method, tol, _ = best
         t0 = time.perf_counter()
@@ -135,7 +148,7 @@ def main():
             scipy_lift(method, tol, op)
         t_sp = time.perf_counter() - t0
         print(f"SciPy {method} (tol {tol:g}) point by point: {t_sp * 1e3:.0f} ms -> "
-              f"ratio {t_sp / t_mat:.1f}x")
+              f"ratio {t_sp / t_mat:.1f}x (vmapped diffrax: {t_sp / t_vmap:.1f}x)")
 
     # 4. value + gradient
     ref_lift = e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.65, cd_out=0.7,
@@ -149,10 +162,13 @@ def main():
     fwd = jax.jit(lambda x: loss(x, None))
     vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
+    fm = diffrax.ForwardMode()
+    jac_fm = jax.jit(lambda x: (loss(x, fm), jax.jacfwd(lambda z: loss(z, fm))(x)))
     print("\n## value and gradient of a trace loss (4 parameters)\n")
     rows = []
     for name, fn in (("forward solve", fwd), ("value+grad, reverse", vg_rev),
-                     ("value+jacfwd, forward", jac_fwd)):
+                     ("value+jacfwd, forward (batched segment solver)", jac_fwd),
+                     ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm)):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(x0))
         comp = time.perf_counter() - t0

@@ -131,7 +131,7 @@ def _segment_field(u, lane, cmd):
 def _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps):
     """Many lanes at once with the batched Tsit5 (``epvajax._rk``); all leaves batched.
 
-    Returns ``(ys (B, n, 18) SI, y_end (B, 18) SI, result (B,), num_steps (B,))``.
+    Returns ``(ys (B, n, N) SI, y_end (B, N) SI, result (B,), num_steps (B,))``.
     """
     edges, cmds = jax.vmap(lambda d: _segments(d, cycles))(drives)
     ys, yend, result, nsteps = solve_segments(
