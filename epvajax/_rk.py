@@ -85,6 +85,7 @@ def solve_segments(
     max_steps: int,
     dt0: float = 1e-6,
     block: int = 16,
+    save=None,
 ):
     """Integrate B independent problems over their segments, sampling a uniform grid.
 
@@ -105,6 +106,8 @@ def solve_segments(
     - `rtol`, `atol`: tolerances of the RMS error norm (on the state as given).
     - `max_steps`: step budget per lane (accepted and rejected steps).
     - `block`: most samples one step may cover (the step is capped to keep it).
+    - `save`: optional tuple of state indices to sample (default all); ``ys`` then has
+      ``len(save)`` columns in that order (less memory traffic when few are needed).
 
     **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, n),
     ``y_end`` (B, n), ``result`` (B,) int (0 ok, 1 step budget exhausted), ``num_steps``
@@ -128,8 +131,9 @@ def solve_segments(
         return batched_field(y, lane_args, seg_arg_of(seg))
 
     # The output buffer: (B, n_samples + block, n); sample 0 is the initial state.
-    buf = jnp.zeros((nb, n_samples + block, ny), dtype=jnp.float64)
-    buf = buf.at[:, 0, :].set(y0)
+    cols = np.arange(ny) if save is None else np.asarray(save, dtype=int)
+    buf = jnp.zeros((nb, n_samples + block, cols.size), dtype=jnp.float64)
+    buf = buf.at[:, 0, :].set(y0[:, cols])
     yT = y0.T
     seg0 = jnp.zeros(nb, dtype=jnp.int32)
     f0 = rhs(yT, seg0)
@@ -209,7 +213,9 @@ def solve_segments(
         tj = t_start[:, None] + j.astype(jnp.float64) * dt
         theta = (tj - t[:, None]) / h_safe[:, None]
         w = _dense_weights(theta)  # (7, B, block)
-        vals = y.T[:, None, :] + h_try[:, None, None] * jnp.einsum("ibk,inb->bkn", w, kk)
+        vals = y[cols].T[:, None, :] + h_try[:, None, None] * jnp.einsum(
+            "ibk,inb->bkn", w, kk[:, cols]
+        )
         # Rows of lanes that did not take a step point past the buffer (dropped); they stay
         # distinct, so the scatter is declared unique (its JVP is then a plain scatter).
         row = jnp.where(take[:, None], j, n_samples + block + offs[None, :])

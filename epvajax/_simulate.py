@@ -128,10 +128,13 @@ def _segment_field(u, lane, cmd):
     return level_one_derivatives(0.0, u * _SCALE, params, drive, cmds=(cmd[0], cmd[1])) / _SCALE
 
 
-def _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps):
+def _solve_batch(
+    params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps, save=None
+):
     """Many lanes at once with the batched Tsit5 (``epvajax._rk``); all leaves batched.
 
-    Returns ``(ys (B, n, N) SI, y_end (B, N) SI, result (B,), num_steps (B,))``.
+    Returns ``(ys (B, n, N) SI, y_end (B, N) SI, result (B,), num_steps (B,))``; with
+    ``save`` (state indices) ``ys`` holds only those columns.
     """
     edges, cmds = jax.vmap(lambda d: _segments(d, cycles))(drives)
     ys, yend, result, nsteps = solve_segments(
@@ -145,8 +148,10 @@ def _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_
         rtol=rtol,
         atol=atol,
         max_steps=max_steps,
+        save=save,
     )
-    return ys * _SCALE[None, None, :], yend * _SCALE[None, :], result, nsteps
+    cols = _SCALE if save is None else _SCALE[np.asarray(save, dtype=int)]
+    return ys * cols[None, None, :], yend * _SCALE[None, :], result, nsteps
 
 
 def _broadcast_params(params, n_points):

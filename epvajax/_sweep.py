@@ -34,6 +34,7 @@ import sys
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -517,6 +518,16 @@ def level_one_point_fn(cycles: int, dt: float, max_period: float):
     return point
 
 
+class _Samples(NamedTuple):
+    """The sampled states a sweep row needs (a light stand-in for a full Trace)."""
+
+    t: jnp.ndarray
+    lift: jnp.ndarray
+    velocity: jnp.ndarray
+    air_mass_in: jnp.ndarray
+    result: jnp.ndarray
+
+
 def level_one_batch_fn(cycles: int, dt: float, max_period: float):
     """The level-one sweep solve for a whole chunk at once: ``batch_fn((params, drives))``
     with leading batch axes -> dict of per-point arrays (the keys of
@@ -524,8 +535,8 @@ def level_one_batch_fn(cycles: int, dt: float, max_period: float):
     (``epvajax.simulate_batch``'s kernel), periods chained in a ``lax.scan``."""
     import diffrax
 
-    from ._level_one import rest_state
-    from ._simulate import ATOL, MAX_STEPS, RTOL, _sample_count, _traces_batch
+    from ._level_one import LIFT_INDEX, M_IN, VELOCITY_INDEX, rest_state
+    from ._simulate import ATOL, MAX_STEPS, RTOL, _sample_count, _solve_batch
 
     n = max(2, _sample_count(max_period, dt))
     key = ("batch", int(cycles), float(dt), n)
@@ -538,8 +549,22 @@ def level_one_batch_fn(cycles: int, dt: float, max_period: float):
         y = jax.vmap(rest_state)(params, drives)
         first_bad = jnp.zeros(drives.period.shape, dtype=jnp.int32)
 
+        grid = jnp.arange(n, dtype=jnp.float64) * dt
+        save = (LIFT_INDEX, VELOCITY_INDEX, M_IN)  # all the metrics need
+
         def period(y):
-            tr, y_end, _ = _traces_batch(params, drives, y, 1, n, dt, RTOL, ATOL, MAX_STEPS)
+            ys, y_end, result, _ = _solve_batch(
+                params, drives, y, 1, n, dt, RTOL, ATOL, MAX_STEPS, save
+            )
+            inside = grid[None, :] < drives.period[:, None]
+            ys = jnp.where(inside[..., None], ys, jnp.nan)
+            tr = _Samples(
+                t=jnp.broadcast_to(grid, inside.shape),
+                lift=ys[..., 0],
+                velocity=ys[..., 1],
+                air_mass_in=ys[..., 2],
+                result=result,
+            )
             return tr, y_end
 
         if cycles > 1:
