@@ -102,7 +102,7 @@ def main():
     s = cfg.settings
     key = jax.random.PRNGKey(7)
     ol = make_config(params, s, full_cycle=False, closed=False, use_icp=False, source="true",
-                     model=cfg.model, p_fit=float(cfg.p_fit))  # fmt: skip
+                     model=cfg.model, p_fit=float(cfg.p_fit), sens=cfg.sens)  # fmt: skip
 
     def batch(c, draws, noise, lags):
         def one_cycle(d, nz, lag):

@@ -18,7 +18,7 @@ def _model():
     return SegmentModel(
         mass=jnp.asarray(0.1), c_f=jnp.asarray(74.0), k_p=jnp.asarray(16195.0),
         delta_p=jnp.asarray(4.7e-3), f_air=jnp.asarray(690.0), f_oil=jnp.asarray(65.0),
-        p=jnp.array([-60000.0, -15000.0, -5000.0]), q=jnp.array([400.0, 300.0, 220.0]),
+        p=jnp.array([-60000.0, -15000.0, -5000.0]), q=jnp.array([400.0, 310.0, 230.0]),
         breaks=jnp.array([2e-3, 8e-3]),
     )  # fmt: skip
 
@@ -120,3 +120,29 @@ def test_sampled_icp_and_pdc_match_the_closed_forms():
     # not moving up: the peak is where it is; a valve that does not stop in time: +inf
     assert float(pdc_sampled(tr, m, 3e-3, -0.5, 250)) == 3e-3
     assert np.isinf(float(pdc_sampled(tr, m, 3e-3, 4.0, 2)))
+
+
+def test_pressure_affine_fit_recovers_known_coefficients():
+    from epvajax.exhaust._piecewise import fit_segments_pressure
+
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0.0, 12e-3, 3000)
+    d = rng.uniform(-0.25, 0.25, 3000)
+    m0, m1 = _model(), _model()
+    m1 = SegmentModel(**{**{f: getattr(m0, f) for f in m0.__dataclass_fields__},
+                         "p": jnp.array([-20000.0, 5000.0, -1000.0]),
+                         "q": jnp.array([100.0, 60.0, 80.0])})  # fmt: skip
+    # m1 must be continuous at the breaks, as the fit is: adjust its intercepts
+    b = np.asarray(m0.breaks)
+    p1 = np.asarray(m1.p)
+    q1 = np.array([100.0, 0.0, 0.0])
+    q1[1] = q1[0] + (p1[0] - p1[1]) * b[0]
+    q1[2] = q1[1] + (p1[1] - p1[2]) * b[1]
+    f0 = np.asarray(jax.vmap(m0.force_fit)(jnp.asarray(x)))
+    j = np.searchsorted(b, x)
+    f = f0 + d * (p1[j] * x + q1[j]) + rng.normal(0.0, 0.5, x.size)
+    p, q, pp, qq = fit_segments_pressure(x, f, d)
+    assert np.allclose(np.asarray(p), np.asarray(m0.p), rtol=0, atol=400.0)
+    assert np.allclose(np.asarray(q), np.asarray(m0.q), rtol=0, atol=1.0)
+    assert np.allclose(np.asarray(pp), p1, rtol=0, atol=2000.0)
+    assert np.allclose(np.asarray(qq), q1, rtol=0, atol=5.0)

@@ -49,6 +49,7 @@ from ._piecewise import (
     BREAKS,
     SegmentModel,
     fit_segments,
+    fit_segments_pressure,
     icp,
     icp_sampled,
     pdc,
@@ -62,6 +63,7 @@ _EPS_T = 1e-9
 N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
 PLANTS = ("level_two", "level_one")
 PREDICTORS = ("sampled", "closed_form")
+FIT_PRESSURE_AFFINE = True  # F_b fit coefficients affine in the cycle's pressure
 PDC_HORIZON = 10e-3  # s: a valve still rising this long after the pulse "never stops"
 
 
@@ -78,6 +80,7 @@ class ExhaustConfig(eqx.Module):
     on_time: jnp.ndarray
     omega: jnp.ndarray
     p_fit: jnp.ndarray  # Pa gauge: mean back pressure at t = 0 of the fitting cycles
+    sens: jnp.ndarray  # (2, 3): d(p, q)/d(P_0/p_fit) of the fit (proportional: (p, q))
     kind: str = eqx.field(static=True)
     plant: str = eqx.field(static=True)  # "level_two" | "level_one"
     predictor: str = eqx.field(static=True)  # "sampled" | "closed_form" ICP and PDC
@@ -145,8 +148,9 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     # the back pressure before opening, read by the pressure transducer (Sec. 5.2.1)
     p_before = gas_state(cfg.kind, m0, z, gas, params, s)[0] - params.p_atm
     if cfg.scale_pressure:
-        ratio = p_before / cfg.p_fit
-        model = eqx.tree_at(lambda m: (m.p, m.q), model, (model.p * ratio, model.q * ratio))
+        d_rel = p_before / cfg.p_fit - 1.0
+        pq = (model.p + d_rel * cfg.sens[0], model.q + d_rel * cfg.sens[1])
+        model = eqx.tree_at(lambda m: (m.p, m.q), model, pq)
         observers = _observers(model, s)
     else:
         observers = cfg.observers
@@ -342,6 +346,7 @@ def make_config(
     scale_pressure: bool = True,
     model: SegmentModel | None = None,
     p_fit: float | None = None,
+    sens=None,
     fit: bool = True,
     plant: str = "level_two",
     actuator: LevelTwoParams | None = None,
@@ -421,7 +426,8 @@ def make_config(
         model=model,
         observers=_observers(model, s), period=jnp.asarray(period),
         on_time=jnp.asarray(on_time), omega=omega,
-        p_fit=jnp.asarray(1.0 if p_fit is None else p_fit), kind=kind, source=source,
+        p_fit=jnp.asarray(1.0 if p_fit is None else p_fit),
+        sens=jnp.stack([model.p, model.q]) if sens is None else sens, kind=kind, source=source,
         use_icp=use_icp, closed=closed, n_window=n_window, n_cycle=n_cycle,
         full_cycle=full_cycle, scale_pressure=scale_pressure,
         n_dt1=int(np.ceil(float(p2.dt1) / dt - 1e-9)),
@@ -429,8 +435,8 @@ def make_config(
         n_pdc=int(round(PDC_HORIZON / dt)),
     )  # fmt: skip
     if fit and not np.any(np.asarray(model.q)):
-        fitted, p_mean = fit_model(cfg)
-        cfg = eqx.tree_at(lambda c: (c.model, c.p_fit), cfg, (fitted, p_mean))
+        fitted, p_mean, sens = fit_model(cfg)
+        cfg = eqx.tree_at(lambda c: (c.model, c.p_fit, c.sens), cfg, (fitted, p_mean, sens))
         cfg = eqx.tree_at(lambda c: c.observers, cfg, _observers(cfg.model, s))
     return cfg
 
@@ -524,8 +530,11 @@ FIT_PULSES_MS = (3.1, 3.5, 3.9, 4.3, 4.7)
 def fit_model(cfg: ExhaustConfig, key=None, pulses_ms=FIT_PULSES_MS, per_lag: int = 4):
     """Fit F_b(x) = p x + q (three segments) from open-loop cycles of the plant (Fig 4.18).
 
-    Returns ``(model, p_mean)``: the fitted model and the mean gauge back pressure (Pa)
-    before opening over the fitting cycles (the reference of the per-cycle scaling).
+    Returns ``(model, p_mean, sens)``: the fitted model, the mean gauge back pressure (Pa)
+    before opening over the fitting cycles (the reference of the per-cycle scaling) and
+    the coefficients' sensitivity (2, 3) to the relative pressure P_0 / p_mean - 1
+    (:func:`._piecewise.fit_segments_pressure`; with ``FIT_PRESSURE_AFFINE`` false, the
+    proportional scaling (p, q)).
 
     Pools the (lift, force) samples of ``per_lag`` cycles at each of ``pulses_ms`` (20 cycles
     by default, as the thesis's 20), from the valve leaving the seat to its peak, with the
@@ -551,6 +560,12 @@ def fit_model(cfg: ExhaustConfig, key=None, pulses_ms=FIT_PULSES_MS, per_lag: in
     idx = jnp.arange(x.shape[1])[None, :]
     use = (x > 0.0) & (idx <= kpk[:, None])
     f = (p - cfg.params.p_atm) * jnp.pi * cfg.params.r_valve**2
-    pp, qq = fit_segments(x, f, weights=use.astype(jnp.float64))
-    p_mean = jnp.mean(p[:, 0]) - cfg.params.p_atm
-    return eqx.tree_at(lambda m: (m.p, m.q), cfg.model, (pp, qq)), p_mean
+    p0 = p[:, 0] - cfg.params.p_atm  # each cycle's pressure before opening
+    p_mean = jnp.mean(p0)
+    d = jnp.broadcast_to((p0 / p_mean - 1.0)[:, None], x.shape)
+    if FIT_PRESSURE_AFFINE:
+        pp, qq, p1, q1 = fit_segments_pressure(x, f, d, weights=use.astype(jnp.float64))
+    else:
+        pp, qq = fit_segments(x, f, weights=use.astype(jnp.float64))
+        p1, q1 = pp, qq
+    return eqx.tree_at(lambda m: (m.p, m.q), cfg.model, (pp, qq)), p_mean, jnp.stack([p1, q1])

@@ -59,7 +59,7 @@ def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, bac
                 scale_pressure=False)  # fmt: skip
     ol = make_config(params, s, closed=False, use_icp=False, source="true", fit=False, **base)
     m0 = (params.p_atm + back_psi * PSI) * s.chamber_volume / (params.gas_r * s.chamber_temp)
-    model, _ = fit_model(ol)
+    model, _, _ = fit_model(ol)
     lags = jnp.asarray(_SWEEP_MS * MS)
     peaks, _ = _batch(ol, jnp.zeros_like(lags), lags, m0)
     peaks = np.asarray(peaks)

@@ -198,6 +198,40 @@ def fit_segments(x, f, weights=None, breaks=BREAKS):
     return p, q
 
 
+def fit_segments_pressure(x, f, d, weights=None, breaks=BREAKS):
+    """Continuous three-segment fit whose coefficients are affine in the cycle's relative
+    back pressure before opening, ``d = P_0 / P_mean - 1``:
+    ``F_b ~ (p + d p') x + (q + d q')`` (Fig 4.18 per cycle).
+
+    **Arguments:** `x` lifts (m), `f` forces (N), `d` the relative pressure of each sample's
+    cycle (-), flat arrays of one length; optional `weights`.
+
+    **Returns:** `(p, q, p', q')`, arrays of shape (3,). Proportional scaling with the
+    pressure is the special case ``p' = p, q' = q`` (exact for choked blowdown at a fixed
+    lift history; the lift history itself changes with the pressure).
+    """
+    x = jnp.ravel(jnp.asarray(x, dtype=jnp.float64))
+    f = jnp.ravel(jnp.asarray(f, dtype=jnp.float64))
+    d = jnp.ravel(jnp.asarray(d, dtype=jnp.float64))
+    wts = jnp.ones_like(x) if weights is None else jnp.ravel(jnp.asarray(weights))
+    b1, b2 = breaks
+    base = jnp.stack(
+        [jnp.ones_like(x), x, jnp.maximum(x - b1, 0.0), jnp.maximum(x - b2, 0.0)], axis=1
+    )
+    basis = jnp.concatenate([base, base * d[:, None]], axis=1)
+    sw = jnp.sqrt(wts)
+    coef = jnp.linalg.lstsq(basis * sw[:, None], f * sw)[0]
+
+    def pq(c):
+        c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
+        return (jnp.stack([c1, c1 + c2, c1 + c2 + c3]),
+                jnp.stack([c0, c0 - c2 * b1, c0 - c2 * b1 - c3 * b2]))  # fmt: skip
+
+    p, q = pq(coef[:4])
+    p1, q1 = pq(coef[4:])
+    return p, q, p1, q1
+
+
 class Transitions(eqx.Module):
     """Exact one-sample transitions of the three segments' linear models (4.10), pulse on
     and off: ``[x, v]_{k+1} = phi_j [x, v]_k + gam_j`` over one period h (constant force
