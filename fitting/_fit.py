@@ -6,6 +6,7 @@ import dataclasses
 import math
 import time
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -49,6 +50,27 @@ Z95 = 1.959963984540054  # two-sided 95% point of the standard normal
 MAX_REJECTIONS = 10
 
 
+def gauss_newton_distance(jac, r, n_obs: int) -> tuple[float, np.ndarray]:
+    """Distance from the current point to the optimum of the local Gauss-Newton model, in
+    standard errors (Mahalanobis), and the standard errors themselves (optimiser units).
+
+    With g = J^T r and A = J^T J the Gauss-Newton step is d = -A^-1 g and the covariance of
+    the estimate s^2 A^-1 (s^2 = SSR / (N - P)), so ``sqrt(d^T A d / s^2) =
+    sqrt(g^T A^-1 g / s^2)`` is how many standard errors (in the metric of the confidence
+    ellipsoid) the point lies from where the linearised problem has its minimum; the
+    loss there is lower by ``s^2 / 2`` times its square.
+    """
+    jac = np.asarray(jac)
+    r = np.asarray(r)
+    a = jac.T @ jac
+    g = jac.T @ r
+    a_pinv = np.linalg.pinv(a)
+    s2 = float(r @ r) / max(n_obs - jac.shape[1], 1)
+    d2 = float(g @ a_pinv @ g) / max(s2, 1e-300)
+    se = np.sqrt(np.maximum(s2 * np.diag(a_pinv), 1e-300))
+    return math.sqrt(max(d2, 0.0)), se
+
+
 @dataclasses.dataclass
 class FitSettings:
     """How to fit (all fields have working defaults)."""
@@ -63,9 +85,12 @@ class FitSettings:
     robust_scale: float = 0.05e-3  # m, Huber threshold
     covariance: str = "gauss-newton"
     max_iter: int = 50
-    xtol: float = 1e-8
-    ftol: float = 1e-10
-    se_tol: float = 0.01  # stop when the step is below this many standard errors
+    xtol: float = 1e-8  # stop when the step is below this relative to |u|
+    ftol: float = 1e-10  # ... or the loss fell by less than this fraction in a step
+    se_tol: float = 0.01  # ... or the step is below this many standard errors
+    gn_tol: float = 0.1  # ... or the Gauss-Newton optimum is within this many (Mahalanobis)
+    settle_tol: float = 0.1  # no step accepted any more: converged if the last one was
+    # below this many standard errors in every parameter
     learning_rate: float = 0.02  # optax methods, in unconstrained units
     rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
 
@@ -81,10 +106,12 @@ def _validate(s: FitSettings):
         raise EpvaError(f"unknown covariance {s.covariance!r}; choose 'gauss-newton' or 'cluster'")
     for k in s.nuisance:
         if k not in NUISANCE_KINDS:
-            raise EpvaError(f"unknown nuisance parameter {k!r}; choose from {', '.join(NUISANCE_KINDS)}")
+            raise EpvaError(f"unknown nuisance parameter {k!r}; "
+                            f"choose from {', '.join(NUISANCE_KINDS)}")
     for k in s.cycle_nuisance:
         if k not in CYCLE_NUISANCE_KINDS:
-            raise EpvaError(f"unknown per-cycle nuisance {k!r}; choose from {', '.join(CYCLE_NUISANCE_KINDS)}")
+            raise EpvaError(f"unknown per-cycle nuisance {k!r}; "
+                            f"choose from {', '.join(CYCLE_NUISANCE_KINDS)}")
     if s.max_cycles is not None and s.max_cycles < 1:
         raise EpvaError(f"max_cycles must be >= 1, got {s.max_cycles}")
     if not s.free:
@@ -110,6 +137,14 @@ class _Model(eqx.Module):
     loss: str = eqx.field(static=True)
     robust_scale_mm: float = eqx.field(static=True)
     rtol: float | None = eqx.field(static=True, default=None)
+    #: ``lag`` columns by central differences (True) or forward mode (False; needs a model
+    #: solve that propagates derivatives with respect to ``drive.lag``).
+    lag_fd: bool = eqx.field(static=True, default=True)
+    #: ODE step budget per period (None: the model's; tight rtol needs more)
+    max_steps: int | None = eqx.field(static=True, default=None)
+    #: "batch": the cycles as lanes of epvajax.simulate_batch (forward-differentiable in
+    #: the lag too); "diffrax": diffrax's Tsit5 in forward mode, vmapped over the cycles
+    solver: str = eqx.field(static=True, default="batch")
 
     @property
     def n_global(self):
@@ -131,7 +166,9 @@ class _Model(eqx.Module):
             per_cycle[kind] = CYCLE_NUISANCE_BIJECTOR[kind].forward(u[a : a + self.n_cycles])
         return params, off, dp, per_cycle
 
-    def raw(self, u, adjoint="forward"):
+    def raw(self, u, adjoint=None):
+        if adjoint is None:
+            adjoint = "forward" if self.solver == "batch" else diffrax.ForwardMode()
         params, off, dp, per_cycle = self.split(u)
         out, results = [], []
         c0 = 0
@@ -140,17 +177,23 @@ class _Model(eqx.Module):
             shift = per_cycle["shift"][c0 : c0 + c]
             dlag = per_cycle["lag"][c0 : c0 + c]
             c0 += c
-            lift, res = group_lift(params, g, off, dp, self.warmup, adjoint, shift, dlag, self.rtol)
+            lift, res = group_lift(params, g, off, dp, self.warmup, adjoint, shift, dlag,
+                                   self.rtol, self.max_steps)
             out.append(jnp.where(g.mask, (jnp.where(g.mask, lift, 0.0) - g.meas) / MM, 0.0))
             results.append(res)
         return out, results
 
-    def residuals(self, u, adjoint="forward"):
-        out, _ = self.raw(u, adjoint)
+    def residuals(self, u, adjoint=None):
+        return self.evaluate(u, adjoint)[0]
+
+    def evaluate(self, u, adjoint=None):
+        """``(residual vector, per-group residuals, per-group solver results)``: one
+        primal function for the fit's residuals and its report (one compilation)."""
+        out, results = self.raw(u, adjoint)
         r = jnp.concatenate([o.reshape(-1) for o in out])
         if self.loss == "huber":
             r = huber(r, self.robust_scale_mm)
-        return r
+        return r, out, results
 
     def row_cycle(self):
         """Global cycle index of every residual row (host array)."""
@@ -166,12 +209,13 @@ class _Model(eqx.Module):
         per forward-mode per-cycle nuisance kind (cycles are independent experiments, so a
         tangent of ones over all cycles gives every cycle's own column at once, scattered
         afterwards); the ``lag`` kind by one central difference over all cycles at once
-        (the AD derivative with respect to a switching time is wrong, see ``_problem``)."""
+        (``lag_fd``, the default: cheaper and, at the tolerances used, more accurate than
+        the solver's forward-mode switching-time derivative; docs/FITTING.md)."""
         ng = self.n_global
         f = self.residuals
         eye = jnp.eye(u.shape[0], dtype=u.dtype)
         tangents = [eye[i] for i in range(ng)]
-        ad_kinds = [k for k in self.cycle_kinds if k != "lag"]
+        ad_kinds = [k for k in self.cycle_kinds if k != "lag" or not self.lag_fd]
         for kind in ad_kinds:
             a = ng + self.cycle_kinds.index(kind) * self.n_cycles
             tangents.append(jnp.zeros_like(u).at[a : a + self.n_cycles].set(1.0))
@@ -181,10 +225,12 @@ class _Model(eqx.Module):
         if not self.cycle_kinds:
             return jac_g
         per_kind = {k: cols[ng + j] for j, k in enumerate(ad_kinds)}
-        if "lag" in self.cycle_kinds:
+        if "lag" in self.cycle_kinds and self.lag_fd:
             a = ng + self.cycle_kinds.index("lag") * self.n_cycles
             e = jnp.zeros_like(u).at[a : a + self.n_cycles].set(LAG_FD_STEP)
-            per_kind["lag"] = (f(u + e) - f(u - e)) / (2.0 * LAG_FD_STEP)
+            # both sides in one vmapped evaluation: one copy of the solve to compile
+            plus, minus = jax.vmap(f)(jnp.stack([u + e, u - e]))
+            per_kind["lag"] = (plus - minus) / (2.0 * LAG_FD_STEP)
         onehot = jnp.asarray(self.row_cycle()[:, None] == np.arange(self.n_cycles)[None, :])
         blocks = [jnp.where(onehot, per_kind[k][:, None], 0.0) for k in self.cycle_kinds]
         return jnp.concatenate([jac_g] + blocks, axis=1)
@@ -212,9 +258,16 @@ def _residuals_ad_jvp(primals, tangents):
 
 # Module-level jitted functions, so that fits of same-shaped problems (new data, new start
 # values) reuse the compiled code: the model is an argument, its arrays dynamic.
-_RES_JIT = eqx.filter_jit(lambda m, u: m.residuals(u))
+_EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u))
 _JAC_JIT = eqx.filter_jit(lambda m, u: m.jacobian(u))
-_RAW_JIT = eqx.filter_jit(lambda m, u: m.raw(u))
+
+
+def _RES_JIT(m, u):  # noqa: N802 (a jitted function, named as the others)
+    return _EVAL_JIT(m, u)[0]
+
+
+def _RAW_JIT(m, u):  # noqa: N802
+    return _EVAL_JIT(m, u)[1:]
 
 
 def _jit_fns(model: _Model):
@@ -290,7 +343,8 @@ def fit(
 
     def record(it, loss, u, extra=None):
         vals = values_of(u)
-        history.append(dict(iteration=it, loss=float(loss), values=vals, **(extra or {})))
+        history.append(dict(iteration=it, loss=float(loss), values=vals,
+                            time_s=time.perf_counter() - t_start, **(extra or {})))
         if callback is not None:
             callback(it, float(loss), vals)
 
@@ -304,6 +358,7 @@ def fit(
         state = lm_init(u0, r0, jac0)
         record(0, 0.5 * jnp.sum(r0**2), u0, dict(lam=float(state.lam)))
         converged, reason, rejections = False, "max_iter", 0
+        n_obs = int(sum(int(np.asarray(g.mask).sum()) for g in groups))
         it = 0
         while it < s.max_iter:
             it += 1
@@ -316,38 +371,47 @@ def fit(
                 rejections = 0
                 state = state._replace(jac=jac_fn(model, state.u))
                 loss_new = float(0.5 * jnp.sum(state.r**2))
-                small_step = float(jnp.max(jnp.abs(step))) <= s.xtol * (float(jnp.max(jnp.abs(state.u))) + s.xtol)
+                d_gn, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
+                step_se = float(np.max(np.abs(np.asarray(step)) / se_u))
+                record(it, loss_new, state.u, dict(lam=float(state.lam), rho=float(rho),
+                                                   step_se=step_se, gn_distance_se=d_gn))
+                u_max = float(jnp.max(jnp.abs(state.u)))
+                small_step = float(jnp.max(jnp.abs(step))) <= s.xtol * (u_max + s.xtol)
                 small_f = (loss_old - loss_new) <= s.ftol * max(loss_old, 1e-300)
-                # the step, in units of the parameters' own standard errors
-                jtj = np.asarray(state.jac.T @ state.jac)
-                s2 = 2.0 * loss_new / max(state.r.shape[0] - state.u.shape[0], 1)
-                se_u = np.sqrt(np.maximum(s2 * np.diag(np.linalg.pinv(jtj)), 1e-300))
-                within_se = float(np.max(np.abs(np.asarray(step)) / se_u)) <= s.se_tol
-                record(it, loss_new, state.u, dict(lam=float(state.lam), rho=float(rho)))
-                if small_step or small_f or within_se:
+                if step_se <= s.se_tol or d_gn <= s.gn_tol or small_step or small_f:
                     converged = True
-                    reason = ("small step" if small_step else "small loss change" if small_f
-                              else f"step below {s.se_tol:g} standard errors")
+                    reason = (f"step below {s.se_tol:g} standard errors" if step_se <= s.se_tol
+                              else f"Gauss-Newton optimum within {s.gn_tol:g} standard errors"
+                              if d_gn <= s.gn_tol else "small step" if small_step
+                              else "small loss change")
                     break
             else:
                 rejections += 1
-                # Predicted gain below the solver's own noise: the optimum is resolved as
-                # well as the adaptive ODE solve allows.
+                # No step makes progress: either the predicted gain is below the ODE
+                # solve's own noise, or MAX_REJECTIONS steps in a row failed. The point is
+                # an optimum if the local Gauss-Newton model agrees (within gn_tol standard
+                # errors); otherwise the fit stalled, and says so.
                 if float(pred) <= 1e-7 * max(loss_old, 1e-300) or rejections >= MAX_REJECTIONS:
-                    # flat: the last accepted steps changed the loss by under 1 %
-                    losses = [h["loss"] for h in history[-3:]]
-                    flat = len(losses) == 3 and (losses[0] - losses[-1]) <= 0.01 * losses[-1]
-                    # or the undamped Gauss-Newton step promises under 0.1 s^2: the point
-                    # is within ~0.45 standard errors (Mahalanobis) of the optimum
-                    g = np.asarray(state.jac.T @ state.r)
-                    a = np.asarray(state.jac.T @ state.jac)
-                    pred_gn = 0.5 * float(g @ np.linalg.pinv(a) @ g)
-                    s2 = 2.0 * loss_old / max(state.r.shape[0] - state.u.shape[0], 1)
-                    # or the loss fell a millionfold: noise-free data fitted to the
-                    # resolution of the adaptive ODE solve
+                    d_gn, _ = gauss_newton_distance(state.jac, state.r, n_obs)
+                    # Noise-free data: the residuals are the ODE solve's own error, which
+                    # is not smooth in u, so no point is within gn_tol of a Gauss-Newton
+                    # optimum; a loss a millionfold below its start is that resolution.
                     tiny = loss_old <= 1e-6 * history[0]["loss"]
-                    converged = flat or tiny or pred_gn <= 0.1 * s2
-                    reason = "at the ODE solver's resolution" if converged else "stalled"
+                    # The Gauss-Newton model can be wrong where LM rejects its steps (the
+                    # sensitivities are not error-controlled, docs/FITTING.md): a fit whose
+                    # last accepted step moved every parameter by under settle_tol of its
+                    # standard error has settled on the scale that matters.
+                    last_se = history[-1].get("step_se", float("inf"))
+                    settled = last_se <= s.settle_tol
+                    converged = d_gn <= s.gn_tol or tiny or settled
+                    reason = (f"Gauss-Newton optimum within {s.gn_tol:g} standard errors"
+                              if d_gn <= s.gn_tol else
+                              "at the ODE solver's resolution (loss a millionfold below its start)"
+                              if tiny else
+                              f"settled: last step {last_se:.2g} standard errors, no further "
+                              f"step accepted (Gauss-Newton estimate {d_gn:.2g} standard errors)"
+                              if settled else
+                              f"stalled {d_gn:.2g} standard errors from the Gauss-Newton optimum")
                     break
         u = state.u
         iterations = it
@@ -358,7 +422,8 @@ def fit(
         t0 = time.perf_counter()
         record(0, 0.5 * jnp.sum(res_fn(model, u0) ** 2), u0)
         sol = optx.least_squares(
-            lambda u, m: m.residuals_ad(u), solver, u0, args=model, throw=False, max_steps=s.max_iter
+            lambda u, m: m.residuals_ad(u), solver, u0, args=model, throw=False,
+            max_steps=s.max_iter,
         )
         u = sol.value
         iterations = int(sol.stats["num_steps"])

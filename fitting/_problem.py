@@ -4,7 +4,7 @@ Every cycle of every recording is its own experiment: it runs one solenoid perio
 level-one model from its own initial state, at its own drive (the supply pressure of that
 cycle where the recording has a supply channel, else the stated one), and its samples are
 compared with the measured lift. Cycles of the same length and sample period form a
-*group*, simulated in one ``vmap``.
+*group*, simulated as the lanes of one ``epvajax.simulate_batch`` solve.
 
 Initial state of a cycle (``warmup``): ``"recording"`` (default) runs one period from rest
 at the recording's nominal drive and starts every cycle of that recording from its end
@@ -30,7 +30,7 @@ import numpy as np
 from epvajax import Drive, EpvaError
 from epvajax._bench_csv import Recording
 from epvajax._level_one import rest_state
-from epvajax._simulate import simulate_cycle
+from epvajax._simulate import simulate_batch, simulate_cycle
 from epvajax._units import MM, PSI
 
 from ._bijectors import Interval
@@ -38,10 +38,11 @@ from ._bijectors import Interval
 NUISANCE_KINDS = ("offset", "supply")
 #: Per-cycle nuisances (solenoid delay jitter): ``shift`` delays the cycle's whole response
 #: (solenoid 1's delay), ``lag`` corrects solenoid 2's lag within the cycle (the second
-#: solenoid's delay relative to the first). The model's AD derivative with respect to the
-#: lag is wrong (the command is a step in time: switching-time sensitivities are not
-#: propagated, docs/FITTING.md), so the ``lag`` columns of the Jacobian are central
-#: differences (``LAG_FD_STEP``); the ``shift`` columns are forward-mode.
+#: solenoid's delay relative to the first). The ``shift`` columns of the Jacobian are
+#: forward-mode; the ``lag`` columns central differences (``LAG_FD_STEP``) by default,
+#: forward-mode through the batched solver's switching-time derivatives on request
+#: (``_Model(lag_fd=False)``; measured slower and, at the fit's tolerances, less accurate:
+#: docs/FITTING.md).
 CYCLE_NUISANCE_KINDS = ("shift", "lag")
 #: Bijectors of the per-cycle nuisances (optimiser space -> s): ``shift`` bounded to
 #: +-1 ms, ``lag`` to +-0.5 ms (20 and 7 standard deviations of the shipped jitter, 0.05 ms
@@ -67,7 +68,9 @@ class Group(eqx.Module):
     mask: jnp.ndarray  # (C, n) bool: sample exists
     drive: Drive  # leaves (C,): each cycle's drive
     rec: jnp.ndarray  # (C,) int: recording index of each cycle
-    warm_drive: Drive  # leaves (C,): the recording's nominal drive (for warm-up)
+    warm_drive: Drive  # leaves (W,): the nominal drive of each recording in the group
+    warm_rec: jnp.ndarray  # (W,) int: the recording of each warm-up lane
+    warm_lane: jnp.ndarray  # (C,) int: each cycle's warm-up lane
     n: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
 
@@ -127,13 +130,17 @@ def build_groups(selections: list[Selection]) -> tuple[Group, ...]:
     for (n, dt), items in buckets.items():
         meas, mask, drive, rec, warm = zip(*items)
         dr = np.asarray(drive)
-        wd = np.asarray(warm)
+        # one warm-up lane per recording in the group (its cycles share the nominal drive)
+        warm_rec = sorted(set(rec))
+        wd = np.asarray([warm[rec.index(r)] for r in warm_rec])
         groups.append(Group(
             meas=jnp.asarray(np.stack(meas)),
             mask=jnp.asarray(np.stack(mask)),
             drive=Drive(*(jnp.asarray(dr[:, j]) for j in range(5))),
             rec=jnp.asarray(np.asarray(rec, dtype=np.int32)),
             warm_drive=Drive(*(jnp.asarray(wd[:, j]) for j in range(5))),
+            warm_rec=jnp.asarray(np.asarray(warm_rec, dtype=np.int32)),
+            warm_lane=jnp.asarray(np.asarray([warm_rec.index(r) for r in rec], dtype=np.int32)),
             n=n,
             dt=dt,
         ))
@@ -145,7 +152,7 @@ def _shift_supply(drive: Drive, dp):
 
 
 def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: str,
-               shift=None, dlag=None, rtol=None):
+               shift=None, dlag=None, rtol=None, max_steps=None):
     """Model lift of every cycle of a group, (C, n), m, with the nuisance corrections.
 
     ``shift`` (C,) s delays each cycle's response (linear interpolation on the sample
@@ -158,21 +165,39 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
     dlag = jnp.zeros(c) if dlag is None else dlag
     grid = jnp.arange(n, dtype=jnp.float64) * dt
     tol = {} if rtol is None else dict(rtol=rtol, atol=rtol)
+    if max_steps is not None:
+        tol["max_steps"] = int(max_steps)
+    drives = _shift_supply(group.drive, supply_dp[group.rec])
+    lag = jnp.clip(drives.lag + dlag, 0.0, drives.on_time - dt)  # keep 0 <= lag < on-time
+    cyc_drives = Drive(drives.supply, drives.oil, drives.period, drives.on_time, lag)
+    if adjoint == "forward":
+        # the batched segment solver (epvajax.simulate_batch): all cycles of the group as
+        # lanes of one solve, forward-differentiable also in the lag
+        if warmup == "rest":
+            y0 = None
+        elif warmup == "cycle":
+            _, y0 = simulate_batch(params, drives, n_samples=n, dt=dt, **tol)
+        else:
+            wd = _shift_supply(group.warm_drive, supply_dp[group.warm_rec])
+            _, y_warm = simulate_batch(params, wd, n_samples=n, dt=dt, **tol)
+            y0 = y_warm[group.warm_lane]
+        trace, _ = simulate_batch(params, cyc_drives, y0, n_samples=n, dt=dt, **tol)
+        lift = jax.vmap(lambda sh, x: jnp.interp(grid - sh, grid, x))(shift, trace.lift)
+        return lift + offsets[group.rec][:, None], trace.result
 
-    def one(drive, warm_drive, r, sh, dl):
-        drive = _shift_supply(drive, supply_dp[r])
+    def one(drive, cyc_drive, lane, r, sh):  # diffrax per cycle (reverse mode)
         if warmup == "rest":
             y0 = rest_state(params, drive)
         else:
-            wd = drive if warmup == "cycle" else _shift_supply(warm_drive, supply_dp[r])
-            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint, **tol)
-        lag = jnp.clip(drive.lag + dl, 0.0, drive.on_time - dt)  # keep 0 <= lag < on-time
-        drive = Drive(drive.supply, drive.oil, drive.period, drive.on_time, lag)
-        trace, _ = simulate_cycle(params, drive, y0, n, dt, adjoint=adjoint, **tol)
+            wd = drive if warmup == "cycle" else jax.tree.map(
+                lambda x: x[lane], _shift_supply(group.warm_drive, supply_dp[group.warm_rec]))
+            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint,
+                                   **tol)
+        trace, _ = simulate_cycle(params, cyc_drive, y0, n, dt, adjoint=adjoint, **tol)
         lift = jnp.interp(grid - sh, grid, trace.lift)
         return lift + offsets[r], trace.result
 
-    return jax.vmap(one)(group.drive, group.warm_drive, group.rec, shift, dlag)
+    return jax.vmap(one)(drives, cyc_drives, group.warm_lane, group.rec, shift)
 
 
 def huber(r, scale):

@@ -1,7 +1,6 @@
 """Fitting: building blocks, Jacobian vs finite differences, noise-free recovery, CLI."""
 
 import json
-import os
 import subprocess
 import sys
 
@@ -14,7 +13,7 @@ import pytest
 import epvajax
 import fitting
 from epvajax import EpvaError, OperatingPoint
-from epvajax._bench_csv import read_bench_csv, write_bench_csv
+from epvajax._bench_csv import read_bench_csv
 from epvajax._synth import synthesize
 from fitting._fit import FitSettings, _Model
 from fitting._lm import lm_init, lm_propose, lm_update
@@ -36,7 +35,9 @@ def clean_rec():
 
 
 def test_bijectors_round_trip_and_ranges():
-    for b, x in [(fitting.Log(), 79.0), (fitting.Interval(0.05, 1.0), 0.7), (fitting.Affine(1e-3), -2e-5)]:
+    cases = [(fitting.Log(), 79.0), (fitting.Interval(0.05, 1.0), 0.7),
+             (fitting.Affine(1e-3), -2e-5)]
+    for b, x in cases:
         u = b.inverse(jnp.asarray(x))
         assert float(b.forward(u)) == pytest.approx(x, rel=1e-12)
     assert not fitting.Interval(0.05, 1.0).contains(1.2)
@@ -90,56 +91,57 @@ def test_lm_matches_closed_form_on_exponential_decay():
     np.testing.assert_allclose(np.asarray(st.u), ref.x, rtol=1e-8)
 
 
-_NUIS = [
-    pytest.param([0.01, 0.2, 0.03, -0.02, 0.0, 0.0], id="offset-supply-shift"),
-    pytest.param([0.0, 0.0, 0.0, 0.0, 0.1, -0.15], id="lag"),
-    pytest.param([0.01, 0.2, 0.03, -0.02, 0.1, -0.15], id="all-nuisances", marks=pytest.mark.xfail(
-        strict=True, reason="known, unexplained: with shift and lag both nonzero the c_f "
-        "column disagrees with central differences by 87 % (docs/FITTING.md)")),
-]
+#: ODE tolerance of the Jacobian check. Forward mode differentiates the solve with the
+#: step sizes the controller chose for the *state* (the sensitivities are not
+#: error-controlled), so at rtol 1e-9 the c_f column of this point is off central
+#: differences by 87 % in one cycle with diffrax's Tsit5 and by 67 % with the batched
+#: segment solver (whose AD lag column of the second cycle is off by 82 %); at 1e-11 the
+#: columns agree (docs/FITTING.md, "Known limits"). The check is of the Jacobian's
+#: assembly (nuisances, scattering, custom JVP, the lag route), so it runs where the
+#: sensitivities are resolved.
+JAC_RTOL = 1e-11
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("nuis", _NUIS)
-def test_jacobian_matches_central_differences(clean_rec, nuis):
-    """The structured Jacobian (global forward-mode columns, per-cycle shift columns by
-    forward mode, per-cycle lag columns by a 10 us central difference) vs central FD with
-    a 40x smaller step at rtol 1e-9, and the custom JVP of ``residuals_ad`` equal to J @ t."""
+def test_jacobian_matches_central_differences():
+    """The structured Jacobian with every nuisance nonzero (offset, supply, per-cycle shift
+    and lag) against central differences with a 1e-3 step at rtol 1e-11: global columns and
+    per-cycle shift columns by forward mode, lag columns by forward mode (``lag_fd=False``)
+    and by the default 10 us central difference; per-cycle columns zero outside their
+    cycle; the custom JVP of ``residuals_ad`` equal to J @ t."""
     rec2, _ = synthesize(TRUE, OP, 2)
-    sel = select_cycles(rec2, None, "r")
-    groups = build_groups([sel])
+    groups = build_groups([select_cycles(rec2, None, "r")])
     props = default_properties(("c_f", "cd_in"))
-    m = _Model(base=TRUE, props=props, groups=groups, n_rec=1, n_phys=2,
-               nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift", "lag"),
-               n_cycles=2, warmup="recording", loss="l2", robust_scale_mm=0.05, rtol=1e-9)
+    kw = dict(base=TRUE, props=props, groups=groups, n_rec=1, n_phys=2,
+              nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift", "lag"),
+              n_cycles=2, warmup="recording", loss="l2", robust_scale_mm=0.05, rtol=JAC_RTOL,
+              max_steps=32768)
+    m_fd, m_ad = _Model(**kw), _Model(**kw, lag_fd=False)
     u = jnp.concatenate([to_unconstrained(TRUE, props),
-                         jnp.array(nuis)])
-    jac = np.asarray(eqx.filter_jit(lambda mm, v: mm.jacobian(v))(m, u))
+                         jnp.array([0.01, 0.2, 0.03, -0.02, 0.1, -0.15])])
+    jac_fn = eqx.filter_jit(lambda mm, v: mm.jacobian(v))
+    jac, jac_ad = np.asarray(jac_fn(m_fd, u)), np.asarray(jac_fn(m_ad, u))
     res_j = eqx.filter_jit(lambda mm, v: mm.residuals(v))
 
-    def res(v):
-        return res_j(m, v)
-
     assert jac.shape == (2 * 600, 8)
-    # per-cycle columns are zero outside their own cycle
     for col, other in ((4, slice(600, None)), (5, slice(0, 600)),
                        (6, slice(600, None)), (7, slice(0, 600))):
-        assert np.all(jac[other, col] == 0.0)
+        assert np.all(jac[other, col] == 0.0) and np.all(jac_ad[other, col] == 0.0)
+    np.testing.assert_array_equal(jac[:, :6], jac_ad[:, :6])
     for i in range(8):
-        if i in (4, 5) and nuis[i - 2] == 0.0:
-            # a shift on the sample grid sits on a kink of the linear interpolation: forward
-            # mode gives one side's slope, a central difference their mean (1.9 % apart)
-            continue
         h = 1e-3
         e = jnp.zeros(8).at[i].set(h)
-        fd = (np.asarray(res(u + e)) - np.asarray(res(u - e))) / (2 * h)
-        err = np.linalg.norm(jac[:, i] - fd) / np.linalg.norm(fd)
+        fd = (np.asarray(res_j(m_fd, u + e)) - np.asarray(res_j(m_fd, u - e))) / (2 * h)
         assert np.linalg.norm(fd) > 0
-        # the lag columns are themselves a 10 us central difference: measured 1.3 % from
-        # this 0.25 us one (truncation), which only slows LM and moves intervals by ~1 %
+        err = np.linalg.norm(jac[:, i] - fd) / np.linalg.norm(fd)
+        # the default lag columns are themselves a 10 us central difference (truncation
+        # against this 0.25 us one measured at 1.3 %)
         assert err < (2e-2 if i >= 6 else 5e-3), (i, err)
+        if i >= 6:
+            err_ad = np.linalg.norm(jac_ad[:, i] - fd) / np.linalg.norm(fd)
+            assert err_ad < 5e-3, (i, err_ad)
     t = jnp.linspace(-1.0, 1.0, 8)
-    jvp = eqx.filter_jit(lambda mm, v, dv: jax.jvp(mm.residuals_ad, (v,), (dv,))[1])(m, u, t)
+    jvp = eqx.filter_jit(lambda mm, v, dv: jax.jvp(mm.residuals_ad, (v,), (dv,))[1])(m_fd, u, t)
     np.testing.assert_allclose(np.asarray(jvp), jac @ np.asarray(t), rtol=1e-9, atol=1e-9)
 
 
@@ -205,7 +207,8 @@ def test_cli_synth_fit_json_plot_params_round_trip(tmp_path):
     assert meta2["true_parameters"]["c_f"] == est["value"]
 
 
-@pytest.mark.parametrize("content", ["", "time_s,lift_mm,sol1_cmd,sol2_cmd\n", "\x00\x01\x02binary"])
+@pytest.mark.parametrize("content",
+                         ["", "time_s,lift_mm,sol1_cmd,sol2_cmd\n", "\x00\x01\x02binary"])
 def test_cli_fit_bad_file_one_line_exit_2(tmp_path, content):
     f = tmp_path / "bad.csv"
     f.write_bytes(content.encode())

@@ -87,13 +87,17 @@ def test_all_imperfections_with_nuisances_fitted():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known, unexplained: c_f comes back 11.6 standard "
-                   "errors low (docs/FITTING.md, Known limits)")
 def test_joint_fit_over_operating_points():
     """The two bench points (24 and 100 ms at 80 psi), one cycle each with 15 um noise,
     fitted jointly: converged, the parameters within 3 standard errors of the truth, each
     recording's residual at the noise level, and the joint intervals narrower than those
-    of the 24 ms point alone."""
+    of the 24 ms point alone.
+
+    The frozen parameters are at their true values (``alpha_p`` is not fitted here): an
+    earlier version started from ``START``, whose ``alpha_p`` is 3 % off the truth, and
+    the fit made up for the mis-specified frozen parameter with c_f 11.6 standard errors
+    low (loss 0.72 mm^2 at the truth against 0.35 at that optimum: the data did not come
+    from the model being fitted)."""
     op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
     r1, _ = synthesize(TRUE, OP, 1, noise=0.015 * MM, seed=21)
     r2, _ = synthesize(TRUE, op2, 1, noise=0.015 * MM, seed=22)
@@ -101,7 +105,8 @@ def test_joint_fit_over_operating_points():
     r2 = dataclasses.replace(r2, source="p1200.csv")
     names = ("c_f", "cd_in", "cd_out")
     settings = FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1)
-    res = fitting.fit([r1, r2], START, settings)
+    start = epvajax.replace_params(TRUE, **{n: float(getattr(START, n)) for n in names})
+    res = fitting.fit([r1, r2], start, settings)
     assert res.converged, res.reason
     for n, z in _z(res, names).items():
         assert abs(z) < 3.0, (n, z, res.parameters[n])
@@ -109,7 +114,7 @@ def test_joint_fit_over_operating_points():
     assert set(per) == {"p5000", "p1200"}
     assert all(0.013 < v["rmse_mm"] < 0.017 for v in per.values())
     assert per["p1200"]["op"]["period_ms"] == 100.0
-    alone = fitting.fit([r1], START, settings)
+    alone = fitting.fit([r1], start, settings)
     for n in names:
         assert res.parameters[n].stderr < alone.parameters[n].stderr, n
 
