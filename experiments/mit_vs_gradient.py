@@ -22,9 +22,14 @@ at the low closed-loop gain; the gradient fit is made on a 20-cycle open-loop re
 the same plant (another noise realisation) and its values are held fixed. Per step: cycles
 to within 0.5 mm, maximum steady error, 3 sigma.
 
-Run: .venv/bin/python experiments/mit_vs_gradient.py [--tracking] (a few min each part).
+``--tracking-level-one``: the same on the level-one plant at 1200 rpm (model mismatch), with
+the bench-calibrated variation (docs/CONTROL.md), the estimator's model from the model
+reduction, the gradient fit on a 20-cycle open-loop recording at the 9 mm lag.
+
+Run: .venv/bin/python experiments/mit_vs_gradient.py [--tracking] [--tracking-level-one]
+(a few min each part).
 Writes experiments/out/mit_vs_gradient.json and .png (accuracy), mit_vs_gradient_tracking.json
-and .png (tracking).
+and .png (tracking), mit_vs_gradient_tracking_level_one.json.
 """
 
 from __future__ import annotations
@@ -135,6 +140,76 @@ def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
     return out
 
 
+def tracking_level_one(n_open=20, per_step=20, seed=1):
+    """The same comparison on the level-one plant (model mismatch), 1200 rpm, with the
+    bench-calibrated variation; the estimator's model from the model reduction."""
+    from epvajax.intake import LevelOnePlant
+    from epvajax.intake._variation import (
+        calibrate_variation,
+        level_one_model,
+        level_one_settings,
+    )
+
+    t00 = time.time()
+    p = ej.default_params("bench")
+    var, vinfo = calibrate_variation(p, 1200.0)
+    lag = vinfo["lag"]
+    model, minfo = level_one_model(p, 1200.0, 80.0, 90.0, 0.25, lag * 1e3)
+    d = ej.OperatingPoint(80, 100, 0.25, lag * 1e3, oil_psi=90).drive()
+    plant = LevelOnePlant(params=p, drive=d, variation=var, n_samples=2500, dt=40e-6)
+    cmd = Command(t_on1=jnp.float64(0.0), lag=jnp.float64(lag), t_off1=d.on_time)
+    k0, k1 = jax.random.split(jax.random.PRNGKey(seed + 100))
+
+    @eqx.filter_jit
+    def rec_fn(plant):
+        def body(s_, k):
+            s_, m = plant.step(s_, cmd, k)
+            return s_, (m.lift, m.i1, m.i2)
+
+        return jax.lax.scan(body, plant.init(k0), jax.random.split(k1, n_open))[1]
+
+    lift, i1, i2 = rec_fn(plant)
+    f = lambda x: jnp.full(n_open, x)  # noqa: E731
+    cd = CycleData(t=jnp.arange(2500) * 40e-6, lift=lift, i1=i1, i2=i2, t_on1=f(0.0),
+                   lag=f(lag), t_off1=f(float(d.on_time)), has_current=True)
+    base = level_one_settings(minfo, lag_init=lag)
+    g1, g2, *_ = jax.block_until_ready(identify_gradient(model, base, cd, n_open))
+    runs = {
+        "mit": level_one_settings(minfo, lag_init=lag, min_open_cycles=n_open, conv_rate=1.0),
+        "gradient": level_one_settings(minfo, lag_init=lag, min_open_cycles=n_open,
+                                       conv_rate=1.0, c1_init=float(g1), c2_init=float(g2),
+                                       gamma1_open=0.0, gamma2_open=0.0, gamma1_closed=0.0,
+                                       gamma2_closed=0.0),
+    }
+    out = dict(plant="level_one", rpm=1200.0, n_open=n_open, per_step=per_step,
+               model_reduction=dict(c_f1=minfo["c_f1"], c_f2=minfo["c_f2"]),
+               gradient_fit=dict(c_f1=float(g1), c_f2=float(g2)), methods={})
+    for name, st in runs.items():
+        res, rec = intake_run(p, references_mm=[9.0, 6.0, 10.0, 7.0, 9.0],
+                              cycles_per_step=per_step, settings=st, variation=var, seed=seed,
+                              model=model, plant="level_one", lag_ms=lag * 1e3)
+        sm = res["summary"]
+        cl = rec["closed"].astype(bool)
+        err = (rec["reference"] - rec["peak"])[cl]
+        out["methods"][name] = dict(
+            switch_cycle=res["switch_cycle"], c_f1_at_switch=sm["c_f1"],
+            c_f2_at_switch=sm["c_f2"], c_f1_final=sm["c_f1_final"], c_f2_final=sm["c_f2_final"],
+            rms_error_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
+            steps=[dict(reference_mm=x["reference_mm"], cycles_to_0p5mm=x["cycles_to_0p5mm"],
+                        first_error_mm=_f(rec["reference"][x["first_cycle"] - 1]
+                                          - rec["peak"][x["first_cycle"] - 1]),
+                        max_abs_steady_error_mm=x["max_abs_steady_error_mm"],
+                        peak_three_sigma_mm=x["peak_three_sigma_mm"]) for x in sm["steps"]],
+        )
+        print(name, json.dumps(out["methods"][name]), flush=True)
+    out["wall_s"] = time.time() - t00
+    path = os.path.join(OUT, "mit_vs_gradient_tracking_level_one.json")
+    with open(path + ".tmp", "w") as fh:
+        json.dump(out, fh, indent=2)
+    os.replace(path + ".tmp", path)
+    return out
+
+
 def _f(x):
     return round(float(x) * 1e3, 4)
 
@@ -177,8 +252,14 @@ def main():
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--tracking", action="store_true", help="only the tracking comparison")
-    if ap.parse_args().tracking:
-        tracking()
+    ap.add_argument("--tracking-level-one", action="store_true",
+                    help="only the tracking comparison on the level-one plant")
+    a = ap.parse_args()
+    if a.tracking or a.tracking_level_one:
+        if a.tracking:
+            tracking()
+        if a.tracking_level_one:
+            tracking_level_one()
         return
     t00 = time.time()
     p = ej.replace_params(ej.default_params("bench"), c_f1=80.0, c_f2=85.0)
