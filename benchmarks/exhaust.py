@@ -94,8 +94,18 @@ def main():
         out = one(cfg, xh, jnp.asarray(3e-3 + 1e-6 * i), jnp.asarray(10e-3))
         jax.block_until_ready(out)
     per_call = (time.perf_counter() - t0) / k
-    print(f"  as one jitted call per sample (incl. Python dispatch): {per_call * 1e6:.1f} us "
+    print(f"  as one jitted call per sample, configuration as an argument (pytree flattening "
+          f"and Python dispatch included): {per_call * 1e6:.1f} us "
           f"= {per_call / 40e-6:.2f} of the budget (compile {c_one:.1f} s)")
+    # the same with the configuration closed over (two small arrays in, dispatch only)
+    closed = jax.jit(lambda xh, y: predictive_step(cfg, xh, y, 10e-3))
+    jax.block_until_ready(closed(xh, jnp.asarray(3e-3)))
+    t0 = time.perf_counter()
+    for i in range(k):
+        jax.block_until_ready(closed(xh, jnp.asarray(3e-3 + 1e-6 * i)))
+    per_closed = (time.perf_counter() - t0) / k
+    print(f"  as one jitted call with the configuration as constants: {per_closed * 1e6:.1f} us "
+          f"= {per_closed / 40e-6:.2f} of the budget (Python dispatch of 2 arrays included)")
 
     # Monte-Carlo over back-pressure variation
     ncyc, ch = a.cycles, min(a.chunk, a.cycles)
