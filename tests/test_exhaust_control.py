@@ -30,6 +30,8 @@ def test_cli_parsers_have_the_issue_options():
                               "3", "--json", "--plot", "x.png", "--plant", "level_two"])  # fmt: skip
     assert (a.rpm, a.supply_psi, a.reference, a.cycles_per_step) == (600.0, 120.0, "11,6,8,11", 5)
     assert (a.back_pressure, a.noise_mm, a.seed, a.json, a.plot) == ("chamber", 0.05, 3, True, "x.png")
+    assert a.plant == "level_two"
+    assert _parser().parse_args(["control", "exhaust", "--plant", "level_one"]).plant == "level_one"
     b = _parser().parse_args(["control", "exhaust-lags", "--lifts", "6,8", "--back-psi", "50"])
     assert (b.lifts, b.supply_psi, b.back_psi) == ("6,8", 120.0, 50.0)
 
