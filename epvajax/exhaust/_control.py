@@ -127,7 +127,7 @@ def _noise_free_gas(cfg: ExhaustConfig, draw):
 
 def _cycle(cfg: ExhaustConfig, carry, inputs):
     """One engine cycle. carry = (m_chamber, integ, trim, y_act); inputs = (ref, draw,
-    lag_cmd, noise). ``y_act`` is the level-one actuator's 18 states at the cycle start
+    lag_cmd, noise). ``y_act`` is the level-one actuator's states at the cycle start
     (carried from the end of the last period; unused by the level-two plant, which
     starts every cycle at rest)."""
     m_ch, integ, trim, y_act = carry
@@ -287,7 +287,7 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
 
 
 def _actuator_rest(cfg: ExhaustConfig):
-    """The level-one actuator's 18 states at rest (zeros for the level-two plant)."""
+    """The level-one actuator's states at rest (unused zeros for the level-two plant)."""
     from .._level_one import rest_state
 
     if cfg.plant == "level_one":

@@ -1,7 +1,7 @@
 """The exhaust actuator with the level-one model of chapter 2 as plant, Eq. (4.1).
 
-State: the 18 level-one states (:mod:`epvajax._level_one`) plus the back-pressure gas
-mass ``m`` (kg) of :mod:`._cylinder`, one vector of 19. The vector field is
+State: the ``N_STATES`` level-one states (:mod:`epvajax._level_one`; 20 at present) plus the
+back-pressure gas mass ``m`` (kg) of :mod:`._cylinder`, one vector. The vector field is
 ``level_one_derivatives(t, y, params, drive, f_ext=-F_b, cmds=(c1, c2))`` with
 ``F_b = (P - P_atm) A_valve`` (Eq. 4.9) from the gas of mass ``m``, and
 ``dm/dt`` from Eqs. (4.3)-(4.6) with the valve lift ``y[Y]`` as the curtain opening.
@@ -39,9 +39,9 @@ MAX_STEPS_REST = 8192  # rest of the period
 
 
 class L1State(eqx.Module):
-    """Level-one exhaust plant state: scaled 19-vector and the solver's last step (s)."""
+    """Level-one exhaust plant state: scaled state vector and the solver's last step (s)."""
 
-    u: jnp.ndarray  # (19,) state / SCALE
+    u: jnp.ndarray  # (N_STATES + 1,) state / SCALE
     h: jnp.ndarray  # s, step size to start the next solve with
     fail: jnp.ndarray  # bool, a solve did not succeed
 
@@ -52,14 +52,14 @@ def initial_state(params, drive, m0):
     return L1State(u=y / SCALE, h=jnp.asarray(2e-6), fail=jnp.asarray(False))
 
 
-def with_gas(st: L1State, y18, m0):
-    """A state carrying the actuator's states ``y18`` over with a new gas mass m0."""
-    y = jnp.concatenate([y18, jnp.reshape(m0, (1,))])
+def with_gas(st: L1State, y_act, m0):
+    """A state carrying the actuator's states ``y_act`` over with a new gas mass m0."""
+    y = jnp.concatenate([y_act, jnp.reshape(m0, (1,))])
     return L1State(u=y / SCALE, h=jnp.asarray(2e-6), fail=st.fail)
 
 
 def field(kind: str, t, y, params, drive, gas: CycleGas, s, cmds):
-    """d/dt of the 19 states (SI) and the gas pressure (Pa abs)."""
+    """d/dt of the N_STATES + 1 states (SI) and the gas pressure (Pa abs)."""
     dm, p_gas = gas_rate(kind, y[N_STATES], y[Y], t, gas, params, s)
     dy = level_one_derivatives(t, y[:N_STATES], params, drive,
                                f_ext=-back_force(p_gas, params), cmds=cmds)  # fmt: skip
@@ -111,7 +111,7 @@ def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas
     """One solve over the rest of the period [t0, t1] with solenoid 1 on before ``on_time``
     and solenoid 2 on before ``t2_off`` (edges as jump times); saves the states at ``ts``.
 
-    Returns (final state, saved SI states (len(ts), 19)).
+    Returns (final state, saved SI states (len(ts), N_STATES + 1)).
     """
 
     def vf(t, u, _):
