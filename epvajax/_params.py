@@ -302,6 +302,24 @@ def _exhaust() -> dict[str, float]:
         delta_p=4.6859e-3,  # m: spring preload compression (76 N installed)
         c_f1=74.245,  # N s/m: opening damping (thesis identified it from Fig 4.17 responses)
         c_f=74.245,  # N s/m: level-one piston damping, the same physical quantity as c_f1
+        # Level-one actuator of the exhaust valve (none of these enter the level-two model):
+        # experiments/calibrate_exhaust_level_one.py, 120 psi supply, 60 psi chamber.
+        # Peak-and-hold driver (Sec. 5: "total solenoid delay ... below 2 ms"): the model's
+        # driver is a voltage source behind a resistance, so the pull-in boost is modelled
+        # as an L/R series-resistor drive: 4x the voltage behind 4x the resistance, the same
+        # 2.4 A hold current (same holding force) with L/R 0.55 ms instead of 2.2 ms.
+        sol_v=48.0,  # V: pull-in (peak) voltage of the peak-and-hold driver
+        sol_r=20.0,  # ohm: coil plus series (hold) resistance; 48 V / 20 ohm = 2.4 A hold
+        # Small, quickly vented cups: a fast cup (C_d A of a 3 mm port) keeps the inlet port
+        # valve's opening delay at 2.0 ms and its shutting delay at 1.5 ms after the command
+        # (Delta t_1 > Delta t_2, Sec. 3.3.1, both within Sec. 5's 2 ms); cup_volume fitted.
+        cup_volume=0.39e-6,  # m^3: 0.39 cm^3 (an 8 mm bore 7.8 mm deep), least squares
+        cup_port_area=5.0e-6,  # m^2: C_d A of a 3 mm spool port at C_d 0.7 (cup tau ~1 ms)
+        # Supply path of the exhaust actuator: the Fig 4.19 lifts need a weaker air pulse
+        # than the bench intake's (the level-one pulse with the bench's 1.5 mm port-valve
+        # travel lifts 6 mm at a 2.2 ms lag); least squares, bounded to 0.2-1.5 mm, 0.55-0.85.
+        w_max=0.32e-3,  # m: inlet port valve travel (curtain 2 pi r1 w = 10 mm^2)
+        cd_in=0.63,  # -: chamber inlet discharge coefficient (sharp-edged port)
     )
     return v
 
