@@ -146,3 +146,28 @@ def test_pressure_affine_fit_recovers_known_coefficients():
     assert np.allclose(np.asarray(q), np.asarray(m0.q), rtol=0, atol=1.0)
     assert np.allclose(np.asarray(pp), p1, rtol=0, atol=2000.0)
     assert np.allclose(np.asarray(qq), q1, rtol=0, atol=5.0)
+
+
+@pytest.mark.slow
+def test_exhaust_level_one_calibration_pins_fig_4_19():
+    """The exhaust preset's level-one actuator (experiments/calibrate_exhaust_level_one.py):
+    open loop at 120 psi supply and a 60 psi chamber, the lags for 6/8/10 mm within 0.4 ms
+    of Fig 4.19's 3.8/4.1/4.8 ms (calibrated: 3.49/4.21/4.97), rising with the lift, and the
+    solenoid-to-inlet-port-valve delays within Sec. 5's 2 ms (calibrated 2.00 / 1.46 ms).
+    Before this calibration (the bench actuator: 1 cm^3 cups, 12 V driver) 6 mm came at
+    a 5.0 ms lag and nothing below 3.5 ms opened the valve, which this test fails."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "experiments" / "calibrate_exhaust_level_one.py"
+    spec = importlib.util.spec_from_file_location("cal_ex_l1", path)
+    cal = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cal)
+    s, drive = cal.setup()
+    run = cal.batch(s, drive)
+    tab = cal.lag_table(ep.default_params("exhaust"), run, np.arange(2.5, 6.01, 0.25))
+    lags = np.asarray(tab["lag_for_6_8_10_ms"])
+    assert np.all(np.isfinite(lags)) and np.all(np.diff(lags) > 0)
+    np.testing.assert_allclose(lags, [3.8, 4.1, 4.8], atol=0.4)
+    assert tab["inlet_open_delay_ms"] < 2.05 and tab["inlet_shut_delay_ms"] < 2.0
+    assert tab["inlet_open_delay_ms"] > tab["inlet_shut_delay_ms"]  # Delta t_1 > Delta t_2
