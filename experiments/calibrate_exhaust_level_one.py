@@ -159,7 +159,8 @@ def main():
             pk, _, _, dop, dsh = run(stack([p] * 3), jnp.asarray(LAGS_FIG419))
             over = np.maximum(np.max([np.asarray(dop), np.asarray(dsh)], axis=0) - MAX_DELAY, 0.0)
             r = np.concatenate([(np.asarray(pk) - LIFTS_FIG419) / 1e-3, over / (0.1 * MS)])
-            print(" ", dict(zip(FIT_NAMES, np.exp(z))), np.round(np.asarray(pk) * 1e3, 3), flush=True)
+            trial = {n: float(np.exp(v)) for n, v in zip(FIT_NAMES, z)}
+            print(" ", trial, np.round(np.asarray(pk) * 1e3, 3), flush=True)
             return r
 
         x0 = np.clip(x0, np.log(FIT_LO) + 1e-9, np.log(FIT_HI) - 1e-9)
