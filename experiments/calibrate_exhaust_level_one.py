@@ -49,9 +49,13 @@ LIFTS_FIG419 = np.array([6.0, 8.0, 10.0]) * 1e-3
 def setup():
     s = replace_settings_chamber(default_settings(), BACK_PSI)
     period = 120.0 / RPM
-    drive = ep.Drive(supply=jnp.asarray(P_ATM + SUPPLY_PSI * PSI),
-                     oil=jnp.asarray(P_ATM + SUPPLY_PSI * PSI), period=jnp.asarray(period),
-                     on_time=jnp.asarray(float(s.duty) * period), lag=jnp.asarray(4.0 * MS))
+    drive = ep.Drive(
+        supply=jnp.asarray(P_ATM + SUPPLY_PSI * PSI),
+        oil=jnp.asarray(P_ATM + SUPPLY_PSI * PSI),
+        period=jnp.asarray(period),
+        on_time=jnp.asarray(float(s.duty) * period),
+        lag=jnp.asarray(4.0 * MS),
+    )
     return s, drive
 
 
@@ -69,10 +73,20 @@ def open_loop(params, lag, s, drive):
     ts = jnp.linspace(0.0, T_END, N_SAVE)
     ctrl = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=l1.RTOL, atol=l1.ATOL, pcoeff=0.4, icoeff=0.3),
-        jump_ts=jnp.stack([lag]))
-    sol = diffrax.diffeqsolve(diffrax.ODETerm(vf), diffrax.Tsit5(), 0.0, T_END, dt0=2e-6,
-                              y0=st.u, saveat=diffrax.SaveAt(ts=ts), stepsize_controller=ctrl,
-                              max_steps=16384, throw=False)
+        jump_ts=jnp.stack([lag]),
+    )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vf),
+        diffrax.Tsit5(),
+        0.0,
+        T_END,
+        dt0=2e-6,
+        y0=st.u,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=ctrl,
+        max_steps=16384,
+        throw=False,
+    )
     y = sol.ys * l1.SCALE[None, :]
     x = y[:, l1.Y]
     f = (y[:, l1.P_P] - params.p_atm) * params.a_p
@@ -118,10 +132,15 @@ def lag_table(params, run, lags_ms=np.arange(2.5, 6.51, 0.25)):
     for target in LIFTS_FIG419:
         out.append(float(np.interp(target, pk, lags)) if np.all(np.diff(pk) > 0) else float("nan"))
     med = lambda a: float(np.median(np.asarray(a)[ok])) / MS  # noqa: E731
-    return dict(lags_ms=[float(v) for v in lags_ms], peaks_mm=[float(v) for v in pk * 1e3],
-                force_on_ms=med(d1), force_half_after_sol2_ms=med(d2),
-                inlet_open_delay_ms=med(dop), inlet_shut_delay_ms=med(dsh),
-                lag_for_6_8_10_ms=[v / MS for v in out])
+    return dict(
+        lags_ms=[float(v) for v in lags_ms],
+        peaks_mm=[float(v) for v in pk * 1e3],
+        force_on_ms=med(d1),
+        force_half_after_sol2_ms=med(d2),
+        inlet_open_delay_ms=med(dop),
+        inlet_shut_delay_ms=med(dsh),
+        lag_for_6_8_10_ms=[v / MS for v in out],
+    )
 
 
 # Fitted (log scale, bounded to plausible hardware): the inlet port valve's travel (sets
@@ -164,8 +183,14 @@ def main():
             return r
 
         x0 = np.clip(x0, np.log(FIT_LO) + 1e-9, np.log(FIT_HI) - 1e-9)
-        sol = least_squares(resid, x0, bounds=(np.log(FIT_LO), np.log(FIT_HI)),
-                            diff_step=1e-3, max_nfev=25, xtol=1e-4)
+        sol = least_squares(
+            resid,
+            x0,
+            bounds=(np.log(FIT_LO), np.log(FIT_HI)),
+            diff_step=1e-3,
+            max_nfev=25,
+            xtol=1e-4,
+        )
         best = {n: float(np.exp(v)) for n, v in zip(FIT_NAMES, sol.x)}
         params = ep.replace_params(params, **best)
         res["fit"] = best
