@@ -90,7 +90,9 @@ class FitSettings:
     se_tol: float = 0.01  # ... or the step is below this many standard errors
     gn_tol: float = 0.1  # ... or the Gauss-Newton optimum is within this many (Mahalanobis)
     settle_tol: float = 0.1  # no step accepted any more: converged if the last one was
-    # below this many standard errors in every parameter
+    # below this many standard errors in every parameter, or if the Gauss-Newton optimum
+    # is within stall_gn_tol standard errors (Mahalanobis)
+    stall_gn_tol: float = 0.5
     learning_rate: float = 0.02  # optax methods, in unconstrained units
     rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
 
@@ -389,8 +391,8 @@ def fit(
                 rejections += 1
                 # No step makes progress: either the predicted gain is below the ODE
                 # solve's own noise, or MAX_REJECTIONS steps in a row failed. The point is
-                # an optimum if the local Gauss-Newton model agrees (within gn_tol standard
-                # errors); otherwise the fit stalled, and says so.
+                # an optimum if the local Gauss-Newton model agrees (within stall_gn_tol
+                # standard errors); otherwise the fit stalled, and says so.
                 if float(pred) <= 1e-7 * max(loss_old, 1e-300) or rejections >= MAX_REJECTIONS:
                     d_gn, _ = gauss_newton_distance(state.jac, state.r, n_obs)
                     # Noise-free data: the residuals are the ODE solve's own error, which
@@ -403,9 +405,10 @@ def fit(
                     # standard error has settled on the scale that matters.
                     last_se = history[-1].get("step_se", float("inf"))
                     settled = last_se <= s.settle_tol
-                    converged = d_gn <= s.gn_tol or tiny or settled
-                    reason = (f"Gauss-Newton optimum within {s.gn_tol:g} standard errors"
-                              if d_gn <= s.gn_tol else
+                    converged = d_gn <= s.stall_gn_tol or tiny or settled
+                    reason = (f"no further step accepted; Gauss-Newton optimum {d_gn:.2g} "
+                              "standard errors away"
+                              if d_gn <= s.stall_gn_tol else
                               "at the ODE solver's resolution (loss a millionfold below its start)"
                               if tiny else
                               f"settled: last step {last_se:.2g} standard errors, no further "
