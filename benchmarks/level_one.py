@@ -160,13 +160,15 @@ def main():
         return jnp.mean((e.simulate(p, OP, adjoint=adjoint).lift - ref_lift) ** 2)
 
     fwd = jax.jit(lambda x: loss(x, None))
+    fwd_b = jax.jit(lambda x: loss(x, "forward"))
     vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
     fm = diffrax.ForwardMode()
     jac_fm = jax.jit(lambda x: (loss(x, fm), jax.jacfwd(lambda z: loss(z, fm))(x)))
     print("\n## value and gradient of a trace loss (4 parameters)\n")
     rows = []
-    for name, fn in (("forward solve", fwd), ("value+grad, reverse", vg_rev),
+    for name, fn in (("forward solve", fwd), ("forward solve (batched segment solver)", fwd_b),
+                     ("value+grad, reverse", vg_rev),
                      ("value+jacfwd, forward (batched segment solver)", jac_fwd),
                      ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm)):
         t0 = time.perf_counter()
@@ -174,11 +176,12 @@ def main():
         comp = time.perf_counter() - t0
         dt, _ = best_time(lambda fn=fn: fn(x0), reps)
         rows.append((name, dt, comp))
-    base = rows[0][1]
-    print("| call | time (ms) | ratio to forward solve | compile + first call (s) |")
-    print("|---|---|---|---|")
+    base, base_b = rows[0][1], rows[1][1]
+    print("| call | time (ms) | ratio to forward solve (diffrax) | ratio to the batched "
+          "solver's forward solve | compile + first call (s) |")
+    print("|---|---|---|---|---|")
     for name, dt, comp in rows:
-        print(f"| {name} | {dt * 1e3:.1f} | {dt / base:.2f} | {comp:.1f} |")
+        print(f"| {name} | {dt * 1e3:.1f} | {dt / base:.2f} | {dt / base_b:.2f} | {comp:.1f} |")
     _ = ATOL
 
 
