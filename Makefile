@@ -18,9 +18,16 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/epvajax demo --out out
 
-# Whole suite, slow tests included (what CI runs).
+# Whole suite, slow tests included (what CI runs). Three pytest processes, one per group of
+# test files (each prints its summary; the target fails if any group fails): one process
+# for the whole suite compiled several hundred XLA programs and once crashed inside XLA's
+# compiler late in the run (a segfault that the same tests did not reproduce on their own).
+TEST_GROUPS := "tests/test_[a-f]*.py" "tests/test_[g-l]*.py" "tests/test_[m-z]*.py"
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "slow or not slow"
+	@status=0; for group in $(TEST_GROUPS); do \
+	  echo "== pytest $$group"; \
+	  $(BIN)/python -m pytest -q -m "slow or not slow" $$group || status=1; \
+	done; exit $$status
 
 # Default developer loop: everything but the slow marker.
 test-fast: $(STAMP)
