@@ -115,19 +115,7 @@ def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
         res, rec = intake_run(p, references_mm=refs, cycles_per_step=per_step, settings=s,
                               variation=_variation(noise), seed=seed, model=est,
                               air_fraction=fr)
-        sm = res["summary"]
-        cl = rec["closed"].astype(bool)
-        err = (rec["reference"] - rec["peak"])[cl]
-        out["methods"][name] = dict(
-            switch_cycle=res["switch_cycle"], c_f1_at_switch=sm["c_f1"],
-            c_f2_at_switch=sm["c_f2"], c_f1_final=sm["c_f1_final"], c_f2_final=sm["c_f2_final"],
-            rms_error_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
-            steps=[dict(reference_mm=st["reference_mm"], cycles_to_0p5mm=st["cycles_to_0p5mm"],
-                        first_error_mm=_f(rec["reference"][st["first_cycle"] - 1]
-                                          - rec["peak"][st["first_cycle"] - 1]),
-                        max_abs_steady_error_mm=st["max_abs_steady_error_mm"],
-                        peak_three_sigma_mm=st["peak_three_sigma_mm"]) for st in sm["steps"]],
-        )
+        out["methods"][name] = _tracking_summary(res, rec)
         traces[name] = rec
         print(name, json.dumps(out["methods"][name]))
     out["wall_s"] = time.time() - t00
@@ -188,19 +176,7 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
         res, rec = intake_run(p, references_mm=[9.0, 6.0, 10.0, 7.0, 9.0],
                               cycles_per_step=per_step, settings=st, variation=var, seed=seed,
                               model=model, plant="level_one", lag_ms=lag * 1e3)
-        sm = res["summary"]
-        cl = rec["closed"].astype(bool)
-        err = (rec["reference"] - rec["peak"])[cl]
-        out["methods"][name] = dict(
-            switch_cycle=res["switch_cycle"], c_f1_at_switch=sm["c_f1"],
-            c_f2_at_switch=sm["c_f2"], c_f1_final=sm["c_f1_final"], c_f2_final=sm["c_f2_final"],
-            rms_error_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
-            steps=[dict(reference_mm=x["reference_mm"], cycles_to_0p5mm=x["cycles_to_0p5mm"],
-                        first_error_mm=_f(rec["reference"][x["first_cycle"] - 1]
-                                          - rec["peak"][x["first_cycle"] - 1]),
-                        max_abs_steady_error_mm=x["max_abs_steady_error_mm"],
-                        peak_three_sigma_mm=x["peak_three_sigma_mm"]) for x in sm["steps"]],
-        )
+        out["methods"][name] = _tracking_summary(res, rec)
         print(name, json.dumps(out["methods"][name]), flush=True)
     out["wall_s"] = time.time() - t00
     path = os.path.join(OUT, "mit_vs_gradient_tracking_level_one.json")
@@ -212,6 +188,23 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
 
 def _f(x):
     return round(float(x) * 1e3, 4)
+
+def _tracking_summary(res, rec):
+    """The per-method row of a tracking comparison: estimates, RMS error, per-step figures."""
+    sm = res["summary"]
+    cl = rec["closed"].astype(bool)
+    err = (rec["reference"] - rec["peak"])[cl]
+    return dict(
+        switch_cycle=res["switch_cycle"], c_f1_at_switch=sm["c_f1"],
+        c_f2_at_switch=sm["c_f2"], c_f1_final=sm["c_f1_final"], c_f2_final=sm["c_f2_final"],
+        rms_error_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
+        steps=[dict(reference_mm=x["reference_mm"], cycles_to_0p5mm=x["cycles_to_0p5mm"],
+                    first_error_mm=_f(rec["reference"][x["first_cycle"] - 1]
+                                      - rec["peak"][x["first_cycle"] - 1]),
+                    max_abs_steady_error_mm=x["max_abs_steady_error_mm"],
+                    peak_three_sigma_mm=x["peak_three_sigma_mm"]) for x in sm["steps"]],
+    )
+
 
 
 def _plot_tracking(traces, path):
