@@ -186,13 +186,24 @@ def fit_segments(x, f, weights=None, breaks=BREAKS):
     x = jnp.ravel(jnp.asarray(x, dtype=jnp.float64))
     f = jnp.ravel(jnp.asarray(f, dtype=jnp.float64))
     wts = jnp.ones_like(x) if weights is None else jnp.ravel(jnp.asarray(weights))
-    b1, b2 = breaks
-    basis = jnp.stack(
-        [jnp.ones_like(x), x, jnp.maximum(x - b1, 0.0), jnp.maximum(x - b2, 0.0)], axis=1
-    )
+    basis = _hinge_basis(x, breaks)
     sw = jnp.sqrt(wts)
     coef = jnp.linalg.lstsq(basis * sw[:, None], f * sw)[0]
-    c0, c1, c2, c3 = coef[0], coef[1], coef[2], coef[3]
+    return _segment_pq(coef, breaks)
+
+
+def _hinge_basis(x, breaks):
+    """Columns 1, x, (x - b1)+, (x - b2)+: a continuous three-segment line in x."""
+    b1, b2 = breaks
+    return jnp.stack(
+        [jnp.ones_like(x), x, jnp.maximum(x - b1, 0.0), jnp.maximum(x - b2, 0.0)], axis=1
+    )
+
+
+def _segment_pq(c, breaks):
+    """Per-segment slopes p and intercepts q, shape (3,), of hinge coefficients ``c``."""
+    b1, b2 = breaks
+    c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
     p = jnp.stack([c1, c1 + c2, c1 + c2 + c3])
     q = jnp.stack([c0, c0 - c2 * b1, c0 - c2 * b1 - c3 * b2])
     return p, q
@@ -214,21 +225,12 @@ def fit_segments_pressure(x, f, d, weights=None, breaks=BREAKS):
     f = jnp.ravel(jnp.asarray(f, dtype=jnp.float64))
     d = jnp.ravel(jnp.asarray(d, dtype=jnp.float64))
     wts = jnp.ones_like(x) if weights is None else jnp.ravel(jnp.asarray(weights))
-    b1, b2 = breaks
-    base = jnp.stack(
-        [jnp.ones_like(x), x, jnp.maximum(x - b1, 0.0), jnp.maximum(x - b2, 0.0)], axis=1
-    )
+    base = _hinge_basis(x, breaks)
     basis = jnp.concatenate([base, base * d[:, None]], axis=1)
     sw = jnp.sqrt(wts)
     coef = jnp.linalg.lstsq(basis * sw[:, None], f * sw)[0]
-
-    def pq(c):
-        c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
-        return (jnp.stack([c1, c1 + c2, c1 + c2 + c3]),
-                jnp.stack([c0, c0 - c2 * b1, c0 - c2 * b1 - c3 * b2]))  # fmt: skip
-
-    p, q = pq(coef[:4])
-    p1, q1 = pq(coef[4:])
+    p, q = _segment_pq(coef[:4], breaks)
+    p1, q1 = _segment_pq(coef[4:], breaks)
     return p, q, p1, q1
 
 
