@@ -56,6 +56,7 @@ from epvajax.intake import (
     identify_mit,
     intake_run,
 )
+from epvajax._io import atomic_write_text
 from epvajax.intake._plots import save_atomic
 from epvajax.level_two import level_two_params
 
@@ -121,9 +122,7 @@ def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
     out["wall_s"] = time.time() - t00
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "mit_vs_gradient_tracking.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(path + ".tmp", path)
+    atomic_write_text(path, json.dumps(out, indent=2))
     _plot_tracking(traces, os.path.join(OUT, "mit_vs_gradient_tracking.png"))
     return out
 
@@ -180,9 +179,7 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
         print(name, json.dumps(out["methods"][name]), flush=True)
     out["wall_s"] = time.time() - t00
     path = os.path.join(OUT, "mit_vs_gradient_tracking_level_one.json")
-    with open(path + ".tmp", "w") as fh:
-        json.dump(out, fh, indent=2)
-    os.replace(path + ".tmp", path)
+    atomic_write_text(path, json.dumps(out, indent=2))
     return out
 
 
@@ -292,9 +289,7 @@ def main():
     out = dict(rows=rows, wall_s=time.time() - t00)
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "mit_vs_gradient.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(path + ".tmp", path)
+    atomic_write_text(path, json.dumps(out, indent=2))
     _plot(rows, os.path.join(OUT, "mit_vs_gradient.png"))
     for r in rows:
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
