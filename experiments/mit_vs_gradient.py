@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ej
+from epvajax._io import atomic_write_text
 from epvajax.intake import (
     Command,
     CurrentShape,
@@ -56,7 +57,6 @@ from epvajax.intake import (
     identify_mit,
     intake_run,
 )
-from epvajax._io import atomic_write_text
 from epvajax.intake._plots import save_atomic
 from epvajax.level_two import level_two_params
 
