@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 import epvajax as ej
+from epvajax._io import atomic_write_text
 from epvajax.intake import (
     IntakeSettings,
     bench_air_fraction,
@@ -105,9 +106,7 @@ def main():
                wall_s=time.time() - t0)
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "ch3_intake.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(path + ".tmp", path)
+    atomic_write_text(path, json.dumps(out, indent=2))
     _plot(ident, closed, os.path.join(OUT, "ch3_fig3_8_to_3_10.png"))
     print(json.dumps({k: v for k, v in out.items() if k != "feedforward"}, indent=1))
     for r in ff:

@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 import epvajax as ej
+from epvajax._io import atomic_write_text
 from epvajax.intake import intake_run
 from epvajax.intake._plots import save_atomic
 from epvajax.intake._variation import (
@@ -203,9 +204,7 @@ def main():
         results[key] = r
         skip = ("calibration", "model_reduction", "thesis")
         print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))
-        with open(path + ".tmp", "w") as f:
-            json.dump(results, f, indent=2)
-        os.replace(path + ".tmp", path)
+        atomic_write_text(path, json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

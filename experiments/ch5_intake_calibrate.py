@@ -18,6 +18,7 @@ import os
 import time
 
 import epvajax as ej
+from epvajax._io import atomic_write_text
 from epvajax._units import PSI
 from epvajax.intake._variation import calibrate_variation
 
@@ -47,9 +48,7 @@ def main():
         print(int(rpm), json.dumps(row))
     result["wall_s"] = time.time() - t0
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    with open(OUT + ".tmp", "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(OUT + ".tmp", OUT)
+    atomic_write_text(OUT, json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

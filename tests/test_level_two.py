@@ -224,3 +224,38 @@ def test_model_reduction_recovers_level_two_parameters_from_two_lags():
     assert float(red.rms) < 1e-7
     for k, v in truth.items():
         assert float(getattr(red, k)) == pytest.approx(v, rel=1e-4), k
+
+
+def test_model_reduction_rejects_unknown_or_all_fixed_parameters():
+    from epvajax._errors import EpvaError
+    from epvajax.level_two import FIT_NAMES, reduce_level_one
+
+    p = ej.default_params("bench")
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    t = jnp.arange(10) * 40e-6
+    with pytest.raises(EpvaError, match="unknown parameter 'c_f3'"):
+        reduce_level_one(p, d, t, jnp.zeros(10), fixed=dict(c_f3=1.0))
+    with pytest.raises(EpvaError, match="unknown parameter 'lag'"):
+        reduce_level_one(p, d, t, jnp.zeros(10), init=dict(lag=1.0))
+    with pytest.raises(EpvaError, match="nothing to fit"):
+        reduce_level_one(p, d, t, jnp.zeros(10), fixed={k: 1.0 for k in FIT_NAMES})
+
+
+@pytest.mark.slow
+def test_model_reduction_holds_fixed_parameters():
+    """The delays held at their true values: the rest recovered, the held ones unchanged."""
+    from epvajax.level_two import reduce_level_one
+
+    p = ej.default_params("bench")
+    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
+    truth = dict(c_f1=80.0, c_f2=85.0, air_fraction=0.9, dt1=4.0e-3, dt2=2.5e-3, dt_off=1.0e-3)
+    p2 = level_two_params(p, d, **truth)
+    t = jnp.arange(2500) * 40e-6
+    lift = cycle_trace(p2, level_two_cycle(p2, d.lag, d.on_time), t)[0]
+    init = dict(c_f1=60.0, c_f2=60.0, air_fraction=0.8, dt_off=0.8e-3)
+    red = reduce_level_one(p, d, t, lift, init=init,
+                           fixed=dict(dt1=truth["dt1"], dt2=truth["dt2"]))
+    assert float(red.rms) < 1e-7
+    assert float(red.dt1) == truth["dt1"] and float(red.dt2) == truth["dt2"]
+    for k in ("c_f1", "c_f2", "air_fraction", "dt_off"):
+        assert float(getattr(red, k)) == pytest.approx(truth[k], rel=1e-4), k

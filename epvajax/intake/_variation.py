@@ -235,21 +235,53 @@ def reduction_start(params, t, lift, on_time):
     return dict(dt1=dt1_0, dt2=dt1_0, dt_off=max(float(pts.t_return - on_time), 0.3e-3))
 
 
-def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=REDUCTION_LAGS):
+#: Lags (times the open-loop lag) of the level-one cycles the no-hold model is reduced from
+#: (6, 9 and 9.5 mm at 5000 rpm; see level_one_model).
+NO_HOLD_LAGS = (0.8, 1.0, 1.1)
+#: The no-hold model's opening fit ends this long after each trace's first peak, s.
+OPENING_FIT_END = 0.3e-3
+
+
+def _inlet_shut_delay(tr, lag):
+    """The inlet port valve's shut (half its travel, falling) after the solenoid-2 command, s:
+    where the level-one pulse of supply air ends."""
+    iv = jnp.where(jnp.isfinite(tr.inlet_valve), tr.inlet_valve, 0.0)
+    half = 0.5 * jnp.max(iv)
+    i_open = jnp.argmax(iv > half)
+    after = (jnp.arange(iv.shape[0]) > i_open) & (iv <= half)
+    return float(tr.t[jnp.argmax(after)] - lag)
+
+
+def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=None):
     """The estimator's level-two model for the level-one plant: model reduction of nominal
     level-one cycles at the open-loop operating point.
 
-    One cycle at each lag ``lag_ms x lag_factors``, reduced together
-    (:func:`epvajax.level_two.reduce_level_one`). The default is the one cycle at the
-    open-loop lag: reduced on three lags (0.75, 1, 1.1: 6-10 mm) the model's lift against
-    the lag follows the plant's over the references, but the MIT rule then drove C_f1 to
-    ~390 N s/m, the switch came at cycle 118 and the first cycle after 9 -> 6 mm was worse
-    (4.40 against 4.73 mm; measured, docs/CONTROL.md).
+    Two cases, told apart on the nominal cycle (Sec. 3.3.1, Table 5.2's "without holding"):
+
+    - **with holding** (solenoid 1 released after the first peak: 1200 rpm): one cycle at
+      each lag ``lag_ms x lag_factors`` (default ``REDUCTION_LAGS``), the whole trace
+      reduced (:func:`epvajax.level_two.reduce_level_one`). The default is the one cycle at
+      the open-loop lag: reduced on three lags (0.75, 1, 1.1: 6-10 mm) the model's lift
+      against the lag follows the plant's over the references, but the MIT rule then drove
+      C_f1 to ~390 N s/m, the switch came at cycle 118 and the first cycle after 9 -> 6 mm
+      was worse (4.40 against 4.73 mm; measured, docs/CONTROL.md).
+    - **without holding** (solenoid 1 released before the peak: 5000 rpm, 6 ms on-time;
+      the bench preset's inlet valve opens 5.9 ms after the solenoid-1 command, its cup
+      blowing down first): the latch lets go before the peak while the chamber still holds
+      its air, and the return is held up by that air until the outlet port valve opens;
+      no level-two parameter set fits that return and the opening together (whole-trace
+      reduction, measured: dt2 6.7 ms, the pulse ending at the peak, the model's peak flat
+      at 9.5 mm beyond a 4.5 ms lag, so the exact feedforward asked 19 ms for 9 mm). So
+      the opening is reduced alone, on the cycles at ``lag_ms x NO_HOLD_LAGS`` up to
+      ``OPENING_FIT_END`` after each peak, ``dt2`` started at the inlet port valve's
+      measured shut (``dt_off`` held: it does not act on the opening); then ``c_f2`` and
+      ``dt_off`` on the whole traces with the opening part held.
 
     **Returns:** ``(model, info)``: the reduced :class:`LevelTwoParams` and a dict with the
-    reduction (``rms`` m, fitted values, the traces' peaks) and ``pulse_end_extra`` (s): the
-    reduced ``dt2`` minus the delay the current detector sees on the level-one coil (the
-    port valve and the chamber's expansion lag the solenoid-2 armature).
+    reduction (``rms`` m over the whole traces, fitted values, the traces' peaks, ``hold``)
+    and ``pulse_end_extra`` (s): the reduced ``dt2`` minus the delay the current detector
+    sees on the level-one coil (the port valve and the chamber's expansion lag the
+    solenoid-2 armature).
     """
     import jax
 
@@ -261,26 +293,43 @@ def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=
     d = OperatingPoint(supply_psi, period_ms, duty, lag_ms, oil_psi=oil_psi).drive()
     n = int(round(period_ms * MS / BENCH_DT))
     sim = jax.jit(simulate_cycle, static_argnums=3)
-    lags = [float(d.lag) * f for f in lag_factors]
-    lifts, peaks, tr0 = [], [], None
-    for lag in lags:
+
+    def trace(lag):
         dk = eqx.tree_at(lambda q: q.lag, d, jnp.float64(lag))
-        tr, _ = sim(params, dk, rest_state(params, dk), n)
-        if tr0 is None or abs(lag - float(d.lag)) < 1e-12:
-            tr0 = tr
-        lifts.append(tr.lift)
-        peaks.append(float(jnp.nanmax(tr.lift)))
+        return sim(params, dk, rest_state(params, dk), n)[0]
+
+    tr0 = trace(float(d.lag))
     t = jnp.where(jnp.isfinite(tr0.lift), tr0.t, 0.0)
+    t_peak = float(t[jnp.nanargmax(tr0.lift)])
+    hold = float(d.on_time) > t_peak
+    if lag_factors is None:
+        lag_factors = REDUCTION_LAGS if hold else NO_HOLD_LAGS
+    lags = [float(d.lag) * f for f in lag_factors]
+    trs = [tr0 if abs(lag - float(d.lag)) < 1e-12 else trace(lag) for lag in lags]
+    lifts = jnp.stack([tr.lift for tr in trs])
+    peaks = [float(jnp.nanmax(tr.lift)) for tr in trs]
     init = reduction_start(params, t, tr0.lift, d.on_time)
-    red = reduce_level_one(params, d, t, jnp.stack(lifts), lags=jnp.asarray(lags), init=init)
+    lags_a = jnp.asarray(lags)
+    if hold:
+        red = reduce_level_one(params, d, t, lifts, lags=lags_a, init=init)
+    else:
+        ends = jnp.asarray([float(t[jnp.nanargmax(tr.lift)]) for tr in trs]) + OPENING_FIT_END
+        opening = jnp.where(t[None, :] <= ends[:, None], lifts, jnp.nan)
+        init["dt2"] = _inlet_shut_delay(tr0, float(d.lag))
+        ro = reduce_level_one(params, d, t, opening, lags=lags_a, init=init,
+                              fixed=dict(dt_off=init["dt_off"]))
+        held = {k: getattr(ro, k) for k in ("c_f1", "air_fraction", "dt1", "dt2")}
+        red = reduce_level_one(params, d, t, lifts, lags=lags_a,
+                               init=dict(dt_off=init["dt_off"], c_f2=params.c_f2), fixed=held)
     d2, _ = solenoid_delay(t, tr0.sol2_current, d.lag)
     info = dict(
         rms=float(red.rms), c_f1=float(red.c_f1), c_f2=float(red.c_f2),
         air_fraction=float(red.air_fraction), dt1=float(red.dt1), dt2=float(red.dt2),
-        dt_off=float(red.dt_off), current_dt2=float(d2),
-        pulse_end_extra=float(red.dt2 - d2), peak=float(jnp.nanmax(tr0.lift)),
-        lags=lags, peaks=peaks,
+        dt_off=float(red.dt_off), current_dt2=float(d2), pulse_end_extra=float(red.dt2 - d2),
+        peak=float(jnp.nanmax(tr0.lift)), lags=lags, peaks=peaks, hold=hold,
     )
+    if not hold:
+        info["opening_rms"] = float(ro.rms)
     return red.params(params, d), info
 
 

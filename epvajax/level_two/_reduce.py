@@ -4,7 +4,8 @@ The two models share mass, spring, areas, oil and damper geometry (taken from on
 :class:`epvajax.Params`); the level-two model's own parameters are fitted to the
 level-one (or a measured) lift by least squares on the closed-form trace:
 ``c_f1``, ``c_f2``, ``air_fraction`` (the effective share of the supply pressure over the
-pulse) and the delays ``dt1``, ``dt2``, ``dt_off``. Levenberg-Marquardt (optimistix) on
+pulse) and the delays ``dt1``, ``dt2``, ``dt_off`` (any of them can be held, ``fixed``).
+Levenberg-Marquardt (optimistix) on
 forward-mode sensitivities, in an unconstrained space (logs for the positive parameters).
 
 One trace fixes the model at one operating point; several traces at different lags (``lift``
@@ -20,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from .._errors import EpvaError
 from ._model import DEFAULT_DT_OFF, cycle_trace, level_two_cycle, level_two_params
 
 FIT_NAMES = ("c_f1", "c_f2", "air_fraction", "dt1", "dt2", "dt_off")
@@ -47,25 +49,29 @@ class Reduction(eqx.Module):
         )
 
 
-def _unpack(x):
-    return dict(
-        c_f1=jnp.exp(x[0]),
-        c_f2=jnp.exp(x[1]),
-        air_fraction=jnp.exp(x[2]),
-        dt1=x[3] * _MS,
-        dt2=x[4] * _MS,
-        dt_off=x[5] * _MS,
-    )
+_LOG = ("c_f1", "c_f2", "air_fraction")  # fitted in logs (positive); the delays in ms
+
+
+def _to_x(name, value):
+    v = jnp.asarray(value, dtype=jnp.float64)
+    return jnp.log(v) if name in _LOG else v / _MS
+
+
+def _from_x(name, x):
+    return jnp.exp(x) if name in _LOG else x * _MS
 
 
 @eqx.filter_jit
-def reduce_level_one(params, drive, t, lift, *, lags=None, init=None, max_steps: int = 200):
+def reduce_level_one(params, drive, t, lift, *, lags=None, init=None, fixed=None,
+                     max_steps: int = 200):
     """Fit the level-two parameters to one cycle's lift trace, or to several (model reduction).
 
     **Arguments:** level-one `params`, the `drive` the trace was made with, sample times
     `t` (s, from the solenoid-1 command) and `lift` (m, NaN samples ignored): one trace
     ``(n,)``, or ``(K, n)`` traces made with the solenoid lags `lags` ``(K,)`` (s; the rest of
-    the drive as `drive`); `init` a dict of starting values (SI) for any of ``FIT_NAMES``.
+    the drive as `drive`); `init` a dict of starting values (SI) for any of ``FIT_NAMES``;
+    `fixed` a dict of values (SI) for any of ``FIT_NAMES`` that are held, not fitted (e.g.
+    the delays measured from the traces; its keys are static under jit).
 
     **Returns:** a :class:`Reduction` (``rms`` over all traces, ``peak_error`` the largest
     in magnitude).
@@ -80,14 +86,20 @@ def reduce_level_one(params, drive, t, lift, *, lags=None, init=None, max_steps:
     )
     if init:
         start.update(init)
-    x0 = jnp.stack([
-        jnp.log(jnp.asarray(start["c_f1"], dtype=jnp.float64)),
-        jnp.log(jnp.asarray(start["c_f2"], dtype=jnp.float64)),
-        jnp.log(jnp.asarray(start["air_fraction"], dtype=jnp.float64)),
-        jnp.asarray(start["dt1"], dtype=jnp.float64) / _MS,
-        jnp.asarray(start["dt2"], dtype=jnp.float64) / _MS,
-        jnp.asarray(start["dt_off"], dtype=jnp.float64) / _MS,
-    ])
+    fixed = dict(fixed or {})
+    for k in list(start) + list(fixed):
+        if k not in FIT_NAMES:
+            raise EpvaError(f"reduce_level_one: unknown parameter {k!r} (one of {FIT_NAMES})")
+    free = tuple(k for k in FIT_NAMES if k not in fixed)
+    if not free:
+        raise EpvaError("reduce_level_one: every parameter is fixed, nothing to fit")
+    x0 = jnp.stack([_to_x(k, start[k]) for k in free])
+
+    def _unpack(x):
+        v = {k: jnp.asarray(fixed[k], dtype=jnp.float64) for k in fixed}
+        v.update({k: _from_x(k, x[i]) for i, k in enumerate(free)})
+        return v
+
     valid = jnp.isfinite(lift2)
     y_obs = jnp.where(valid, lift2, 0.0)
 
