@@ -10,6 +10,10 @@ Each cycle, from the solenoid-1 command (t = 0), at every 40 us sample:
 5. solenoid 2 is commanded at the first sample where that peak reaches the reference
    plus the PI trim (or at ``lag_max``), so the pulse ends ``dt2`` later.
 
+With the level-one plant the controller's model (pulse, damping, stiffness) is identified
+from the plant's open-loop lift response (:func:`identify_level_one`), and the PDC takes a
+valve still creeping at its horizon to end where it is then (:func:`pdc_creep`).
+
 Between cycles a PI on the measured peak (the maximum of the estimate over the window)
 trims the reference: ``trim = kp e_n + ki sum e``, clamped to +-``trim_max`` with
 conditional integration (no wind-up).
@@ -32,7 +36,7 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import Drive
-from .._units import MS, P_ATM, PSI, rpm_to_period_s
+from .._units import MM, MS, P_ATM, PSI, rpm_to_period_s
 from ..level_two import LevelTwoParams, level_two_params
 from . import _plant_l1 as l1
 from ._cylinder import (
@@ -65,6 +69,9 @@ PLANTS = ("level_two", "level_one")
 PREDICTORS = ("sampled", "closed_form")
 FIT_PRESSURE_AFFINE = True  # F_b fit coefficients affine in the cycle's pressure
 PDC_HORIZON = 10e-3  # s: a valve still rising this long after the pulse "never stops"
+# level-one plant: its identified model is overdamped and peaks up to ~12 ms after the
+# pulse (the level-one valve peaks 11-15 ms after solenoid 1); 40 ms is past any peak
+PDC_HORIZON_L1 = 40e-3  # s
 
 
 class ExhaustConfig(eqx.Module):
@@ -178,7 +185,9 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         else:
             xq, vq = xs, vs
         if cfg.closed:
-            if cfg.predictor == "sampled":
+            if cfg.predictor == "sampled" and level_one:
+                xpk = pdc_creep(tr, model, xq, vq, cfg.n_pdc)
+            elif cfg.predictor == "sampled":
                 xpk = pdc_sampled(tr, model, xq, vq, cfg.n_pdc)
             else:
                 xpk, _ = pdc(model, xq, vq)
@@ -358,9 +367,10 @@ def make_config(
     (the chapter-2 model with the back pressure, :mod:`._plant_l1`). ``actuator``: the
     controller's level-two model of the actuator; by default the level-two plant's own
     parameters, and for the level-one plant the model reduction of its open-loop response
-    (:func:`level_one_actuator`). ``predictor``: ``"sampled"`` (ICP and PDC by the exact
-    per-segment one-sample transitions, :func:`._piecewise.icp_sampled`, ~1 us) or
-    ``"closed_form"`` (:func:`._piecewise.icp` and :func:`._piecewise.pdc`).
+    (:func:`level_one_actuator` for dt1 and the starting pulse, then
+    :func:`identify_level_one` on the lift response). ``predictor``: ``"sampled"`` (ICP and
+    PDC by the exact per-segment one-sample transitions, :func:`._piecewise.icp_sampled`,
+    ~1 us) or ``"closed_form"`` (:func:`._piecewise.icp` and :func:`._piecewise.pdc`).
 
     When ``model`` is None and ``fit`` is true, the segment model (Fig 4.18) is fitted from
     20 open-loop cycles of the same plant (:func:`fit_model`); ``p_fit`` is the gauge back
@@ -432,19 +442,23 @@ def make_config(
         full_cycle=full_cycle, scale_pressure=scale_pressure,
         n_dt1=int(np.ceil(float(p2.dt1) / dt - 1e-9)),
         n_dt2=int(round(float(p2.dt2) / dt)),
-        n_pdc=int(round(PDC_HORIZON / dt)),
+        n_pdc=int(round((PDC_HORIZON_L1 if plant == "level_one" else PDC_HORIZON) / dt)),
     )  # fmt: skip
     if fit and not np.any(np.asarray(model.q)):
         fitted, p_mean, sens = fit_model(cfg)
         cfg = eqx.tree_at(lambda c: (c.model, c.p_fit, c.sens), cfg, (fitted, p_mean, sens))
         cfg = eqx.tree_at(lambda c: c.observers, cfg, _observers(cfg.model, s))
+        if plant == "level_one" and actuator is None:
+            cfg = identify_level_one(cfg)
     return cfg
 
 
 def level_one_actuator(params, drive: Drive, settings: ExhaustSettings, lift=9.0e-3,
                        back_psi=60.0):  # fmt: skip
-    """The controller's level-two model of the level-one actuator: its air pulse as the
-    equivalent rectangular pulse (f_air over [dt1, lag + dt2)).
+    """The starting point of the controller's level-two model of the level-one actuator:
+    its air pulse as the equivalent rectangular pulse (f_air over [dt1, lag + dt2)). It
+    gives the controller's dt1 and the longest dt2 (which sizes the window);
+    :func:`identify_level_one` then fits the model to the lift response.
 
     Open-loop level-one cycles on the chamber at ``back_psi``, solenoid 2 at lags 2-9 ms
     (0.25 ms apart); at the lag whose peak is nearest ``lift`` (the middle of the range
@@ -465,7 +479,7 @@ def level_one_actuator(params, drive: Drive, settings: ExhaustSettings, lift=9.0
                       oil_psi=float((drive.oil - P_ATM) / PSI))  # fmt: skip
     m0 = (params.p_atm + back_psi * PSI) * s.chamber_volume / (params.gas_r * s.chamber_temp)
     lags = jnp.arange(2.0, 9.0 + 1e-9, 0.25) * MS
-    peaks, f_all = _open_loop_batch(cfg, lags, m0)
+    peaks, f_all, _, _ = _open_loop_batch(cfg, lags, m0, jnp.zeros(()))
     i = int(np.argmin(np.abs(np.asarray(peaks) - lift)))
     lag = float(lags[i])
     f = np.asarray(f_all[i])
@@ -489,15 +503,227 @@ def level_one_actuator(params, drive: Drive, settings: ExhaustSettings, lift=9.0
 
 
 @eqx.filter_jit
-def _open_loop_batch(cfg, lags, m0):
-    """Open-loop single cycles at each of ``lags``: (true peaks, air-force traces)."""
+def _open_loop_batch(cfg, lags, m0, draw):
+    """Open-loop single cycles at each of ``lags`` (noise-free, back-pressure draw ``draw``,
+    chamber gas mass ``m0`` before the draw): (true peaks, air-force, lift and velocity
+    traces over the window), each with a leading lags axis."""
 
     def one(lag):
-        out = run_with_draws(cfg, jnp.zeros(1), jnp.zeros(1), jnp.zeros((1, cfg.n_window)),
-                             lag[None], m0)  # fmt: skip
-        return out.peak[0], out.traces["window"]["f_air"][0]
+        out = run_with_draws(cfg, jnp.zeros(1), jnp.reshape(draw, (1,)),
+                             jnp.zeros((1, cfg.n_window)), lag[None], m0)  # fmt: skip
+        w = out.traces["window"]
+        return out.peak[0], w["f_air"][0], w["x"][0], w["v"][0]
 
     return jax.vmap(one)(lags)
+
+
+# Identification of the controller's model of the level-one actuator (identify_level_one)
+IDENT_STEP_MS = 0.24  # ms between the open-loop lags (~0.65 mm of peak lift per step)
+IDENT_SPAN_MS = 3.0  # ms of lags after dt1: peaks ~6 to ~14 mm on the exhaust preset
+IDENT_LIFT_MAX = 13.5e-3  # m: the working range 6-11 mm plus the PI trim's 2 mm and margin
+IDENT_DT2_MIN = 1.0e-3  # s: shortest dt2 tried (the inlet port valve shuts ~1.5 ms after
+# solenoid 2); the longest is the equivalent rectangle's, which sized the window
+IDENT_REL_P = (-0.15, 0.0, 0.15)  # back pressures (relative to the fit's mean) identified
+# at: about +-2 sigma of the EVO pressure (+-9 psi) and the chamber's 14.5 psi range
+IDENT_W_ICP = 0.3  # weight of the ICP's state error against the peak error (both in mm)
+
+
+def pdc_creep(tr, model: SegmentModel, x0, v0, n_pdc: int):
+    """The sampled PDC (:func:`._piecewise.pdc_sampled`) for a damping-dominated model:
+    a valve that has not stopped within ``n_pdc`` samples is taken to creep to where it is
+    then (with the velocity still positive the lift is rising, so that is its highest point;
+    in a segment of positive stiffness it is the equilibrium the overdamped valve tends to)
+    instead of +inf ("never stops", which would fire solenoid 2 at once). The level-one
+    model creeps: its identified damping and stiffness give c/K of ~15-40 ms
+    (:func:`identify_level_one`)."""
+    xp = pdc_sampled(tr, model, x0, v0, n_pdc)
+
+    def creep():
+        def body(_, xv):
+            x, v = xv
+            j = model.index(x)
+            ph, g = tr.phi_off[j], tr.gam_off[j]
+            return (ph[..., 0, 0] * x + ph[..., 0, 1] * v + g[..., 0],
+                    ph[..., 1, 0] * x + ph[..., 1, 1] * v + g[..., 1])  # fmt: skip
+
+        x0b, v0b = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
+        return jax.lax.fori_loop(0, n_pdc, body, (x0b, v0b))[0]
+
+    never = ~jnp.isfinite(xp)
+    x_end = jax.lax.cond(jnp.any(never), creep, lambda: jnp.broadcast_to(xp, jnp.shape(xp)))
+    return jnp.where(never, x_end, xp)
+
+
+def _ident_predict(model: SegmentModel, s: ExhaustSettings, y, dt1, ks, n2, n_pdc):
+    """What the loop computes at samples ``ks`` of a cycle whose measured lift is ``y``
+    (noise-free, solenoid 2 not yet commanded): the Kalman estimate (as in :func:`_cycle`:
+    from rest at dt1, the input force of the estimate's segment with the pulse on), the ICP
+    over n2 samples, then the PDC. Returns (predicted peaks, ICP lifts) at ``ks``."""
+    obs = _observers(model, s)
+    dt = s.dt
+
+    def step(xh, k):
+        j = model.index(xh[0])
+        _, q_j, _ = model.by_index(j)
+        pulse = (k + 0.5) * dt >= dt1
+        u = jnp.where(pulse, model.f_air, 0.0) + model.f_oil - model.k_p * model.delta_p - q_j
+        xn = observer_step(_select_observer(obs, j), xh, u, y[k])
+        xn = jnp.where((k + 1) * dt >= dt1 - _EPS_T, xn, jnp.zeros(2))
+        return xn, xh
+
+    _, xh = jax.lax.scan(step, jnp.zeros(2), jnp.arange(y.shape[0]))
+    tr = transitions(model, dt)
+    xq, vq = icp_sampled(tr, model, xh[ks, 0], xh[ks, 1], n2)
+    return pdc_creep(tr, model, xq, vq, n_pdc), xq
+
+
+_ident_predict_jit = jax.jit(_ident_predict, static_argnums=(6,))
+
+
+def _lm(res, z0, lo, hi, iters=40):
+    """Levenberg-Marquardt with a forward-difference Jacobian on box-bounded ``z``."""
+    z = np.asarray(z0, float)
+    r = res(z)
+    cost = float(r @ r)
+    lam = 1e-2
+    for _ in range(iters):
+        jac = np.stack([(res(z + 1e-5 * np.eye(z.size)[i]) - r) / 1e-5 for i in range(z.size)], 1)
+        a = jac.T @ jac
+        g = jac.T @ r
+        while True:
+            dz = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
+            z_new = np.clip(z + dz, lo, hi)
+            r_new = res(z_new)
+            c_new = float(r_new @ r_new)
+            if c_new < cost:
+                z, r, cost, lam = z_new, r_new, c_new, lam / 3.0
+                break
+            lam *= 4.0
+            if lam > 1e8:
+                return z, cost
+        if np.max(np.abs(dz)) < 1e-6:
+            break
+    return z, cost
+
+
+def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
+    """Identify the controller's level-two model of the level-one actuator from the
+    plant's open-loop lift response (issue 5).
+
+    The equivalent rectangular pulse of :func:`level_one_actuator` (the air force's
+    half-width) mis-predicts the level-one lift: after the inlet shuts the trapped air keeps
+    pushing (a tail of ~45 % of the pulse force, decaying as the piston moves) and the valve
+    creeps to its peak 11-15 ms after solenoid 1, quasi-statically (damping-dominated)
+    against a back pressure that falls with the lift (the fitted F_b slope is -57 to
+    -68 kN/m below 8 mm, stronger than the spring). With the rectangle the model's peak
+    from rest was ~21 mm at every lag (level-one: 6 to 13 mm) and the loop fired at dt1.
+
+    Here, with the back-pressure fit of ``cfg.model`` fixed, five parameters are least
+    squares (Levenberg-Marquardt, :func:`_lm`): ``f_air``; ``f_oil`` (the oil force plus the
+    trapped-air tail that stays after the pulse); the damping ``c_f``; the stiffness ``K_p``
+    (the spring plus the air forces' decrease with lift; the preload force ``K_p delta_p``
+    is kept, ``delta_p`` rescaled); and a gain ``g`` on the F_b fit's pressure sensitivity
+    ``cfg.sens`` (with the lumped stiffness the fit's own sensitivity moved the predicted
+    peak about twice as much as the plant's peak moves with the pressure). The mass stays
+    the valve's. The residual is what the loop computes against the plant: at each
+    open-loop solenoid-2 command, the Kalman estimate (the model's own observer, redesigned
+    with each trial, fed the noise-free lift), the ICP over dt2 and the PDC, minus that
+    cycle's true peak; plus ``IDENT_W_ICP`` x the ICP's lift minus the true lift dt2 later.
+    (Fitted on the true states instead, the model predicted well from them, but its
+    observer's velocity lagged the plant's by up to 45 % early in the rise and the loop
+    fired late.) The cycles: lags ``dt1`` to ``dt1 + IDENT_SPAN_MS`` every
+    ``IDENT_STEP_MS``, at the back pressures ``IDENT_REL_P`` relative to the fitting
+    cycles' mean, the model's F_b fit scaled to each as the loop scales it (by the pressure
+    before opening), those peaking at or below ``IDENT_LIFT_MAX``. dt2 is chosen on the
+    40 us grid between ``IDENT_DT2_MIN`` and the rectangle's dt2 (0.4 ms steps, then 80 us
+    steps around the best).
+
+    Returns the configuration with the identified ``p2``, model, observers and ``n_dt2``.
+    """
+    s, params, p2 = cfg.settings, cfg.params, cfg.p2
+    dt = float(s.dt)
+    ol = ExhaustConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
+                          "closed": False, "use_icp": False, "source": "true",
+                          "scale_pressure": False, "full_cycle": True})  # fmt: skip
+    n1 = int(np.ceil(float(p2.dt1) / dt - 1e-9))
+    k_step = int(round(IDENT_STEP_MS * MS / dt))
+    ks = n1 + k_step * np.arange(int(round(IDENT_SPAN_MS / IDENT_STEP_MS)) + 1)
+    lags = jnp.asarray(ks * dt)
+    groups = []  # per back pressure: (relative pressure, measured lift, peaks, lifts, rows)
+    for rel in IDENT_REL_P:
+        p_open = cfg.p_fit * (1.0 + rel)  # gauge Pa before opening
+        if cfg.kind == "blowdown":  # the EVO pressure (gauge) is the draw
+            draw, m0 = p_open, jnp.zeros(())
+        else:  # the chamber opens at p_open (no draw)
+            draw = jnp.zeros(())
+            m0 = (params.p_atm + p_open) * s.chamber_volume / (params.gas_r * s.chamber_temp)
+        peaks, _, xs, vs = _open_loop_batch(ol, lags, m0, draw)
+        peaks, xs, vs = np.asarray(peaks), np.asarray(xs), np.asarray(vs)
+        use = np.isfinite(peaks) & (peaks <= IDENT_LIFT_MAX)
+        if use.sum() < 4:
+            raise EpvaError("level-one identification: fewer than 4 open-loop cycles peak "
+                            f"below {IDENT_LIFT_MAX * 1e3:g} mm")  # fmt: skip
+        rows = np.nonzero(use)[0]
+        # the model is scaled by the pressure before opening, as the loop reads it (t = 0:
+        # in the cylinder, before EVO, the gas is compressed above the EVO pressure)
+        gas = _noise_free_gas(cfg, draw)
+        m_b = gas.m0 if cfg.kind == "blowdown" else m0
+        p_b = gas_state(cfg.kind, m_b, jnp.zeros(()), gas, params, s)[0] - params.p_atm
+        rel = float(p_b / cfg.p_fit - 1.0)
+        # before its solenoid-2 command every cycle of a pressure is the same: the lift of
+        # the latest-fired one is the measurement the estimator sees at all the lags
+        groups.append((rel, xs[-1], peaks[rows], xs, rows))
+    scale = np.array([100.0, 100.0, 100.0, 1e4, 1.0])  # N, N, N s/m, N/m, -
+    lo = np.array([0.0, -2000.0, 1.0, 0.0, 0.0]) / scale
+    hi = np.array([3000.0, 3000.0, 5000.0, 3e5, 2.0]) / scale
+    preload = float(p2.k_p * p2.delta_p)
+
+    def model_of(th, rel=0.0):
+        f_air, f_oil, c_f, k_p, g = th
+        m = eqx.tree_at(lambda m: (m.f_air, m.f_oil, m.c_f, m.k_p, m.delta_p), cfg.model,
+                        tuple(jnp.asarray(v) for v in (f_air, f_oil, c_f, k_p,
+                                                       preload / k_p)))  # fmt: skip
+        # as the loop scales the back-pressure fit to the cycle's pressure (_cycle)
+        return eqx.tree_at(lambda m: (m.p, m.q), m, (m.p + rel * g * cfg.sens[0],
+                                                      m.q + rel * g * cfg.sens[1]))  # fmt: skip
+
+    n_pdc = int(round(PDC_HORIZON_L1 / dt))
+    n2_lo, n2_hi = int(round(IDENT_DT2_MIN / dt)), int(round(float(p2.dt2) / dt))
+
+    def fit(n2, z0):
+        def res(z):
+            out = []
+            for rel, y, pk, xs, rows in groups:
+                x_true = xs[rows, np.minimum(ks[rows] + n2, xs.shape[1] - 1)]
+                xp, xq = _ident_predict_jit(model_of(z * scale, rel), s, y, p2.dt1,
+                                            ks[rows], n2, n_pdc)  # fmt: skip
+                xp = np.where(np.isfinite(xp), np.asarray(xp), 2.0 * IDENT_LIFT_MAX)
+                out += [xp - pk, IDENT_W_ICP * (np.asarray(xq) - x_true)]
+            return np.concatenate(out) / MM
+
+        return _lm(res, np.clip(z0, lo, hi), lo, hi)
+
+    z0 = np.array([float(p2.f_air), float(p2.f_oil) + 150.0, 300.0, 1e4, 1.0]) / scale
+    best = None
+    # dt2: a coarse grid (0.4 ms), then the 40 us grid around its best
+    for n2 in range(n2_lo, n2_hi + 1, 10):
+        z, cost = fit(n2, z0)
+        if best is None or cost < best[0]:
+            best = (cost, n2, z)
+    for n2 in range(max(n2_lo, best[1] - 8), min(n2_hi, best[1] + 8) + 1, 2):
+        if n2 != best[1]:
+            z, cost = fit(n2, best[2])
+            if cost < best[0]:
+                best = (cost, n2, z)
+    best = (best[0], best[1], best[2] * scale)
+    _, n2, th = best
+    f_air, f_oil, c_f, k_p, g = (jnp.asarray(v) for v in th)
+    p2n = eqx.tree_at(lambda m: (m.f_air, m.f_oil, m.c_f1, m.k_p, m.delta_p, m.dt2), p2,
+                      (f_air, f_oil, c_f, k_p, preload / k_p, jnp.asarray(n2 * dt)))  # fmt: skip
+    model = model_of(th)
+    return ExhaustConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
+                            "p2": p2n, "model": model, "observers": _observers(model, s),
+                            "sens": g * cfg.sens, "n_dt2": n2})  # fmt: skip
 
 
 def replace_settings_chamber(settings: ExhaustSettings, back_psi):

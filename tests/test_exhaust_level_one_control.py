@@ -1,0 +1,72 @@
+"""The exhaust closed loop on the level-one plant (issue 5): the creeping PDC, the
+Levenberg-Marquardt of the identification, and the loop tracking a step."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from epvajax.exhaust import SegmentModel, control_exhaust
+from epvajax.exhaust._control import _lm, pdc_creep
+from epvajax.exhaust._piecewise import pdc_sampled, transitions
+
+
+def _overdamped():
+    # one segment (breaks beyond reach), c/K = 30 ms: an overdamped valve creeping up to
+    # its equilibrium x_eq = (f_oil - K_p delta_p - q) / (K_p + p) = 5 mm
+    return SegmentModel(
+        mass=jnp.asarray(0.1), c_f=jnp.asarray(300.0), k_p=jnp.asarray(10000.0),
+        delta_p=jnp.asarray(0.0), f_air=jnp.asarray(300.0), f_oil=jnp.asarray(50.0),
+        p=jnp.zeros(3), q=jnp.zeros(3), breaks=jnp.array([1.0, 2.0]),
+    )  # fmt: skip
+
+
+def test_creeping_pdc_is_the_lift_at_the_horizon_not_inf():
+    m = _overdamped()
+    tr = transitions(m, 40e-6)
+    x0, v0 = jnp.array([1e-3, 4.9e-3]), jnp.array([0.01, 0.001])
+    assert np.all(np.isinf(np.asarray(pdc_sampled(tr, m, x0, v0, 1000))))  # never stops
+    xp = np.asarray(pdc_creep(tr, m, x0, v0, 1000))
+    # 40 ms of creep: below the 5 mm equilibrium, approached as exp(-t K / c)
+    assert np.all(xp < 5e-3) and np.all(xp > x0)
+    assert abs(xp[1] - 5e-3) < 0.05e-3 and 3.5e-3 < xp[0] < 4.5e-3
+    # a valve that stops inside the horizon: the sampled PDC's peak unchanged
+    fast = SegmentModel(**{**{f: getattr(m, f) for f in m.__dataclass_fields__},
+                           "c_f": jnp.asarray(20.0)})  # fmt: skip
+    trf = transitions(fast, 40e-6)
+    assert np.allclose(np.asarray(pdc_creep(trf, fast, x0, v0 + 1.0, 1000)),
+                       np.asarray(pdc_sampled(trf, fast, x0, v0 + 1.0, 1000)))  # fmt: skip
+
+
+def test_levenberg_marquardt_recovers_a_bounded_fit():
+    t = np.linspace(0.0, 1.0, 30)
+    y = 2.0 * np.exp(-1.5 * t) + 0.3
+
+    def res(z):
+        return z[0] * np.exp(-z[1] * t) + z[2] - y
+
+    z, cost = _lm(res, np.array([1.0, 0.5, 0.0]), np.array([0.0, 0.0, -1.0]), np.full(3, 5.0))
+    assert cost < 1e-16 and np.allclose(z, [2.0, 1.5, 0.3], atol=1e-6)
+    # a bound that excludes the optimum is respected
+    zb, _ = _lm(res, np.array([1.0, 0.5, 0.0]), np.zeros(3), np.array([5.0, 5.0, 0.1]))
+    assert zb[2] <= 0.1 + 1e-12
+
+
+@pytest.mark.slow
+def test_level_one_closed_loop_tracks_a_step():
+    """Blowdown back pressure, 0.1 mm sensor noise, 600 rpm, 120 psi: a step 11 -> 6 mm.
+    With the equivalent rectangular pulse the loop fired at dt1 and stayed at ~6 mm
+    (errors -5 mm at 11 mm); the identified model predicts the peak within ~0.5 mm."""
+    res, out = control_exhaust(reference_mm=[11.0, 6.0], cycles_per_step=3, plant="level_one",
+                               seed=0)  # fmt: skip
+    summ = res["summary"]
+    assert summ["solver_failures"] == 0
+    # every cycle fired by the prediction, later for the higher reference
+    assert summ["fired_by_prediction"] == 6
+    lag = np.asarray(out.lag)
+    assert np.min(lag[:3]) > np.max(lag[3:])
+    err = np.array([c["error_mm"] for c in res["cycles"]])
+    assert np.max(np.abs(err)) < TOL_MM, err
+    assert res["kalman"]["max_abs_error_mm"] < 0.4
+
+
+TOL_MM = 1.0  # see the measured figures in the report / docs (issue 5, level-one)
