@@ -135,6 +135,28 @@ def test_feedforward_exact_inverts_the_model(setup):
     assert float(rt) == pytest.approx(float(cyc.return_time), abs=2e-5)  # v_return ~ 0
 
 
+def test_feedforward_exact_stays_on_the_rising_branch(setup):
+    """An under-damped model's peak after a pulse falls again for pulses past the rise time;
+    the inverse must come from the rising branch, and an unreachable lift gives the rise
+    time (the largest peak), not the search's upper end."""
+    from epvajax.intake._feedforward import MAX_PULSE, rise_time
+
+    _, _, _, p2 = setup
+    c = 30.0  # N s/m: damping ratio ~0.3 on the bench preset's mass and spring
+    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(c))
+    t_rise = float(rise_time(q, c))
+    assert t_rise < MAX_PULSE / 2  # the bisection's first midpoint is past the rise
+    peak = jax.jit(lambda w: peak_after_pulse(q, w)[0])
+    y_top = float(peak(t_rise))
+    assert float(peak(MAX_PULSE / 2)) < y_top
+    ff = jax.jit(delta1_exact)
+    for frac in (0.5, 0.9, 0.99):
+        w = float(ff(q, c, frac * y_top))
+        assert w < t_rise
+        assert float(peak(w)) == pytest.approx(frac * y_top, abs=1e-9)
+    assert float(ff(q, c, 1.2 * y_top)) == pytest.approx(t_rise, rel=1e-12)
+
+
 def test_first_order_forms(setup):
     _, _, _, p2 = setup
     sigma = float(dominant_rate(p2.mass, 80.0, p2.k_p))

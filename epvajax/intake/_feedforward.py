@@ -45,21 +45,37 @@ def delta1_first_order(p2: LevelTwoParams, c_f1, y_des):
     return 2.0 / sigma * jnp.log(a / (a - y))
 
 
+def rise_time(p2: LevelTwoParams, c_f1):
+    """Time (s) from the pulse start to the valve's first velocity zero under the pulse force,
+    ``pi / omega_d`` (under-damped; ``inf`` when critically or over-damped): the longest pulse
+    over which the peak lift still rises with the width."""
+    sigma = c_f1 / (2.0 * p2.mass)
+    d = p2.k_p / p2.mass - sigma * sigma
+    return jnp.where(d > 0, jnp.pi / jnp.sqrt(jnp.where(d > 0, d, 1.0)), jnp.inf)
+
+
 def delta1_exact(p2: LevelTwoParams, c_f1, y_des):
     """Pulse width (s) whose level-two peak lift (pulse plus coast) equals ``y_des`` (m).
 
-    Bisection on (0, MAX_PULSE]: the peak rises monotonically with the width there.
+    Bisection on (0, MAX_PULSE] of the peak after a pulse of width ``min(w, rise_time)``:
+    up to the rise time the peak rises monotonically with the width; a longer pulse of an
+    under-damped model ends with the valve already falling and its coast "peak" is lower
+    (measured: with C_f1 = 38.6 N s/m at 5000 rpm the bisection's first midpoint, 10 ms,
+    gave 8.1 mm for a model that reaches 11.1 mm, and the search ended at 20 ms for 9 mm).
+    Held at the rise time, the search returns the rise time for a lift the model cannot
+    reach (its largest peak) and is unchanged for any pulse within it.
     """
     q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.asarray(c_f1, dtype=jnp.float64))
+    t_rise = rise_time(q, q.c_f1)
 
     def body(_, b):
         lo, hi = b
         mid = 0.5 * (lo + hi)
-        low = peak_after_pulse(q, mid)[0] < y_des
+        low = peak_after_pulse(q, jnp.minimum(mid, t_rise))[0] < y_des
         return jnp.where(low, mid, lo), jnp.where(low, hi, mid)
 
     lo, hi = jax.lax.fori_loop(0, _BISECT, body, (jnp.float64(0.0), jnp.float64(MAX_PULSE)))
-    return 0.5 * (lo + hi)
+    return jnp.minimum(0.5 * (lo + hi), t_rise)
 
 
 def delta2_first_order(p2: LevelTwoParams, c_f2, y_max):
