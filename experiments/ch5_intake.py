@@ -3,7 +3,9 @@
 At 1200 rpm (100 ms) and 5000 rpm (24 ms), 80 psi air, 90 psi oil, 25 % duty, bench preset:
 
 1. calibrate the plant's variation (``calibrate_variation``: 9 mm lag, sensitivities, mix);
-2. reduce the level-one model to the estimator's level-two model at that lag;
+2. reduce the level-one model to the estimator's level-two model at that lag (with holding,
+   1200 rpm: the one cycle; without holding, 5000 rpm: the opening of three cycles, then the
+   return; ``level_one_model``);
 3. open loop, 200 cycles at the 9 mm lag: mu +- 3 sigma of the peak lift and of the lift
    integral (normalised to its mean) beside Tables 5.1 and 5.2;
 4. closed loop, reference 9 -> 6 -> 10 -> 7 -> 9 mm, N cycles per step: cycles to reach
