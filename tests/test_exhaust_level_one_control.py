@@ -9,6 +9,11 @@ from epvajax.exhaust import SegmentModel, control_exhaust
 from epvajax.exhaust._control import _lm, pdc_creep
 from epvajax.exhaust._piecewise import pdc_sampled, transitions
 
+# Level-one loop tolerance on every cycle of the 11 -> 6 mm step: measured max |error|
+# 0.55 mm (seed 0: -0.11 0.24 0.05 | 0.55 0.09 0.03 mm); the equivalent-rectangle model
+# it replaced gave -5 mm at 11 mm
+TOL_MM = 1.0
+
 
 def _overdamped():
     # one segment (breaks beyond reach), c/K = 30 ms: an overdamped valve creeping up to
@@ -67,6 +72,3 @@ def test_level_one_closed_loop_tracks_a_step():
     err = np.array([c["error_mm"] for c in res["cycles"]])
     assert np.max(np.abs(err)) < TOL_MM, err
     assert res["kalman"]["max_abs_error_mm"] < 0.4
-
-
-TOL_MM = 1.0  # see the measured figures in the report / docs (issue 5, level-one)

@@ -96,8 +96,12 @@ def test_level_one_closed_loop_runs_and_reports():
     pk = np.array([c["peak_lift_mm"] for c in res["cycles"]])
     assert np.all(np.isfinite(pk)) and np.all(pk > 5.0)
     assert res["kalman"]["max_abs_error_mm"] < 0.3
-    # the estimator and the plant agree on the valve's motion over the prediction window
-    assert np.all(np.asarray(out.lag) >= float(out.lag[0]) - 1e-12)
+    # solenoid 2 fired by the prediction (after dt1, before the lag_max fallback of 9 ms),
+    # not at the first sample: the identified model (identify_level_one) knows 14 mm needs
+    # a lag beyond the ~2.2 ms dt1 (the equivalent-rectangle model fired at dt1)
+    assert res["summary"]["fired_by_prediction"] == 3
+    lag = np.asarray(out.lag)
+    assert np.all(lag > 3.0 * MS) and np.all(lag < 9.0 * MS)
 
 
 def test_sampled_icp_and_pdc_match_the_closed_forms():

@@ -680,9 +680,11 @@ def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
 
     def model_of(th, rel=0.0):
         f_air, f_oil, c_f, k_p, g = th
+        with np.errstate(divide="ignore"):  # a trial at the bound K_p = 0 gives a
+            delta_p = np.float64(preload) / k_p  # non-finite residual: _lm rejects it
         m = eqx.tree_at(lambda m: (m.f_air, m.f_oil, m.c_f, m.k_p, m.delta_p), cfg.model,
                         tuple(jnp.asarray(v) for v in (f_air, f_oil, c_f, k_p,
-                                                       preload / k_p)))  # fmt: skip
+                                                       delta_p)))  # fmt: skip
         # as the loop scales the back-pressure fit to the cycle's pressure (_cycle)
         return eqx.tree_at(lambda m: (m.p, m.q), m, (m.p + rel * g * cfg.sens[0],
                                                       m.q + rel * g * cfg.sens[1]))  # fmt: skip
