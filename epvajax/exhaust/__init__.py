@@ -14,6 +14,7 @@ from ._api import summarise as summarise
 from ._control import CycleOut as CycleOut
 from ._control import ExhaustConfig as ExhaustConfig
 from ._control import fit_model as fit_model
+from ._control import identify_level_one as identify_level_one
 from ._control import make_config as make_config
 from ._control import run as run
 from ._control import run_jit as run_jit

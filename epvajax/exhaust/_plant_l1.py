@@ -9,7 +9,7 @@ back-pressure gas mass ``m`` (kg) of :mod:`._cylinder`, one vector. The vector f
 Unlike the level-two plant, nothing here knows dt1 or dt2: the delays between the
 solenoid commands and the air force come out of the solenoids, spools and port valves of
 the level-one model. The controller's (level-two) model of this plant is identified from
-its open-loop lift responses (:func:`epvajax.exhaust._control.identify_level_one`).
+its open-loop lift responses (:func:`epvajax.exhaust.identify_level_one`).
 
 Integration: the controller decides the solenoid commands at the start of each 40 us
 sample, so inside the controlled window every sample is one adaptive diffrax solve
