@@ -12,7 +12,8 @@ the run stays a few minutes here; ``--default-fit`` takes the problem of ``epvaj
 itself (both shipped recordings, 5 cycles each). The default free set (c_f, cd_in,
 cd_out, alpha_p) from the bench preset, the default nuisances (sensor offset; per-cycle
 response shift and solenoid-2 lag), the same residual (mm), the same model construction
-(each cycle from the end state of one period from rest at the nominal drive; the cycle's
+(cycle k of a recording from the state after min(k + 1, WARMUP_PERIODS) periods from
+rest at the nominal drive, the shipped data having one unrecorded period; the cycle's
 recorded supply; the shift by linear interpolation on the sample grid), the same ODE
 tolerances (rtol = atol = 1e-6 on the scaled state), and the
 same stopping tolerances ``ftol = xtol = 1e-8`` for SciPy's own stop.
@@ -57,7 +58,7 @@ import fitting  # noqa: E402
 from epvajax._bench_csv import read_bench_csv  # noqa: E402
 from epvajax._units import MM  # noqa: E402
 from epvajax.cli._fit import DEFAULT_DATA  # noqa: E402
-from fitting._problem import CYCLE_NUISANCE_BIJECTOR, select_cycles  # noqa: E402
+from fitting._problem import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles  # noqa: E402
 
 DATA_DIR = os.path.join(_HERE, "..", "data")
 FREE = fitting.DEFAULT_FREE
@@ -82,13 +83,13 @@ def scipy_problem(selections, base):
     nphys = len(FREE)
     nrec = len(selections)
     counter = {"solves": 0, "fun": 0, "log": []}
-    exps = []  # per recording: (nominal drive, dt, n, grid, [(meas, supply)])
+    exps = []  # per recording: (nominal drive, dt, n, grid, [(meas, supply, warm-up periods)])
     for rec, cycles in selections:
         dt = rec.dt
         n = int(np.floor(rec.op.period_ms * 1e-3 / dt + 1e-6))
         slices = rec.cycle_slices()
-        cyc = [(np.asarray(rec.lift[slices[k]][:n]), float(np.mean(rec.supply[slices[k]])))
-               for k in cycles]
+        cyc = [(np.asarray(rec.lift[slices[k]][:n]), float(np.mean(rec.supply[slices[k]])),
+                min(k + 1, WARMUP_PERIODS)) for k in cycles]
         exps.append((rec.op.drive(), dt, n, np.arange(n) * dt, cyc))
     c = sum(len(x[4]) for x in exps)
 
@@ -125,10 +126,15 @@ def scipy_problem(selections, base):
             offset = x[nphys + r] * MM
             period = float(nominal.period)
             warm = drive_of(nominal, float(nominal.supply), float(nominal.lag))
-            # the end state of the warm-up period: sampled 1e-12 of a period short of its
-            # end (solve_ivp_restarting appends the end time itself and rejects a repeat)
-            y0 = solve(params, warm, None, np.append(grid, period * (1.0 - 1e-12)))[:, -1]
-            for meas, supply in cyc:
+            # the end states of the warm-up periods (as our fit: fitting._problem): each
+            # sampled 1e-12 of a period short of its end (solve_ivp_restarting appends the
+            # end time itself and rejects a repeat)
+            states = [None]
+            for _ in range(max(w for _, _, w in cyc)):
+                states.append(solve(params, warm, states[-1],
+                                    np.append(grid, period * (1.0 - 1e-12)))[:, -1])
+            for meas, supply, w in cyc:
+                y0 = states[w]
                 lag = min(max(float(nominal.lag) + dlag[j], 0.0), float(nominal.on_time) - dt)
                 y = solve(params, drive_of(nominal, supply, lag), y0, grid)
                 lift = np.interp(grid - shift[j], grid, y[e.LIFT_INDEX])

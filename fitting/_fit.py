@@ -81,6 +81,11 @@ class FitSettings:
     method: str = "lm"
     max_cycles: int | None = 5
     warmup: str = "recording"
+    #: unrecorded periods the valve ran (from rest, nominal drive) before each recording's
+    #: first cycle: 1 for ``epvajax synth`` and the shipped data (their metadata's
+    #: ``warmup_cycles``); 3 or more (``WARMUP_PERIODS``) for a valve long in periodic
+    #: operation
+    lead_periods: int = 1
     loss: str = "l2"
     robust_scale: float = 0.05e-3  # m, Huber threshold
     covariance: str = "gauss-newton"
@@ -95,6 +100,9 @@ class FitSettings:
     stall_gn_tol: float = 0.5
     learning_rate: float = 0.02  # optax methods, in unconstrained units
     rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
+    #: ODE step budget per period; None: the model's (4096, enough to rtol ~1e-9; a 24 ms
+    #: bench cycle takes ~7,000 steps at 1e-11)
+    max_steps: int | None = None
 
 
 def _validate(s: FitSettings):
@@ -206,36 +214,64 @@ class _Model(eqx.Module):
             c0 += c
         return np.concatenate(rows)
 
+    def _ad_tangents(self, u):
+        """The forward-mode tangents of :meth:`jacobian`: one per global parameter, then one
+        per forward-mode per-cycle nuisance kind (ones over all its cycles)."""
+        ng = self.n_global
+        eye = jnp.eye(u.shape[0], dtype=u.dtype)
+        tangents = [eye[i] for i in range(ng)]
+        for kind in self._ad_kinds():
+            a = ng + self.cycle_kinds.index(kind) * self.n_cycles
+            tangents.append(jnp.zeros_like(u).at[a : a + self.n_cycles].set(1.0))
+        return jnp.stack(tangents)
+
+    def _ad_kinds(self):
+        return [k for k in self.cycle_kinds if k != "lag" or not self.lag_fd]
+
+    def ad_columns(self, u):
+        """The forward-mode columns, (len(tangents), N) (no finite differences)."""
+        return jax.vmap(lambda t: jax.jvp(self.residuals, (u,), (t,))[1])(self._ad_tangents(u))
+
+    def lag_fd_step(self, u):
+        """The ``lag`` central-difference perturbation of ``u`` (all cycles at once)."""
+        a = self.n_global + self.cycle_kinds.index("lag") * self.n_cycles
+        return jnp.zeros_like(u).at[a : a + self.n_cycles].set(LAG_FD_STEP)
+
+    def assemble(self, cols, lag_col=None):
+        """The Jacobian from :meth:`ad_columns` and the ``lag`` central difference (the
+        residual difference over ``2 LAG_FD_STEP``; ``None`` without FD lag columns)."""
+        ng = self.n_global
+        jac_g = cols[:ng].T
+        if not self.cycle_kinds:
+            return jac_g
+        per_kind = {k: cols[ng + j] for j, k in enumerate(self._ad_kinds())}
+        if lag_col is not None:
+            per_kind["lag"] = lag_col
+        onehot = jnp.asarray(self.row_cycle()[:, None] == np.arange(self.n_cycles)[None, :])
+        blocks = [jnp.where(onehot, per_kind[k][:, None], 0.0) for k in self.cycle_kinds]
+        return jnp.concatenate([jac_g] + blocks, axis=1)
+
+    @property
+    def uses_lag_fd(self):
+        return "lag" in self.cycle_kinds and self.lag_fd
+
     def jacobian(self, u):
         """The Jacobian, (N, len(u)): one forward-mode tangent per global parameter and one
         per forward-mode per-cycle nuisance kind (cycles are independent experiments, so a
         tangent of ones over all cycles gives every cycle's own column at once, scattered
         afterwards); the ``lag`` kind by one central difference over all cycles at once
         (``lag_fd``, the default: cheaper and, at the tolerances used, more accurate than
-        the solver's forward-mode switching-time derivative; docs/FITTING.md)."""
-        ng = self.n_global
-        f = self.residuals
-        eye = jnp.eye(u.shape[0], dtype=u.dtype)
-        tangents = [eye[i] for i in range(ng)]
-        ad_kinds = [k for k in self.cycle_kinds if k != "lag" or not self.lag_fd]
-        for kind in ad_kinds:
-            a = ng + self.cycle_kinds.index(kind) * self.n_cycles
-            tangents.append(jnp.zeros_like(u).at[a : a + self.n_cycles].set(1.0))
-        tans = jnp.stack(tangents)
-        cols = jax.vmap(lambda t: jax.jvp(f, (u,), (t,))[1])(tans)  # (ng + K, N)
-        jac_g = cols[:ng].T
-        if not self.cycle_kinds:
-            return jac_g
-        per_kind = {k: cols[ng + j] for j, k in enumerate(ad_kinds)}
-        if "lag" in self.cycle_kinds and self.lag_fd:
-            a = ng + self.cycle_kinds.index("lag") * self.n_cycles
-            e = jnp.zeros_like(u).at[a : a + self.n_cycles].set(LAG_FD_STEP)
+        the solver's forward-mode switching-time derivative; docs/FITTING.md).
+
+        One traceable function (for the custom JVP of :meth:`residuals_ad`); the LM driver
+        builds the same matrix from separately compiled pieces (:func:`_jacobian`)."""
+        lag_col = None
+        if self.uses_lag_fd:
+            e = self.lag_fd_step(u)
             # both sides in one vmapped evaluation: one copy of the solve to compile
-            plus, minus = jax.vmap(f)(jnp.stack([u + e, u - e]))
-            per_kind["lag"] = (plus - minus) / (2.0 * LAG_FD_STEP)
-        onehot = jnp.asarray(self.row_cycle()[:, None] == np.arange(self.n_cycles)[None, :])
-        blocks = [jnp.where(onehot, per_kind[k][:, None], 0.0) for k in self.cycle_kinds]
-        return jnp.concatenate([jac_g] + blocks, axis=1)
+            plus, minus = jax.vmap(self.residuals)(jnp.stack([u + e, u - e]))
+            lag_col = (plus - minus) / (2.0 * LAG_FD_STEP)
+        return self.assemble(self.ad_columns(u), lag_col)
 
     def residuals_ad(self, u):
         """:meth:`residuals` whose JAX derivative with respect to ``u`` is :meth:`jacobian`
@@ -260,8 +296,19 @@ def _residuals_ad_jvp(primals, tangents):
 
 # Module-level jitted functions, so that fits of same-shaped problems (new data, new start
 # values) reuse the compiled code: the model is an argument, its arrays dynamic.
+#
+# Compile time (docs/FITTING.md): every copy of the ODE solve in a compiled program costs
+# its own XLA compilation, and the forward-mode copy (the solve's JVP, batched over the
+# tangents) is the expensive one. The LM driver therefore compiles exactly two programs
+# with the solve in them: the primal residuals (_EVAL_JIT: the trial points, the lag
+# central differences and the report) and the forward-mode columns (_COLS_JIT); the
+# Jacobian is assembled from them by a small third program without a solve. Before, the
+# Jacobian program held its own vmapped primal copy for the lag differences besides the
+# forward-mode one.
 _EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u))
-_JAC_JIT = eqx.filter_jit(lambda m, u: m.jacobian(u))
+_COLS_JIT = eqx.filter_jit(lambda m, u: m.ad_columns(u))
+_ASSEMBLE_JIT = eqx.filter_jit(lambda m, cols, lag_col: m.assemble(cols, lag_col))
+_LAG_COL_JIT = eqx.filter_jit(lambda p, q: (p - q) / (2.0 * LAG_FD_STEP))
 
 
 def _RES_JIT(m, u):  # noqa: N802 (a jitted function, named as the others)
@@ -270,6 +317,16 @@ def _RES_JIT(m, u):  # noqa: N802 (a jitted function, named as the others)
 
 def _RAW_JIT(m, u):  # noqa: N802
     return _EVAL_JIT(m, u)[1:]
+
+
+def _JAC_JIT(m, u):  # noqa: N802
+    """``m.jacobian(u)`` from the two compiled solves (the lag columns by two primal
+    evaluations with the residuals' own program)."""
+    lag_col = None
+    if m.uses_lag_fd:
+        e = m.lag_fd_step(u)
+        lag_col = _LAG_COL_JIT(_RES_JIT(m, u + e), _RES_JIT(m, u - e))
+    return _ASSEMBLE_JIT(m, _COLS_JIT(m, u), lag_col)
 
 
 def _jit_fns(model: _Model):
@@ -308,7 +365,7 @@ def fit(
     if len(set(labels)) != len(labels):
         labels = [f"{lab}#{k}" for k, lab in enumerate(labels)]
     sels = [select_cycles(r, s.max_cycles, lab) for r, lab in zip(recordings, labels)]
-    groups = build_groups(sels)
+    groups = build_groups(sels, s.lead_periods)
     props = default_properties(s.free)
     phys_names = trainable_names(props)
     nuis_index = tuple((kind, r) for r in range(len(sels)) for kind in s.nuisance)
@@ -325,6 +382,7 @@ def fit(
         loss=s.loss,
         robust_scale_mm=s.robust_scale / MM,
         rtol=s.rtol,
+        max_steps=s.max_steps,
     )
     n_cyc_par = len(s.cycle_nuisance) * model.n_cycles
     n_rows = sum(int(g.meas.size) for g in groups)

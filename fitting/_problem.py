@@ -3,14 +3,18 @@
 Every cycle of every recording is its own experiment: it runs one solenoid period of the
 level-one model from its own initial state, at its own drive (the supply pressure of that
 cycle where the recording has a supply channel, else the stated one), and its samples are
-compared with the measured lift. Cycles of the same length and sample period form a
-*group*, simulated as the lanes of one ``epvajax.simulate_batch`` solve.
+compared with the measured lift. Cycles of the same sample period form a *group* (of
+any periods), simulated as the lanes of one ``epvajax.simulate_batch`` solve.
 
-Initial state of a cycle (``warmup``): ``"recording"`` (default) runs one period from rest
-at the recording's nominal drive and starts every cycle of that recording from its end
-state (the state a continuously running bench is in: the chamber gas is not back at rest
-after a period, see docs/FITTING.md); ``"cycle"`` does that warm-up per cycle at the cycle's
-own drive (twice the cost); ``"rest"`` starts every cycle from ``rest_state``.
+Initial state of a cycle (``warmup``): ``"recording"`` (default) starts cycle ``k`` of a
+recording (its index in the recording, from 0) from the state the nominal drive reaches
+from rest in ``min(k + lead_periods, WARMUP_PERIODS)`` periods: a continuously running
+bench, whose chamber and outlet-valve gas is not back at rest after a period (see
+docs/FITTING.md), recorded after ``lead_periods`` unrecorded periods (1 for ``epvajax
+synth`` and the shipped data); ``"cycle"`` does that warm-up per cycle at the cycle's own
+drive; ``"rest"`` starts every cycle from ``rest_state``. The preceding cycles' own supply
+ripple and jitter are not replayed: measured, their memory is below the ODE solve's noise
+(``WARMUP_PERIODS``).
 
 Nuisance parameters (per recording): ``offset`` (lift sensor offset, m, added to the model
 lift) and ``supply`` (a correction of the supply pressure, Pa, added to every cycle's
@@ -59,10 +63,28 @@ LAG_FD_STEP = 0.04
 #: Optimiser units of the nuisance parameters: offset in mm, supply correction in psi.
 NUISANCE_SCALE = {"offset": MM, "supply": PSI}
 WARMUPS = ("recording", "cycle", "rest")
+#: Most warm-up periods from rest before a fitted cycle: after 3 the state is periodic to
+#: within the ODE solve's noise. Measured at the 24 ms bench point (true bench
+#: parameters, rtol 1e-6): the outlet-valve control-volume air mass ``m_l`` is off its
+#: periodic value by 8.1e-8, 3.4e-9, 1.5e-10 kg after 1, 2, 3 periods (a factor ~24 per
+#: period; the same at 100 ms), the lift of the next cycle by at most 3.8, 0.24, 0.09 um
+#: (0.72, 0.18, ~0.5 um at 100 ms, the last at the solve's noise). Starting every cycle
+#: after one period, as the fit did, put 1-4 um of systematic error into every cycle but
+#: a recording's first: on the shipped data three of the four truths fell outside their
+#: 95 % intervals (jointly p = 0.03; p = 0.34 with this warm-up), and noise-free data were
+#: fitted with cd_out 1e-3 high (1.4e-4 with it; docs/FITTING.md). A chained warm-up
+#: with every preceding cycle's own ripple and jitter (as the data were made) changes the
+#: residual at the truth by no more than the solve's noise (0.05-0.26 um rms per cycle
+#: against 0.05-0.26 um for 2-3 nominal periods), so the nominal drive is used.
+WARMUP_PERIODS = 3
 
 
 class Group(eqx.Module):
-    """Cycles of one length ``n`` at one sample period ``dt`` (leading axis: cycles)."""
+    """Cycles at one sample period ``dt`` (leading axis: cycles), of any lengths up to
+    ``n`` samples (each cycle's own period, ``n_cycle``; masked past it). One group is one
+    batched solve: recordings of different periods share it (their lanes end at their own
+    periods), so the compiled fit holds one copy of the solve per sample period, not one
+    per cycle length (docs/FITTING.md, compile time)."""
 
     meas: jnp.ndarray  # (C, n) measured lift, m (0 where masked)
     mask: jnp.ndarray  # (C, n) bool: sample exists
@@ -71,8 +93,11 @@ class Group(eqx.Module):
     warm_drive: Drive  # leaves (W,): the nominal drive of each recording in the group
     warm_rec: jnp.ndarray  # (W,) int: the recording of each warm-up lane
     warm_lane: jnp.ndarray  # (C,) int: each cycle's warm-up lane
+    warm_periods: jnp.ndarray  # (C,) int: warm-up periods from rest before each cycle
+    n_cycle: jnp.ndarray  # (C,) int: samples of each cycle's own period (<= n)
     n: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    n_warm: int = eqx.field(static=True, default=1)  # max(warm_periods)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,8 +130,16 @@ def select_cycles(rec: Recording, max_cycles: int | None, label: str) -> Selecti
     return Selection(label, rec, tuple(complete))
 
 
-def build_groups(selections: list[Selection]) -> tuple[Group, ...]:
-    """Batch the selected cycles of all recordings into groups of equal shape."""
+def build_groups(selections: list[Selection], lead_periods: int = 1) -> tuple[Group, ...]:
+    """Batch the selected cycles of all recordings into groups, one per sample period.
+
+    ``lead_periods``: unrecorded periods the valve ran (from rest, at the nominal drive)
+    before each recording's first cycle; cycle ``k`` is warmed up over
+    ``min(k + lead_periods, WARMUP_PERIODS)`` periods.
+    """
+    if isinstance(lead_periods, bool) or not isinstance(lead_periods, int | np.integer) \
+            or lead_periods < 0:
+        raise EpvaError(f"lead_periods must be a whole number >= 0, got {lead_periods!r}")
     buckets: dict = {}
     for r, sel in enumerate(selections):
         rec = sel.recording
@@ -125,10 +158,14 @@ def build_groups(selections: list[Selection]) -> tuple[Group, ...]:
             oil = float(np.mean(rec.oil[s])) if rec.oil is not None else float(nominal.oil)
             drive = (supply, oil, float(nominal.period), float(nominal.on_time), float(nominal.lag))
             warm = tuple(float(getattr(nominal, f)) for f in Drive.__dataclass_fields__)
-            buckets.setdefault((n, dt), []).append((meas, mask, drive, r, warm))
+            periods = min(k + int(lead_periods), WARMUP_PERIODS)
+            buckets.setdefault(dt, []).append((meas, mask, drive, r, warm, periods, n))
     groups = []
-    for (n, dt), items in buckets.items():
-        meas, mask, drive, rec, warm = zip(*items)
+    for dt, items in buckets.items():
+        meas, mask, drive, rec, warm, periods, n_cyc = zip(*items)
+        n = max(n_cyc)
+        meas = [np.pad(x, (0, n - x.size)) for x in meas]
+        mask = [np.pad(x, (0, n - x.size)) for x in mask]
         dr = np.asarray(drive)
         # one warm-up lane per recording in the group (its cycles share the nominal drive)
         warm_rec = sorted(set(rec))
@@ -141,8 +178,11 @@ def build_groups(selections: list[Selection]) -> tuple[Group, ...]:
             warm_drive=Drive(*(jnp.asarray(wd[:, j]) for j in range(5))),
             warm_rec=jnp.asarray(np.asarray(warm_rec, dtype=np.int32)),
             warm_lane=jnp.asarray(np.asarray([warm_rec.index(r) for r in rec], dtype=np.int32)),
+            warm_periods=jnp.asarray(np.asarray(periods, dtype=np.int32)),
+            n_cycle=jnp.asarray(np.asarray(n_cyc, dtype=np.int32)),
             n=n,
             dt=dt,
+            n_warm=int(max(periods)),
         ))
     return tuple(groups)
 
@@ -175,29 +215,57 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
         # lanes of one solve, forward-differentiable also in the lag
         if warmup == "rest":
             y0 = None
-        elif warmup == "cycle":
-            _, y0 = simulate_batch(params, drives, n_samples=n, dt=dt, **tol)
         else:
-            wd = _shift_supply(group.warm_drive, supply_dp[group.warm_rec])
-            _, y_warm = simulate_batch(params, wd, n_samples=n, dt=dt, **tol)
-            y0 = y_warm[group.warm_lane]
+            if warmup == "cycle":
+                wd, lane = drives, jnp.arange(c)
+            else:
+                wd = _shift_supply(group.warm_drive, supply_dp[group.warm_rec])
+                lane = group.warm_lane
+            y0 = _warm_states(params, wd, group.n_warm, n, dt, tol)[group.warm_periods, lane]
         trace, _ = simulate_batch(params, cyc_drives, y0, n_samples=n, dt=dt, **tol)
-        lift = jax.vmap(lambda sh, x: jnp.interp(grid - sh, grid, x))(shift, trace.lift)
+        lift = jax.vmap(_delayed, (0, 0, 0, None))(shift, trace.lift, group.n_cycle, grid)
         return lift + offsets[group.rec][:, None], trace.result
 
-    def one(drive, cyc_drive, lane, r, sh):  # diffrax per cycle (reverse mode)
+    def one(drive, cyc_drive, lane, r, sh, periods, n_cyc):  # diffrax per cycle (reverse mode)
         if warmup == "rest":
             y0 = rest_state(params, drive)
         else:
             wd = drive if warmup == "cycle" else jax.tree.map(
                 lambda x: x[lane], _shift_supply(group.warm_drive, supply_dp[group.warm_rec]))
-            _, y0 = simulate_cycle(params, wd, rest_state(params, wd), n, dt, adjoint=adjoint,
-                                   **tol)
+            ys = [rest_state(params, wd)]
+            for _ in range(group.n_warm):
+                ys.append(simulate_cycle(params, wd, ys[-1], n, dt, adjoint=adjoint, **tol)[1])
+            y0 = jnp.stack(ys)[periods]
         trace, _ = simulate_cycle(params, cyc_drive, y0, n, dt, adjoint=adjoint, **tol)
-        lift = jnp.interp(grid - sh, grid, trace.lift)
-        return lift + offsets[r], trace.result
+        return _delayed(sh, trace.lift, n_cyc, grid) + offsets[r], trace.result
 
-    return jax.vmap(one)(drives, cyc_drives, group.warm_lane, group.rec, shift)
+    return jax.vmap(one)(drives, cyc_drives, group.warm_lane, group.rec, shift,
+                         group.warm_periods, group.n_cycle)
+
+
+def _delayed(shift, lift, n_cyc, grid):
+    """``lift`` (samples of one cycle, valid for the first ``n_cyc``, NaN after) delayed by
+    ``shift`` s by linear interpolation, held at the cycle's first and last sample (as
+    ``np.interp`` clamps at the ends of the cycle's own grid)."""
+    held = lift[jnp.minimum(jnp.arange(grid.shape[0]), n_cyc - 1)]
+    return jnp.interp(grid - shift, grid, held)
+
+
+def _warm_states(params, drives: Drive, periods: int, n: int, dt: float, tol: dict):
+    """States of the lanes ``drives`` after 0, 1, ..., ``periods`` periods from rest,
+    shape (periods + 1, L, N): one batched solve per period, chained in a ``lax.scan``
+    (one copy of the solve in the compiled program however many periods)."""
+    y_rest = jax.vmap(lambda d: rest_state(params, d))(drives)
+
+    def period(y, _):
+        _, y_end = simulate_batch(params, drives, y, n_samples=n, dt=dt, **tol)
+        return y_end, y_end
+
+    if periods == 1:  # no scan for the common single period
+        ys = period(y_rest, None)[1][None]
+    else:
+        ys = jax.lax.scan(period, y_rest, None, length=periods)[1]
+    return jnp.concatenate([y_rest[None], ys])
 
 
 def huber(r, scale):

@@ -159,6 +159,60 @@ def test_noise_free_recovery_within_half_percent(clean_rec):
     json.dumps(doc)  # serialisable, no NaN objects
 
 
+def test_warm_up_periods_per_cycle(clean_rec):
+    """Cycle k of a recording is warmed up over min(k + lead_periods, WARMUP_PERIODS)
+    periods from rest; a lead that is not a whole number >= 0 is one EpvaError."""
+    from fitting._problem import WARMUP_PERIODS
+
+    sel = select_cycles(clean_rec, None, "r")
+    for lead, want in ((0, 0), (1, 1), (2, 2), (10, WARMUP_PERIODS)):
+        (g,) = build_groups([sel], lead)
+        assert np.asarray(g.warm_periods).tolist() == [want] and g.n_warm == want
+    for bad in (-1, 1.5, True):
+        with pytest.raises(EpvaError, match="lead_periods"):
+            build_groups([sel], bad)
+    with pytest.raises(EpvaError, match="lead_periods"):
+        fitting.fit([clean_rec], None, FitSettings(lead_periods=-1))
+
+
+@pytest.mark.slow
+def test_recordings_of_different_periods_share_one_solve():
+    """A 24 ms and a 100 ms recording at one sample period are one group (one batched
+    solve, the shorter lanes masked past their period), and each recording's residuals are
+    those of the recording fitted alone to 0.5 um, with a nonzero shift so that the held
+    end of the shorter cycle is exercised. The lanes are independent solves but not
+    bit-identical: batches of other widths round differently and the adaptive steps carry
+    that to the solve's tolerance (measured 0.09 um here; the model's own error at rtol
+    1e-6 is 0.1-0.5 um). A mishandled end of the shorter cycle would be off by the lift's
+    slope times the shift (mm)."""
+    op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
+    r1, _ = synthesize(TRUE, OP, 1)
+    r2, _ = synthesize(TRUE, op2, 1)
+    props = default_properties(("c_f",))
+    sels = [select_cycles(r1, None, "a"), select_cycles(r2, None, "b")]
+
+    def residuals(selections):
+        groups = build_groups(selections)
+        k = len(selections)
+        m = _Model(base=TRUE, props=props, groups=groups, n_rec=k, n_phys=1,
+                   nuis_index=tuple(("offset", r) for r in range(k)), cycle_kinds=("shift",),
+                   n_cycles=k, warmup="recording", loss="l2", robust_scale_mm=0.05)
+        u = jnp.concatenate([to_unconstrained(TRUE, props), jnp.full(k, 0.01),
+                             jnp.full(k, -0.3)])  # offsets 0.01 mm, shifts -0.15 ms
+        r = np.asarray(eqx.filter_jit(lambda mm, v: mm.residuals(v))(m, u))
+        return groups, r.reshape(k, -1), np.asarray(groups[0].mask)
+
+    groups, both, mask = residuals(sels)
+    assert len(groups) == 1 and both.shape == (2, 2500)
+    assert mask[0].sum() == 600 and mask[1].sum() == 2500
+    assert np.all(both[0, 600:] == 0.0)
+    _, alone1, _ = residuals(sels[:1])
+    _, alone2, _ = residuals(sels[1:])
+    np.testing.assert_allclose(both[0, :600], alone1[0], atol=5e-4)
+    np.testing.assert_allclose(both[1], alone2[0], atol=5e-4)
+    assert np.max(np.abs(alone1)) > 1e-3  # the shift moves the model: not a trivial check
+
+
 def test_settings_rejected():
     with pytest.raises(EpvaError, match="unknown method"):
         fitting.fit([], None, FitSettings(method="newton"))

@@ -86,12 +86,17 @@ def test_all_imperfections_with_nuisances_fitted(all_imperfections_fit):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: the fitted shifts are 5.3-6.8 us (2.4-3.1 "
-                   "standard errors) later than the synthetic jitter, all three the same way "
-                   "(docs/FITTING.md, Known limits)")
 def test_all_imperfections_shifts_follow_the_jitter(all_imperfections_fit):
     """The fitted shifts equal the synthetic solenoid-1 jitter (same generator, same draws)
-    within 3 of their own standard errors."""
+    within 3 of their own standard errors.
+
+    Was a strict xfail (shifts 5.3-6.8 us late, 2.4-3.1 standard errors of 1.9-2.3 us)
+    while every cycle but a recording's first started from a single warm-up period; with
+    the warm-up to the periodic state (``fitting._problem.WARMUP_PERIODS``) they are
+    6.3-7.4 us late at 1.7-2.0 of their standard errors (3.7 us). They still lie on one
+    side: the shifts are strongly correlated with the physical parameters (cd_in here
+    +1.6 standard errors), so one noise draw moves them together; without noise they are
+    recovered to 0.03 us (the test below)."""
     res = all_imperfections_fit
     rng = np.random.default_rng(11)
     rng.standard_normal(3)  # ripple
@@ -99,6 +104,27 @@ def test_all_imperfections_shifts_follow_the_jitter(all_imperfections_fit):
     shifts = np.asarray(res.cycle_nuisance["shift"]["values"])
     se = np.asarray(res.cycle_nuisance["shift"]["stderr"])
     assert np.all(np.abs(shifts - j1) < 3.0 * se), (shifts, j1, se)
+
+
+@pytest.mark.slow
+def test_all_imperfections_noise_free_recovers_the_truth():
+    """Offset, supply ripple and solenoid jitter without sensor noise or quantisation, 3
+    chained cycles (as the shipped data are made): the fit recovers the four physical
+    parameters to 3e-4 and the per-cycle shifts to 0.1 us, i.e. the fitted model is the
+    generator's. Measured 1.4e-4 (cd_out) and 0.03 us; with every cycle started after a
+    single warm-up period (the fit before WARMUP_PERIODS) cd_out came out 1.0e-3 high,
+    alpha_p 6e-4 and a shift 0.31 us off."""
+    rec, _ = synthesize(TRUE, OP, 3, offset=0.040 * MM, ripple=0.3 * PSI, jitter=0.05 * MS,
+                        seed=11)
+    res = fitting.fit([rec], START, FitSettings(max_cycles=3))
+    assert res.converged, res.reason
+    for n in fitting.DEFAULT_FREE:
+        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=3e-4), n
+    rng = np.random.default_rng(11)
+    rng.standard_normal(3)  # ripple
+    j1 = 0.05 * MS * rng.standard_normal(3)
+    shifts = np.asarray(res.cycle_nuisance["shift"]["values"])
+    assert np.all(np.abs(shifts - j1) < 0.1e-6), (shifts, j1)
 
 
 @pytest.mark.slow

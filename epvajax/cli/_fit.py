@@ -53,7 +53,49 @@ def add_parser(sub):
     p.add_argument("--plot", default=None, help="write the report figure here")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--lead-periods", type=int, default=None,
+                   help="unrecorded periods the valve ran before each recording's first cycle "
+                   "(default: the files' metadata warmup_cycles, else 1; 3 or more: a valve "
+                   "long in periodic operation)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not keep compiled programs in " + _CACHE_HINT + " (JAX's persistent "
+                   "compilation cache; a repeated fit then skips most of its compilation)")
     p.set_defaults(func=run)
+
+
+#: Where ``epvajax fit`` keeps JAX's persistent compilation cache (``$XDG_CACHE_HOME`` or
+#: ``~/.cache``). Measured on the default fit (2 shared cores): the two programs with the
+#: ODE solve take 13 + 37 s of XLA compilation cold and 0.5 + 1.7 s loaded from the cache
+#: (2.2 MB); tracing (~7 s) is not cached (docs/FITTING.md).
+_CACHE_HINT = "$XDG_CACHE_HOME/epvajax/jax"
+
+
+def compile_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "epvajax", "jax")
+
+
+def enable_compile_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache in :func:`compile_cache_dir`, unless the
+    user set a cache directory of their own (``JAX_COMPILATION_CACHE_DIR``). The cache is
+    trusted code (JAX's documentation: whoever can write to it can run code in this
+    process), so it is used only if the directory is this user's and writable by no one
+    else; otherwise, or if it cannot be created, the fit runs without it. Returns the
+    directory in use, or None."""
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = compile_cache_dir()
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.stat(path)
+    except OSError:
+        return None
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 def _progress(stream):
@@ -66,6 +108,8 @@ def _progress(stream):
 
 
 def run(args):
+    if not getattr(args, "no_compile_cache", False):
+        enable_compile_cache()  # before anything is compiled
     import fitting
 
     files = list(args.files)
@@ -110,10 +154,19 @@ def run(args):
             max_cycles = int(args.max_cycles)
         except ValueError:
             raise EpvaError(f"--max-cycles must be a whole number or 'all', got {args.max_cycles!r}") from None
+    lead = getattr(args, "lead_periods", None)
+    if lead is None:
+        stated = {m["warmup_cycles"] for m in metas if m.get("warmup_cycles") is not None}
+        if len(stated) > 1:
+            raise EpvaError("the files state different warm-up periods (metadata warmup_cycles: "
+                            f"{', '.join(sorted(map(str, stated)))}); choose one with --lead-periods")
+        lead = stated.pop() if stated else 1
+    if isinstance(lead, bool) or not isinstance(lead, int) or lead < 0:
+        raise EpvaError(f"lead periods must be a whole number >= 0, got {lead!r}")
     settings = fitting.FitSettings(
         free=free, nuisance=nuisance, cycle_nuisance=cycle_nuisance, method=args.method, max_cycles=max_cycles,
         warmup=args.warmup, loss=args.loss, robust_scale=args.robust_scale_mm * 1e-3,
-        covariance=args.covariance, max_iter=args.max_iter,
+        covariance=args.covariance, max_iter=args.max_iter, lead_periods=lead,
     )
     show = sys.stderr.isatty() and not args.quiet
     cb = _progress(sys.stderr) if show else None
@@ -163,7 +216,8 @@ def demo(out_dir: str, quiet: bool = False) -> int:
         files=[], free=None, preset=None, params=None, model="level_one", nuisance="offset",
         cycle_nuisance="shift,lag",
         method="lm", max_cycles="5", warmup="recording", loss="l2", robust_scale_mm=0.05,
-        covariance="gauss-newton", max_iter=50, json=False, quiet=quiet,
+        covariance="gauss-newton", max_iter=50, json=False, quiet=quiet, lead_periods=None,
+        no_compile_cache=False,
         out=os.path.join(out_dir, "fit_result.json"),
         plot=os.path.join(out_dir, "fit_report.png"),
     )
