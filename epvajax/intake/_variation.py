@@ -261,10 +261,21 @@ def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=
     - **with holding** (solenoid 1 released after the first peak: 1200 rpm): one cycle at
       each lag ``lag_ms x lag_factors`` (default ``REDUCTION_LAGS``), the whole trace
       reduced (:func:`epvajax.level_two.reduce_level_one`). The default is the one cycle at
-      the open-loop lag: reduced on three lags (0.75, 1, 1.1: 6-10 mm) the model's lift
-      against the lag follows the plant's over the references, but the MIT rule then drove
-      C_f1 to ~390 N s/m, the switch came at cycle 118 and the first cycle after 9 -> 6 mm
-      was worse (4.40 against 4.73 mm; measured, docs/CONTROL.md).
+      the open-loop lag. It matches the plant at 9 mm only: the exact feedforward's lag
+      for 6 / 7 / 9 / 10 mm is 3.68 / 4.10 / 5.09 / 5.72 ms against the plant's 4.00 /
+      4.36 / 5.00 / 5.49 (the model's peak rises 1.95 mm per ms of lag, the plant's 2.7),
+      and that, not the integrator, is what makes the first cycle after a step miss (the
+      integrator held -0.06 ms at 9 mm before 9 -> 6, whose first cycle peaked at 4.6
+      mm; noise-free, measured). Reduced on three lags (0.8, 1, 1.1: 6, 9, 10 mm) the
+      model follows the plant's lift against the lag (4.06 / 4.38 / 5.10 / 5.54 ms; the
+      noise-free closed loop then hits every later step in its first cycle, with the MIT
+      bound ``c_min`` lowered) but its C_f1 is 0.06 N s/m, nearly undamped: its opening
+      fits one bench cycle at 0.4-0.7 mm RMS (the one-lag model's 0.13-0.5), the MIT rule
+      drives C_f1 to its lower bound and, with the bench variation, the convergence
+      detector never fired (ch5_intake's 1200 rpm group, seed 2, 200+ cycles; a 90-cycle
+      run, seed 3). With C_f1 held at the one-lag value the
+      three-lag fit is 2.4 mm RMS. (An older three-lag reduction, 0.75 / 1 / 1.1, drove
+      C_f1 to ~390 N s/m and the switch to cycle 118; docs/CONTROL.md.)
     - **without holding** (solenoid 1 released before the peak: 5000 rpm, 6 ms on-time;
       the bench preset's inlet valve opens 5.9 ms after the solenoid-1 command, its cup
       blowing down first): the latch lets go before the peak while the chamber still holds
