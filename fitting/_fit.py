@@ -71,6 +71,12 @@ def gauss_newton_distance(jac, r, n_obs: int) -> tuple[float, np.ndarray]:
     return math.sqrt(max(d2, 0.0)), se
 
 
+def gauss_newton_step(jac, r):
+    """The undamped Gauss-Newton step ``-(J^T J)^+ J^T r`` (optimiser units)."""
+    jac = np.asarray(jac)
+    return jnp.asarray(-np.linalg.pinv(jac.T @ jac) @ (jac.T @ np.asarray(r)))
+
+
 @dataclasses.dataclass
 class FitSettings:
     """How to fit (all fields have working defaults)."""
@@ -463,7 +469,30 @@ def fit(
                     # standard error has settled on the scale that matters.
                     last_se = history[-1].get("step_se", float("inf"))
                     settled = last_se <= s.settle_tol
-                    converged = d_gn <= s.stall_gn_tol or tiny or settled
+                    refuted, gn_rise = False, 0.0
+                    if not (d_gn <= s.stall_gn_tol or tiny or settled):
+                        # Test the Gauss-Newton model itself: evaluate the loss at its
+                        # optimum (the undamped step). A lower loss there is progress: take
+                        # it and go on. A loss that does not fall refutes the model's
+                        # distance (its sensitivities are off, docs/FITTING.md): no step
+                        # along the damped path down to steepest descent, nor the model's
+                        # optimum, lowers the loss, which is then flat to its resolution.
+                        step_gn = gauss_newton_step(state.jac, state.r)
+                        r_gn = res_fn(model, state.u + step_gn)
+                        loss_gn = float(0.5 * jnp.sum(r_gn**2))
+                        if np.isfinite(loss_gn) and loss_gn < loss_old:
+                            state = state._replace(u=state.u + step_gn, r=r_gn,
+                                                   jac=jac_fn(model, state.u + step_gn))
+                            d_new, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
+                            step_se = float(np.max(np.abs(np.asarray(step_gn)) / se_u))
+                            record(it, loss_gn, state.u,
+                                   dict(lam=float(state.lam), rho=float("nan"),
+                                        step_se=step_se, gn_distance_se=d_new,
+                                        gauss_newton_step=True))
+                            rejections = 0
+                            continue
+                        refuted, gn_rise = bool(np.isfinite(loss_gn)), loss_gn - loss_old
+                    converged = d_gn <= s.stall_gn_tol or tiny or settled or refuted
                     reason = (f"no further step accepted; Gauss-Newton optimum {d_gn:.2g} "
                               "standard errors away"
                               if d_gn <= s.stall_gn_tol else
@@ -472,6 +501,10 @@ def fit(
                               f"settled: last step {last_se:.2g} standard errors, no further "
                               f"step accepted (Gauss-Newton estimate {d_gn:.2g} standard errors)"
                               if settled else
+                              f"at the loss's resolution: no damped step and not the "
+                              f"Gauss-Newton optimum ({d_gn:.2g} standard errors away by its "
+                              f"model, loss {gn_rise:+.3g} there) lowers the loss"
+                              if refuted else
                               f"stalled {d_gn:.2g} standard errors from the Gauss-Newton optimum")
                     break
         u = state.u

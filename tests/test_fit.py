@@ -279,3 +279,24 @@ def test_cli_fit_missing_and_directory(tmp_path):
     for target, msg in [(tmp_path / "none.csv", "no such file"), (tmp_path, "is a directory")]:
         p = _cli("fit", str(target))
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
+
+
+def test_gauss_newton_step_and_distance_on_a_linear_problem():
+    """On a linear least-squares problem r(u) = A u - b the undamped Gauss-Newton step lands
+    on the exact minimiser, and the Mahalanobis distance is sqrt(g^T (A^T A)^-1 g / s^2)."""
+    from fitting._fit import gauss_newton_distance, gauss_newton_step
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(40, 3))
+    b = rng.normal(size=40)
+    u0 = np.array([0.5, -1.0, 2.0])
+    r0 = a @ u0 - b
+    u_star = np.linalg.lstsq(a, b, rcond=None)[0]
+    step = np.asarray(gauss_newton_step(a, r0))
+    np.testing.assert_allclose(u0 + step, u_star, rtol=1e-10, atol=1e-12)
+    d, se = gauss_newton_distance(a, r0, n_obs=40)
+    s2 = float(r0 @ r0) / 37
+    cov = s2 * np.linalg.inv(a.T @ a)
+    d_expect = np.sqrt((u_star - u0) @ np.linalg.inv(cov) @ (u_star - u0))
+    assert d == pytest.approx(d_expect, rel=1e-9)
+    np.testing.assert_allclose(se, np.sqrt(np.diag(cov)), rtol=1e-9)

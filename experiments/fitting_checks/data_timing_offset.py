@@ -1,0 +1,48 @@
+# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
+"""Is the shipped file = the current model's noise-free synth + white noise? (5000 rpm)"""
+
+import os
+import sys
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(
+    0,
+    __import__("os").path.join(
+        __import__("os").path.dirname(__import__("os").path.abspath(__file__)), ".."
+    ),
+)
+from make_bench_data import BENCH_CYCLES, BENCH_POINTS, IMPERFECTIONS, true_params
+
+from epvajax._bench_csv import read_bench_csv
+from epvajax._synth import synthesize
+
+k = int(sys.argv[1]) if len(sys.argv) > 1 else 1
+name, op = list(BENCH_POINTS.items())[k]
+rec, meta = read_bench_csv(os.path.join("/work/main/data", name))
+imp = dict(IMPERFECTIONS)
+imp.pop("noise")
+imp.pop("resolution")
+clean, _ = synthesize(true_params("bench"), op, BENCH_CYCLES, seed=2000 + k, **imp)
+d = rec.lift - clean.lift
+print(name, "diff mean um", d.mean() * 1e6, "std um", d.std() * 1e6, "(expect ~15.07)")
+# regress diff on -dlift/dt (timing) per cycle
+dl = np.gradient(clean.lift, rec.dt)
+n = int(round(op.period_ms * 1e-3 / rec.dt))
+tau = []
+for c in range(BENCH_CYCLES):
+    s = slice(c * n, (c + 1) * n)
+    x = -dl[s]
+    tau.append(np.dot(x, d[s]) / np.dot(x, x))
+tau = np.asarray(tau) * 1e6
+print(
+    "per-cycle timing offset (us): mean",
+    tau.mean(),
+    "sd",
+    tau.std(),
+    "se of mean",
+    tau.std() / np.sqrt(len(tau)),
+)
+print("lag1 autocorr of diff", np.corrcoef(d[:-1], d[1:])[0, 1])
