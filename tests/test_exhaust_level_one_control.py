@@ -1,6 +1,7 @@
 """The exhaust closed loop on the level-one plant (issue 5): the creeping PDC, the
 Levenberg-Marquardt of the identification, and the loop tracking a step."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,3 +73,58 @@ def test_level_one_closed_loop_tracks_a_step():
     err = np.array([c["error_mm"] for c in res["cycles"]])
     assert np.max(np.abs(err)) < TOL_MM, err
     assert res["kalman"]["max_abs_error_mm"] < 0.4
+
+
+def _unstable_middle(k_off=None):
+    # breaks at 2 and 8 mm; the middle segment's F_b slope -30 kN/m beats the 10 kN/m
+    # spring (K_p + p_2 = -20 kN/m), as in the identified level-one model (-13 kN/m):
+    # an unstable equilibrium at (q_2 - f_oil) / 20 kN/m = 6 mm; continuous F_b (q_1 at
+    # 2 mm, q_3 at 8 mm), stable again above 8 mm (equilibrium 9 mm)
+    return SegmentModel(
+        mass=jnp.asarray(0.1), c_f=jnp.asarray(150.0), k_p=jnp.asarray(10000.0),
+        delta_p=jnp.asarray(0.0), f_air=jnp.asarray(400.0), f_oil=jnp.asarray(60.0),
+        p=jnp.array([0.0, -30000.0, 30000.0]), q=jnp.array([120.0, 180.0, -300.0]),
+        breaks=jnp.array([2e-3, 8e-3]), k_off=None if k_off is None else jnp.asarray(k_off),
+    )  # fmt: skip
+
+
+def test_post_pulse_stiffness_defaults_to_k_p_and_acts_only_after_the_pulse():
+    from epvajax.exhaust._piecewise import icp, pdc
+
+    base = _unstable_middle()
+    same = _unstable_middle(k_off=10000.0)
+    tr_b, tr_s = transitions(base, 40e-6), transitions(same, 40e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(tr_b), jax.tree_util.tree_leaves(tr_s)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))  # k_off = k_p: bit for bit
+    stiff = _unstable_middle(k_off=40000.0)
+    tr_k = transitions(stiff, 40e-6)
+    assert np.array_equal(np.asarray(tr_k.phi_on), np.asarray(tr_b.phi_on))
+    assert not np.allclose(np.asarray(tr_k.phi_off), np.asarray(tr_b.phi_off))
+    x0, v0 = jnp.array([3e-3, 5e-3]), jnp.array([0.4, 0.8])
+    assert np.array_equal(np.asarray(icp(stiff, x0, v0, 2e-3)[0]),
+                          np.asarray(icp(base, x0, v0, 2e-3)[0]))  # fmt: skip
+    # the closed-form PDC and the sampled one agree with k_off (both use it)
+    xe, _ = pdc(stiff, x0, v0)
+    xs = pdc_sampled(tr_k, stiff, x0, v0, 2000)
+    assert np.allclose(np.asarray(xs), np.asarray(xe), atol=5e-6)
+
+
+def test_stable_post_pulse_segments_remove_the_jump_at_the_break():
+    """With K_p + p_2 < 0 the predicted peak jumps where the path crosses the 8 mm break
+    (an unstable equilibrium: below it the valve turns back, above it runs to the break);
+    with a post-pulse stiffness making every segment stable the peak moves continuously
+    with the pulse-end velocity."""
+    v0 = jnp.linspace(0.05, 1.2, 231)  # m/s at the pulse end, 5.5 mm
+    x0 = jnp.full_like(v0, 5.5e-3)
+
+    def max_step(m):
+        xp = np.asarray(pdc_creep(transitions(m, 40e-6), m, x0, v0, 1000))
+        assert np.all(np.diff(xp) >= -1e-9)  # higher for a faster pulse end
+        return np.max(np.diff(xp)) / 1e-3, (xp[-1] - xp[0]) / 1e-3
+
+    step_u, span_u = max_step(_unstable_middle())
+    step_s, span_s = max_step(_unstable_middle(k_off=35000.0))  # K_off + p_2 = 5 kN/m
+    # 230 steps; measured: 26x the mean step without k_off (5.94 -> 8.76 mm across the
+    # 6 mm equilibrium), 1.5x with it (the deceleration grows with the velocity)
+    assert step_u > 10.0 * span_u / 230
+    assert step_s < 2.0 * span_s / 230

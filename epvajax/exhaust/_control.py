@@ -212,6 +212,8 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         j = model.index(xhat[0])
         _, q_j, _ = model.by_index(j)
         u = jnp.where(pulse, p2.f_air, 0.0) + p2.f_oil - p2.k_p * p2.delta_p - q_j
+        # the pulse-on stiffness also after the pulse, as identified on the rise (an
+        # observer of the post-pulse k_off read the level-one peak 0.3-0.9 mm low)
         xh_new = observer_step(_select_observer(observers, j), xhat, u, y)
         active_next = t + dt >= dt1 - _EPS_T
         xh_new = jnp.where(active_next, xh_new, jnp.zeros(2))
@@ -526,6 +528,11 @@ IDENT_DT2_MIN = 1.0e-3  # s: shortest dt2 tried (the inlet port valve shuts ~1.5
 IDENT_REL_P = (-0.15, 0.0, 0.15)  # back pressures (relative to the fit's mean) identified
 # at: about +-2 sigma of the EVO pressure (+-9 psi) and the chamber's 14.5 psi range
 IDENT_W_ICP = 0.3  # weight of the ICP's state error against the peak error (both in mm)
+# N/m: the least post-pulse segment stiffness K_off + p_j above 2 mm. The plant's valve
+# stops at a peak that moves continuously with the pulse-end state; a segment with
+# K <= 0 has no stable equilibrium (the model runs to the next break: a jump of ~1 mm in
+# the predicted peak at 8 mm). 0: neutral at worst, the damping still stops the valve.
+IDENT_K_OFF_MIN = 0.0
 
 
 def pdc_creep(tr, model: SegmentModel, x0, v0, n_pdc: int):
@@ -606,40 +613,12 @@ def _lm(res, z0, lo, hi, iters=40):
     return z, cost
 
 
-def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
-    """Identify the controller's level-two model of the level-one actuator from the
-    plant's open-loop lift response (issue 5).
-
-    The equivalent rectangular pulse of :func:`level_one_actuator` (the air force's
-    half-width) mis-predicts the level-one lift: after the inlet shuts the trapped air keeps
-    pushing (a tail of ~45 % of the pulse force, decaying as the piston moves) and the valve
-    creeps to its peak 11-15 ms after solenoid 1, quasi-statically (damping-dominated)
-    against a back pressure that falls with the lift (the fitted F_b slope is -57 to
-    -68 kN/m below 8 mm, stronger than the spring). With the rectangle the model's peak
-    from rest was ~21 mm at every lag (level-one: 6 to 13 mm) and the loop fired at dt1.
-
-    Here, with the back-pressure fit of ``cfg.model`` fixed, five parameters are least
-    squares (Levenberg-Marquardt, :func:`_lm`): ``f_air``; ``f_oil`` (the oil force plus the
-    trapped-air tail that stays after the pulse); the damping ``c_f``; the stiffness ``K_p``
-    (the spring plus the air forces' decrease with lift; the preload force ``K_p delta_p``
-    is kept, ``delta_p`` rescaled); and a gain ``g`` on the F_b fit's pressure sensitivity
-    ``cfg.sens`` (with the lumped stiffness the fit's own sensitivity moved the predicted
-    peak about twice as much as the plant's peak moves with the pressure). The mass stays
-    the valve's. The residual is what the loop computes against the plant: at each
-    open-loop solenoid-2 command, the Kalman estimate (the model's own observer, redesigned
-    with each trial, fed the noise-free lift), the ICP over dt2 and the PDC, minus that
-    cycle's true peak; plus ``IDENT_W_ICP`` x the ICP's lift minus the true lift dt2 later.
-    (Fitted on the true states instead, the model predicted well from them, but its
-    observer's velocity lagged the plant's by up to 45 % early in the rise and the loop
-    fired late.) The cycles: lags ``dt1`` to ``dt1 + IDENT_SPAN_MS`` every
-    ``IDENT_STEP_MS``, at the back pressures ``IDENT_REL_P`` relative to the fitting
-    cycles' mean, the model's F_b fit scaled to each as the loop scales it (by the pressure
-    before opening), those peaking at or below ``IDENT_LIFT_MAX``. dt2 is chosen on the
-    40 us grid between ``IDENT_DT2_MIN`` and the rectangle's dt2 (0.4 ms steps, then 80 us
-    steps around the best).
-
-    Returns the configuration with the identified ``p2``, model, observers and ``n_dt2``.
-    """
+def _ident_data(cfg: ExhaustConfig):
+    """The open-loop level-one cycles :func:`identify_level_one` fits: ``(ks, groups)``,
+    the solenoid-2 command samples and, per back pressure of ``IDENT_REL_P``, ``(rel, y,
+    peaks, xs, rows)``: the relative pressure before opening the loop scales the model by,
+    the measured lift before any command, the true peaks of the cycles used, all cycles'
+    lift traces and the indices of the cycles used (peaks <= ``IDENT_LIFT_MAX``)."""
     s, params, p2 = cfg.settings, cfg.params, cfg.p2
     dt = float(s.dt)
     ol = ExhaustConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__},
@@ -673,21 +652,78 @@ def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
         # before its solenoid-2 command every cycle of a pressure is the same: the lift of
         # the latest-fired one is the measurement the estimator sees at all the lags
         groups.append((rel, xs[-1], peaks[rows], xs, rows))
-    scale = np.array([100.0, 100.0, 100.0, 1e4, 1.0])  # N, N, N s/m, N/m, -
-    lo = np.array([0.0, -2000.0, 1.0, 0.0, 0.0]) / scale
-    hi = np.array([3000.0, 3000.0, 5000.0, 3e5, 2.0]) / scale
+    return ks, groups
+
+
+def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
+    """Identify the controller's level-two model of the level-one actuator from the
+    plant's open-loop lift response (issue 5).
+
+    The equivalent rectangular pulse of :func:`level_one_actuator` (the air force's
+    half-width) mis-predicts the level-one lift: after the inlet shuts the trapped air keeps
+    pushing (a tail of ~45 % of the pulse force, decaying as the piston moves) and the valve
+    creeps to its peak 11-15 ms after solenoid 1, quasi-statically (damping-dominated)
+    against a back pressure that falls with the lift (the fitted F_b slope is -57 to
+    -68 kN/m below 8 mm, stronger than the spring). With the rectangle the model's peak
+    from rest was ~21 mm at every lag (level-one: 6 to 13 mm) and the loop fired at dt1.
+
+    Here, with the back-pressure fit of ``cfg.model`` fixed, six parameters are least
+    squares (Levenberg-Marquardt, :func:`_lm`): ``f_air``; ``f_oil`` (the oil force plus the
+    trapped-air tail that stays after the pulse); the damping ``c_f``; the stiffness ``K_p``
+    with the pulse on (the spring plus the air forces' decrease with lift; the preload force
+    ``K_p delta_p`` is kept, ``delta_p`` rescaled); the stiffness after the pulse
+    ``k_off`` (the model's :attr:`SegmentModel.k_off`: once the inlet shuts the trapped air
+    is a spring, and the plant's valve stops at a peak that moves continuously with the
+    pulse-end state, so ``k_off`` is fitted as ``kappa >= 0`` above the floor that keeps
+    ``k_off + p_j >= IDENT_K_OFF_MIN`` in the segments above 2 mm at every identified
+    pressure; with one lumped stiffness K_p + p_2 was negative, -13 (chamber) to -46 kN/m
+    (blowdown), and the predicted peak jumped by ~1 mm where the path crossed the 8 mm
+    break); and a gain ``g`` on the F_b fit's pressure sensitivity ``cfg.sens`` (with the
+    lumped stiffness the fit's own sensitivity moved the predicted peak about twice as much
+    as the plant's peak moves with the pressure). The mass stays
+    the valve's. The residual is what the loop computes against the plant: at each
+    open-loop solenoid-2 command, the Kalman estimate (the model's own observer, redesigned
+    with each trial, fed the noise-free lift), the ICP over dt2 and the PDC, minus that
+    cycle's true peak; plus ``IDENT_W_ICP`` x the ICP's lift minus the true lift dt2 later.
+    (Fitted on the true states instead, the model predicted well from them, but its
+    observer's velocity lagged the plant's by up to 45 % early in the rise and the loop
+    fired late.) The cycles: lags ``dt1`` to ``dt1 + IDENT_SPAN_MS`` every
+    ``IDENT_STEP_MS``, at the back pressures ``IDENT_REL_P`` relative to the fitting
+    cycles' mean, the model's F_b fit scaled to each as the loop scales it (by the pressure
+    before opening), those peaking at or below ``IDENT_LIFT_MAX``. dt2 is chosen on the
+    40 us grid between ``IDENT_DT2_MIN`` and the rectangle's dt2 (0.4 ms steps, then 80 us
+    steps around the best).
+
+    Returns the configuration with the identified ``p2``, model, observers and ``n_dt2``.
+    """
+    s, p2 = cfg.settings, cfg.p2
+    dt = float(s.dt)
+    ks, groups = _ident_data(cfg)
+    scale = np.array([100.0, 100.0, 100.0, 1e4, 1.0, 1e4])  # N, N, N s/m, N/m, -, N/m
+    lo = np.array([0.0, -2000.0, 1.0, 0.0, 0.0, 0.0]) / scale
+    hi = np.array([3000.0, 3000.0, 5000.0, 3e5, 2.0, 3e5]) / scale
     preload = float(p2.k_p * p2.delta_p)
+    rels = np.array([g[0] for g in groups])
+    p_fit, dp_fit = np.asarray(cfg.model.p), np.asarray(cfg.sens[0])
+
+    def k_floor(g):
+        """The least post-pulse stiffness, k_off + p_j >= IDENT_K_OFF_MIN in the
+        segments above 2 mm at every identified pressure (N/m)."""
+        p_j = p_fit[None, 1:] + rels[:, None] * g * dp_fit[None, 1:]
+        return IDENT_K_OFF_MIN - float(np.min(p_j))
 
     def model_of(th, rel=0.0):
-        f_air, f_oil, c_f, k_p, g = th
+        f_air, f_oil, c_f, k_p, g, kappa = th
         with np.errstate(divide="ignore"):  # a trial at the bound K_p = 0 gives a
             delta_p = np.float64(preload) / k_p  # non-finite residual: _lm rejects it
-        m = eqx.tree_at(lambda m: (m.f_air, m.f_oil, m.c_f, m.k_p, m.delta_p), cfg.model,
-                        tuple(jnp.asarray(v) for v in (f_air, f_oil, c_f, k_p,
-                                                       delta_p)))  # fmt: skip
+        m = cfg.model
+        fields = {f: getattr(m, f) for f in m.__dataclass_fields__}
+        vals = (f_air, f_oil, c_f, k_p, delta_p, kappa + k_floor(g))
+        fields.update({f: jnp.asarray(v) for f, v in
+                       zip(("f_air", "f_oil", "c_f", "k_p", "delta_p", "k_off"), vals)})
         # as the loop scales the back-pressure fit to the cycle's pressure (_cycle)
-        return eqx.tree_at(lambda m: (m.p, m.q), m, (m.p + rel * g * cfg.sens[0],
-                                                      m.q + rel * g * cfg.sens[1]))  # fmt: skip
+        fields.update(p=m.p + rel * g * cfg.sens[0], q=m.q + rel * g * cfg.sens[1])
+        return SegmentModel(**fields)
 
     n_pdc = int(round(PDC_HORIZON_L1 / dt))
     n2_lo, n2_hi = int(round(IDENT_DT2_MIN / dt)), int(round(float(p2.dt2) / dt))
@@ -705,7 +741,7 @@ def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
 
         return _lm(res, np.clip(z0, lo, hi), lo, hi)
 
-    z0 = np.array([float(p2.f_air), float(p2.f_oil) + 150.0, 300.0, 1e4, 1.0]) / scale
+    z0 = np.array([float(p2.f_air), float(p2.f_oil) + 150.0, 300.0, 1e4, 1.0, 1e4]) / scale
     best = None
     # dt2: a coarse grid (0.4 ms), then the 40 us grid around its best
     for n2 in range(n2_lo, n2_hi + 1, 10):
@@ -719,7 +755,7 @@ def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
                 best = (cost, n2, z)
     best = (best[0], best[1], best[2] * scale)
     _, n2, th = best
-    f_air, f_oil, c_f, k_p, g = (jnp.asarray(v) for v in th)
+    f_air, f_oil, c_f, k_p, g, _ = (jnp.asarray(v) for v in th)
     p2n = eqx.tree_at(lambda m: (m.f_air, m.f_oil, m.c_f1, m.k_p, m.delta_p, m.dt2), p2,
                       (f_air, f_oil, c_f, k_p, preload / k_p, jnp.asarray(n2 * dt)))  # fmt: skip
     model = model_of(th)
@@ -741,11 +777,13 @@ def _blank_model(p2, p, q):
 
 
 def _observers(model: SegmentModel, s: ExhaustSettings) -> DiscreteObserver:
+    """The Kalman observers (4.29)-(4.30) of the three segments (pulse-on stiffness)."""
+    ks = [model.k_p + model.p[j] for j in range(3)]
     obs = [
         # designed for at least 1 um of sensor noise, so a noise-free run stays well posed
-        design_observer(model.mass, model.c_f, model.k_p + model.p[j],
-                        jnp.maximum(s.noise, 1e-6), s.dt, s.kf_qx, s.kf_qv)
-        for j in range(3)
+        design_observer(model.mass, model.c_f, k, jnp.maximum(s.noise, 1e-6), s.dt,
+                        s.kf_qx, s.kf_qv)
+        for k in ks
     ]  # fmt: skip
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
 

@@ -5,6 +5,8 @@ In segment j the motion obeys $M\\ddot x + C_f\\dot x + (K_p + p_j) x = F - q_j 
 with F the actuator force: ``f_air + f_oil`` while the pulse acts (ICP, Eq. 4.28:
 $W = q + K_p\\delta_p - F_a$) and ``f_oil`` after it (PDC, Eq. 4.12: $Q = K_p\\delta_p + q$;
 the oil on the cap stays, as in the level-two model, so Q here is $K_p\\delta_p + q - f_{oil}$).
+An optional ``k_off`` replaces K_p in the stiffness after the pulse (the level-one
+plant's identified model: its trapped air acts as a spring once the inlet shuts).
 
 - :func:`pdc`: the peak after the pulse, followed exactly across the segment breaks: the
   peak of the current segment is taken if it lies inside the segment; otherwise the time
@@ -40,6 +42,9 @@ class SegmentModel(eqx.Module):
     p: jnp.ndarray  # N/m, slopes p_1..p_3
     q: jnp.ndarray  # N, intercepts q_1..q_3
     breaks: jnp.ndarray  # m, (2,)
+    # N/m: the stiffness after the pulse (PDC, pulse-off transitions) in place of k_p;
+    # None (the default, and the level-two plant's model): k_p, as in Eq. 4.12
+    k_off: jnp.ndarray | None = None
 
     def index(self, x):
         """Segment index 0, 1, 2 of lift x (x <= 2 mm, <= 8 mm, above)."""
@@ -51,6 +56,14 @@ class SegmentModel(eqx.Module):
         q = jnp.where(j == 0, self.q[0], jnp.where(j == 1, self.q[1], self.q[2]))
         up = jnp.where(j == 0, self.breaks[0], jnp.where(j == 1, self.breaks[1], jnp.inf))
         return self.k_p + p, q, up
+
+    def by_index_off(self, j):
+        """As :meth:`by_index` after the pulse: K = k_off + p_j (k_p + p_j without k_off)."""
+        if self.k_off is None:
+            return self.by_index(j)
+        k, q, up = self.by_index(j)
+        p = jnp.where(j == 0, self.p[0], jnp.where(j == 1, self.p[1], self.p[2]))
+        return self.k_off + p, q, up
 
     def select(self, x):
         """(K, q) of the segment that contains x."""
@@ -131,7 +144,7 @@ def pdc(model: SegmentModel, x0, v0):
 
     def stage(_, c):
         x, v, t_acc, done, xp, tp, seg = c
-        k, q, upper = model.by_index(seg)
+        k, q, upper = model.by_index_off(seg)
         big_q = model.k_p * model.delta_p + q - model.f_oil
         xk, tk = peak_displacement(model.mass, model.c_f, k, big_q, x, v)
         inside = xk <= upper
@@ -251,7 +264,8 @@ def transitions(model: SegmentModel, h) -> Transitions:
     """The per-segment transitions over h s (see :class:`Transitions`)."""
 
     def seg(j, pulse):
-        k = model.k_p + model.p[j]
+        k_stage = model.k_p if (pulse or model.k_off is None) else model.k_off
+        k = k_stage + model.p[j]
         w = model.q[j] + model.k_p * model.delta_p - model.f_oil - pulse * model.f_air
         m, c = model.mass, model.c_f
         xa, va = predict_state(m, c, k, 0.0, 1.0, 0.0, h)
