@@ -719,8 +719,8 @@ def identify_level_one(cfg: ExhaustConfig) -> ExhaustConfig:
         m = cfg.model
         fields = {f: getattr(m, f) for f in m.__dataclass_fields__}
         vals = (f_air, f_oil, c_f, k_p, delta_p, kappa + k_floor(g))
-        fields.update({f: jnp.asarray(v) for f, v in
-                       zip(("f_air", "f_oil", "c_f", "k_p", "delta_p", "k_off"), vals)})
+        names = ("f_air", "f_oil", "c_f", "k_p", "delta_p", "k_off")
+        fields.update({f: jnp.asarray(v) for f, v in zip(names, vals)})
         # as the loop scales the back-pressure fit to the cycle's pressure (_cycle)
         fields.update(p=m.p + rel * g * cfg.sens[0], q=m.q + rel * g * cfg.sens[1])
         return SegmentModel(**fields)

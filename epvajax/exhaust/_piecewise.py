@@ -182,6 +182,7 @@ def pdc(model: SegmentModel, x0, v0):
     x0, v0 = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
     z = jnp.zeros_like(x0)
     c0 = (x0, v0, z, jnp.zeros(x0.shape, dtype=bool), x0, z, model.index(x0))
+
     def maybe_stage(i, c):
         return jax.lax.cond(jnp.all(c[3]), lambda c: c, lambda c: stage(i, c), c)
 
