@@ -19,6 +19,10 @@ Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable)
    - opening timing (when an opening reference is given): solenoid 1 on at
      ``t_open_ref - dt1_current - PI(e_open)`` (compensating the detected dt1, Sec. 3.5).
 
+   Step transfer (``slope_memory`` > 0, off by default): the lift integrator moves at a
+   reference step by the fitted slope of the feedforward's error against the lift times
+   the step (see IntakeSettings; the level-one plant at 1200 rpm, intake._variation).
+
    Anti-windup: each integrator is clamped to ``+- windup`` of its output and stops
    integrating while the command it feeds is at a limit (conditional integration).
 """
@@ -69,6 +73,14 @@ class IntakeSettings(eqx.Module):
     kp_lift: float = 0.0
     ki_lift: float = 0.5
     windup_lift: float = 2e-3  # s
+    # step transfer of the lift integrator (0 = off): the feedforward's error at the measured
+    # peak, lag - delta1_hat_o(y_peak), is fitted against the lift (least squares, samples
+    # forgotten with memory slope_memory cycles, slope shrunk by a prior spread slope_prior
+    # m of the lifts), and at a reference step the integrator moves by the slope times the
+    # step: a model whose lift against the lag is off in slope misses every new reference
+    # by a lift-dependent amount the integrator learned at the old one cannot carry
+    slope_memory: float = 0.0  # cycles
+    slope_prior: float = 0.5e-3  # m
     # closing-timing PI on delta_2 (s per s)
     kp_close: float = 0.0
     ki_close: float = 0.5
@@ -113,6 +125,7 @@ class ControllerState(eqx.Module):
     i_lift: jnp.ndarray  # integrator outputs, s
     i_close: jnp.ndarray
     i_open: jnp.ndarray
+    fe: jnp.ndarray  # (5,) forgotten sums of 1, y, y^2, e, y e (feedforward error e, s)
     dt1: jnp.ndarray  # smoothed detected delays, s
     dt2: jnp.ndarray
     dt1_lift: jnp.ndarray  # start point - S1 command
@@ -163,6 +176,7 @@ def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) ->
         i_lift=f(0.0),
         i_close=f(0.0),
         i_open=f(0.0),
+        fe=jnp.zeros(5, dtype=jnp.float64),
         dt1=f(p2.dt1),
         dt2=f(p2.dt2),
         dt1_lift=f(p2.dt1),
@@ -293,6 +307,17 @@ def controller_update(
     d2o_meas = ff2(pts.y_return)
     d1o_first = delta1_hat(delta1_first_order(m1, c1, ref_next.lift), dt1_lift, dt2)
     d2o_first = delta2_first_order(model, c2, ref_next.lift)
+    # step transfer: the feedforward's error against the lift (see IntakeSettings)
+    use_slope = s.slope_memory > 0
+    lam = jnp.where(use_slope, 1.0 - 1.0 / jnp.maximum(s.slope_memory, 1.0), 0.0)
+    yk, ek = pts.y_peak, lag - d1o_meas
+    sample = jnp.stack([jnp.ones_like(yk), yk, yk * yk, ek, yk * ek])
+    fe = jnp.where(ok & jnp.isfinite(sample).all(), lam * state.fe + sample, state.fe)
+    n_w = jnp.maximum(fe[0], 1e-12)
+    y_bar, e_bar = fe[1] / n_w, fe[3] / n_w
+    s_yy = fe[2] - n_w * y_bar**2
+    s_ye = fe[4] - n_w * y_bar * e_bar
+    slope = jnp.where(use_slope, s_ye / (s_yy + n_w * s.slope_prior**2), 0.0)  # s/m
     # 4. closed-loop commands (PI integrates only in closed loop)
     e_lift = ref_now.lift - pts.y_peak
     w_next = ff1(ref_next.lift)
@@ -304,6 +329,10 @@ def controller_update(
         state.i_lift, e_lift, s.kp_lift, s.ki_lift, s.windup_lift,
         ~state.closed | (at_limit & (jnp.sign(e_lift) == jnp.sign(state.i_lift))),
     )
+    shift = jnp.where(closed & state.closed, slope * (ref_next.lift - ref_now.lift), 0.0)
+    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
+    i_lift = jnp.clip(i_lift + shift, -s.windup_lift, s.windup_lift)
+    u_lift = u_lift + shift
     lag_closed = jnp.clip(lag_ff + u_lift, s.lag_min, s.lag_max)
     has_close = jnp.isfinite(ref_next.closing)
     e_close = jnp.where(jnp.isfinite(ref_now.closing), pts.closing_time - ref_now.closing, 0.0)
@@ -325,7 +354,7 @@ def controller_update(
     new = ControllerState(
         c1=c1, c2=c2, closed=closed, good=good, n_cycles=n_cycles, n_closed=n_closed, per=per,
         i_lift=i_lift,
-        i_close=i_close, i_open=i_open, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift, dt_off=dt_off,
+        i_close=i_close, i_open=i_open, fe=fe, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift, dt_off=dt_off,
         cmd_lag=lag_next, cmd_on1=on_next, cmd_off1=off_next,
     )
     record = dict(
@@ -345,6 +374,8 @@ def controller_update(
         lift_integral=meas.true_integral,
         c_f1=c1,
         c_f2=c2,
+        lift_integral_s=i_lift,
+        feedforward_slope=slope,
         rms_open=w1.rms_error,
         rms_close=w2.rms_error,
         dt1_detected=d1,

@@ -62,6 +62,14 @@ REDUCTIONS = {1200.0: 0.45, 5000.0: 0.29}
 #: Lags (times the open-loop lag) of the level-one cycles the estimator's model is reduced
 #: from (see level_one_model).
 REDUCTION_LAGS = (1.0,)
+#: Memory (cycles) of the lift integrator's step transfer on the level-one plant with
+#: holding (IntakeSettings.slope_memory): two reference steps of the bench's 30 cycles, so
+#: that the fit of the feedforward's error against the lift still holds the last
+#: reference's cycles at the next step. Measured (ch5_intake's 9 -> 6 -> 10 -> 7 -> 9 mm,
+#: 30 cycles a step, bench variation, seed 1): cycles to 0.5 mm 1/1/2/2/2 against
+#: 1/2/2/3/2 without; first cycle after each step 0.40/0.98/0.56/0.74 mm off against
+#: 0.81/1.31/1.33/1.17; steady errors unchanged (0.20-0.37 mm).
+SLOPE_MEMORY = 60.0
 #: Loop gain of the per-cycle lift integrator the mix is derived for (IntakeSettings.ki_lift).
 LOOP_GAIN = 0.5
 
@@ -357,7 +365,10 @@ def level_one_settings(info, **overrides):
     chamber's residual air until the outlet port valve opens); the windows start at each
     cycle's own detected points (its solenoid jitter is real and larger than the detection
     noise: averaging the delays over cycles, right for a noise-only plant, misaligned the
-    model here and, measured, broke the 7 mm and final 9 mm steps).
+    model here and, measured, broke the 7 mm and final 9 mm steps). With holding (the
+    one-lag model, whose lift against the lag is off in slope: level_one_model) the lift
+    integrator's step transfer is on, with a memory of ``SLOPE_MEMORY`` cycles; without
+    holding (5000 rpm) it is off (not measured there).
     """
     from ._loop import IntakeSettings
 
@@ -365,6 +376,7 @@ def level_one_settings(info, **overrides):
         c1_init=info["c_f1"], c2_init=info["c_f2"], pulse_end_extra=info["pulse_end_extra"],
         conv_tol=max(IntakeSettings.conv_tol, 2.0 * info["rms"]), conv_rate=0.005,
         min_open_cycles=20, close_start_drop=1.0e-3, smooth_windows=False,
+        slope_memory=SLOPE_MEMORY if info["hold"] else 0.0,
     )
     kw.update(overrides)
     return IntakeSettings(**kw)
