@@ -89,7 +89,7 @@ def _unstable_middle(k_off=None):
 
 
 def test_post_pulse_stiffness_defaults_to_k_p_and_acts_only_after_the_pulse():
-    from epvajax.exhaust._piecewise import icp, pdc
+    from epvajax.exhaust._piecewise import pdc
 
     base = _unstable_middle()
     same = _unstable_middle(k_off=10000.0)
@@ -98,11 +98,11 @@ def test_post_pulse_stiffness_defaults_to_k_p_and_acts_only_after_the_pulse():
         assert np.array_equal(np.asarray(a), np.asarray(b))  # k_off = k_p: bit for bit
     stiff = _unstable_middle(k_off=40000.0)
     tr_k = transitions(stiff, 40e-6)
+    # the ICP's pulse-on transitions are untouched
     assert np.array_equal(np.asarray(tr_k.phi_on), np.asarray(tr_b.phi_on))
+    assert np.array_equal(np.asarray(tr_k.gam_on), np.asarray(tr_b.gam_on))
     assert not np.allclose(np.asarray(tr_k.phi_off), np.asarray(tr_b.phi_off))
     x0, v0 = jnp.array([3e-3, 5e-3]), jnp.array([0.4, 0.8])
-    assert np.array_equal(np.asarray(icp(stiff, x0, v0, 2e-3)[0]),
-                          np.asarray(icp(base, x0, v0, 2e-3)[0]))  # fmt: skip
     # the closed-form PDC and the sampled one agree with k_off (both use it)
     xe, _ = pdc(stiff, x0, v0)
     xs = pdc_sampled(tr_k, stiff, x0, v0, 2000)
