@@ -6,76 +6,24 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _truth import MM, OP, TRUE, report, synthetic
 
-jax.config.update("jax_enable_x64", True)
-import epvajax
-import fitting
-from epvajax import Drive, OperatingPoint
+from epvajax import Drive
 from epvajax._level_one import STATE_SCALE, rest_state
 from epvajax._simulate import simulate_batch, simulate_cycle
-from epvajax._synth import synthesize
-from epvajax._units import BENCH_DT, MM, MS, PSI
-from fitting._fit import _Model
-from fitting._problem import CYCLE_NUISANCE_BIJECTOR, build_groups, select_cycles
-from fitting._properties import default_properties, to_unconstrained
+from epvajax._units import BENCH_DT, PSI
+from fitting._problem import build_groups, select_cycles
 
-OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)
-B = epvajax.default_params("bench")
-TRUE = epvajax.replace_params(
-    B,
-    **{
-        k: float(getattr(B, k)) * f
-        for k, f in {"c_f": 1.10, "cd_in": 0.95, "cd_out": 1.05, "alpha_p": 0.97}.items()
-    },
-)
 NC = int(sys.argv[1]) if len(sys.argv) > 1 else 3
-rec, _ = synthesize(TRUE, OP, NC, offset=0.040 * MM, ripple=0.3 * PSI, jitter=0.05 * MS, seed=11)
-rng = np.random.default_rng(11)
-rip = 0.3 * PSI * rng.standard_normal(NC)
-j1 = 0.05 * MS * rng.standard_normal(NC)
-j2 = 0.05 * MS * rng.standard_normal(NC)
+rec, rip_unit, j1, j2 = synthetic(NC)
+rip = 0.3 * PSI * rip_unit
 dlag = j2 - j1
 sel = select_cycles(rec, None, "x")
 groups = build_groups([sel])
-props = default_properties(fitting.DEFAULT_FREE)
 g = groups[0]
 print("cycles", sel.cycles, "n", g.n)
 
 
-def u_true(model):
-    return jnp.concatenate(
-        [
-            to_unconstrained(TRUE, props),
-            jnp.asarray([0.040]),
-            CYCLE_NUISANCE_BIJECTOR["shift"].inverse(jnp.asarray(j1)),
-            CYCLE_NUISANCE_BIJECTOR["lag"].inverse(jnp.asarray(dlag)),
-        ]
-    )
-
-
-for rtol in ():
-    m = _Model(
-        base=TRUE,
-        props=props,
-        groups=groups,
-        n_rec=1,
-        n_phys=4,
-        nuis_index=(("offset", 0),),
-        cycle_kinds=("shift", "lag"),
-        n_cycles=len(sel.cycles),
-        warmup="recording",
-        loss="l2",
-        robust_scale_mm=0.05,
-        rtol=rtol,
-        max_steps=None if rtol is None else 40000,
-    )
-    r = np.asarray(m.residuals(u_true(m))).reshape(len(sel.cycles), -1)
-    print(
-        f"fit model rtol={rtol}: per-cycle rms um",
-        np.round(np.sqrt(np.mean(r**2, 1)) * 1e3, 3),
-        "max",
-        np.round(np.max(np.abs(r), 1) * 1e3, 2),
-    )
 # chained warm-up states, as synth does
 d1 = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.float64), OP.drive())
 _, y = simulate_cycle(TRUE, d1, rest_state(TRUE, d1), g.n, BENCH_DT)
@@ -130,12 +78,7 @@ for rtol in (1e-6, 1e-10):
         + 0.040 * MM
     )
     r = np.asarray((lift - g.meas) / MM)
-    print(
-        f"chained y0, batch rtol={rtol}: rms um",
-        np.round(np.sqrt(np.mean(r**2, 1)) * 1e3, 3),
-        "max",
-        np.round(np.max(np.abs(r), 1) * 1e3, 2),
-    )
+    report(f"chained y0, batch rtol={rtol}", r)
 # nominal K-period warm-ups (no ripple/jitter memory)
 for K in (1, 2, 3):
     y = rest_state(TRUE, d1)
@@ -148,9 +91,4 @@ for K in (1, 2, 3):
         + 0.040 * MM
     )
     r = np.asarray((lift - g.meas) / MM)
-    print(
-        f"cycle 0 from 1 period, others from {K} nominal periods: rms um",
-        np.round(np.sqrt(np.mean(r**2, 1)) * 1e3, 3),
-        "max",
-        np.round(np.max(np.abs(r), 1) * 1e3, 2),
-    )
+    report(f"cycle 0 from 1 period, others from {K} nominal periods", r)
