@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from epvajax.exhaust import SegmentModel, control_exhaust
-from epvajax.exhaust._control import _lm, pdc_creep
-from epvajax.exhaust._piecewise import pdc_sampled, transitions
+from epvajax.exhaust._control import _lm
+from epvajax.exhaust._piecewise import pdc_creep, pdc_sampled, transitions
 
 # Level-one loop tolerance on every cycle of the 11 -> 6 mm step: measured max |error|
 # 0.55 mm (seed 0: -0.11 0.24 0.05 | 0.55 0.09 0.03 mm); the equivalent-rectangle model

@@ -57,6 +57,7 @@ from ._piecewise import (
     icp,
     icp_sampled,
     pdc,
+    pdc_creep,
     pdc_sampled,
     transitions,
 )
@@ -533,32 +534,6 @@ IDENT_W_ICP = 0.3  # weight of the ICP's state error against the peak error (bot
 # K <= 0 has no stable equilibrium (the model runs to the next break: a jump of ~1 mm in
 # the predicted peak at 8 mm). 0: neutral at worst, the damping still stops the valve.
 IDENT_K_OFF_MIN = 0.0
-
-
-def pdc_creep(tr, model: SegmentModel, x0, v0, n_pdc: int):
-    """The sampled PDC (:func:`._piecewise.pdc_sampled`) for a damping-dominated model:
-    a valve that has not stopped within ``n_pdc`` samples is taken to creep to where it is
-    then (with the velocity still positive the lift is rising, so that is its highest point;
-    in a segment of positive stiffness it is the equilibrium the overdamped valve tends to)
-    instead of +inf ("never stops", which would fire solenoid 2 at once). The level-one
-    model creeps: its identified damping and stiffness give c/K of ~15-40 ms
-    (:func:`identify_level_one`)."""
-    xp = pdc_sampled(tr, model, x0, v0, n_pdc)
-
-    def creep():
-        def body(_, xv):
-            x, v = xv
-            j = model.index(x)
-            ph, g = tr.phi_off[j], tr.gam_off[j]
-            return (ph[..., 0, 0] * x + ph[..., 0, 1] * v + g[..., 0],
-                    ph[..., 1, 0] * x + ph[..., 1, 1] * v + g[..., 1])  # fmt: skip
-
-        x0b, v0b = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
-        return jax.lax.fori_loop(0, n_pdc, body, (x0b, v0b))[0]
-
-    never = ~jnp.isfinite(xp)
-    x_end = jax.lax.cond(jnp.any(never), creep, lambda: jnp.broadcast_to(xp, jnp.shape(xp)))
-    return jnp.where(never, x_end, xp)
 
 
 def _ident_predict(model: SegmentModel, s: ExhaustSettings, y, dt1, ks, n2, n_pdc):

@@ -324,3 +324,23 @@ def pdc_sampled(tr: Transitions, model: SegmentModel, x0, v0, n_max: int):
     c0 = (jnp.asarray(0), x0, v0, v0 <= 0.0, x0)
     _, _, _, done, xp = jax.lax.while_loop(more, body, c0)
     return jnp.where(done, xp, jnp.inf)
+
+
+def pdc_creep(tr: Transitions, model: SegmentModel, x0, v0, n_pdc: int):
+    """:func:`pdc_sampled` for a damping-dominated model: a valve that has not stopped
+    within ``n_pdc`` samples is taken to creep to where it is then (with the velocity still
+    positive the lift is rising, so that is its highest point; in a segment of positive
+    stiffness it is the equilibrium the overdamped valve tends to) instead of +inf ("never
+    stops", which would fire solenoid 2 at once). The level-one exhaust model creeps: its
+    identified damping and stiffness give c/K of ~15-40 ms
+    (:func:`epvajax.exhaust.identify_level_one`)."""
+    xp = pdc_sampled(tr, model, x0, v0, n_pdc)
+
+    def creep():
+        x0b, v0b = jnp.broadcast_arrays(jnp.asarray(x0, jnp.float64), jnp.asarray(v0, jnp.float64))
+        body = lambda _, xv: _advance(tr.phi_off, tr.gam_off, model, *xv)  # noqa: E731
+        return jax.lax.fori_loop(0, n_pdc, body, (x0b, v0b))[0]
+
+    never = ~jnp.isfinite(xp)
+    x_end = jax.lax.cond(jnp.any(never), creep, lambda: jnp.broadcast_to(xp, jnp.shape(xp)))
+    return jnp.where(never, x_end, xp)
