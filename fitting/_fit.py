@@ -26,7 +26,9 @@ from ._problem import (
     NUISANCE_SCALE,
     WARMUPS,
     build_groups,
+    delay_offset,
     group_lift,
+    group_lift_raw,
     huber,
     label_of,
     select_cycles,
@@ -195,7 +197,7 @@ class _Model(eqx.Module):
             c0 += c
             lift, res = group_lift(params, g, off, dp, self.warmup, adjoint, shift, dlag,
                                    self.rtol, self.max_steps)
-            out.append(jnp.where(g.mask, (jnp.where(g.mask, lift, 0.0) - g.meas) / MM, 0.0))
+            out.append(_block(g, lift))
             results.append(res)
         return out, results
 
@@ -285,6 +287,86 @@ class _Model(eqx.Module):
         driver."""
         return _residuals_ad(self, u)
 
+    def _solve_tangents(self):
+        """Indices (into :meth:`_ad_tangents`) of the tangents that reach the ODE solve: the
+        physical parameters, the supply corrections, and a forward-mode ``lag`` kind. The
+        offsets and the per-cycle shift act on the solve's output only."""
+        idx = list(range(self.n_phys))
+        idx += [self.n_phys + j for j, (kind, _) in enumerate(self.nuis_index)
+                if kind == "supply"]
+        idx += [self.n_global + j for j, k in enumerate(self._ad_kinds()) if k == "lag"]
+        return tuple(idx)
+
+    def _raw_lifts(self, u, fd: bool):
+        """Per group the lift before shift and offset, (K, C, n) m, and the solve results
+        (K, C): K = 3 lag variants (u, u + and u - the lag step) with ``fd``, else 1."""
+        params, _, dp, per_cycle = self.split(u)
+        lag = per_cycle["lag"]
+        if fd:
+            a = self.n_global + self.cycle_kinds.index("lag") * self.n_cycles
+            e = jnp.zeros_like(u).at[a : a + self.n_cycles].set(LAG_FD_STEP)
+            lag = jnp.stack([lag, self.split(u + e)[3]["lag"], self.split(u - e)[3]["lag"]])
+        else:
+            lag = lag[None]
+        lifts, results, c0 = [], [], 0
+        for g in self.groups:
+            c = g.meas.shape[0]
+            lift, res = group_lift_raw(params, g, dp, self.warmup, lag[:, c0 : c0 + c],
+                                       self.rtol, self.max_steps)
+            c0 += c
+            lifts.append(lift)
+            results.append(res)
+        return lifts, results
+
+    def _post(self, u, lifts):
+        """The residual vectors (K, N) of raw lifts (K variants) with the offsets and shifts
+        of ``u``, and (aux) the per-group residual blocks of variant 0."""
+        _, off, _, per_cycle = self.split(u)
+        rows, blocks, c0 = [], [], 0
+        for g, lift in zip(self.groups, lifts):
+            c = g.meas.shape[0]
+            shift = per_cycle["shift"][c0 : c0 + c]
+            c0 += c
+            b = jax.vmap(lambda x, g=g, sh=shift: _block(g, delay_offset(g, x, sh, off)))(lift)
+            blocks.append(b[0])
+            rows.append(b.reshape(b.shape[0], -1))
+        r = jnp.concatenate(rows, axis=1)
+        if self.loss == "huber":
+            r = huber(r, self.robust_scale_mm)
+        return r, blocks
+
+    def evaluate_jacobian(self, u):
+        """``(residuals, Jacobian, per-group residual blocks, per-group solver results)`` at
+        ``u`` in one traceable function, so one compiled program holds one copy of the ODE
+        solve for all of them (batched solver only): the solve's forward-mode derivative
+        along :meth:`_solve_tangents` only, the offset and shift columns through the
+        post-processing, the ``lag`` central difference as two more lane variants of the
+        same solve. Equal to :meth:`residuals` and :meth:`jacobian` (``tests/test_fit.py``)."""
+        fd = self.uses_lag_fd
+        tangents = self._ad_tangents(u)
+        idx = np.asarray(self._solve_tangents())
+
+        def solve_part(v):
+            return self._raw_lifts(v, fd)
+
+        lifts, dl, results = jax.vmap(
+            lambda t: jax.jvp(solve_part, (u,), (t,), has_aux=True), out_axes=(None, 0, None)
+        )(tangents[idx])
+        dl = [jnp.zeros((tangents.shape[0],) + x.shape[1:], x.dtype).at[idx].set(x) for x in dl]
+        rv, cols, blocks = jax.vmap(
+            lambda t, d: jax.jvp(lambda v, lf: self._post(v, lf), (u, lifts), (t, d),
+                                 has_aux=True),
+            out_axes=(None, 0, None),
+        )(tangents, dl)
+        lag_col = (rv[1] - rv[2]) / (2.0 * LAG_FD_STEP) if fd else None
+        results = [jnp.max(x, axis=0) for x in results]
+        return rv[0], self.assemble(cols[:, 0], lag_col), blocks, results
+
+
+def _block(g, lift):
+    """A group's residual block (C, n), mm, from its model lift (C, n), m (0 where masked)."""
+    return jnp.where(g.mask, (jnp.where(g.mask, lift, 0.0) - g.meas) / MM, 0.0)
+
 
 @jax.custom_jvp
 def _residuals_ad(model: _Model, u):
@@ -305,14 +387,23 @@ def _residuals_ad_jvp(primals, tangents):
 #
 # Compile time (docs/FITTING.md): every copy of the ODE solve in a compiled program costs
 # its own XLA compilation, and the forward-mode copy (the solve's JVP, batched over the
-# tangents) is the expensive one. The LM driver therefore compiles exactly two programs
-# with the solve in them: the primal residuals (_EVAL_JIT: the trial points, the lag
-# central differences and the report) and the forward-mode columns (_COLS_JIT); the
-# Jacobian is assembled from them by a small third program without a solve. Before, the
-# Jacobian program held its own vmapped primal copy for the lag differences besides the
-# forward-mode one.
-_EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u))
-_COLS_JIT = eqx.filter_jit(lambda m, u: m.ad_columns(u))
+# tangents) is the expensive one. The LM driver (batched solver) therefore compiles one
+# program with the solve in it, _FULL_JIT: residuals, Jacobian (the lag central
+# differences as lane variants of the same solve), residual blocks and solver results at
+# once, used at every trial point (a rejected step's Jacobian is wasted: cheaper than a
+# second compiled solve). Before, a residual program and a forward-mode columns program
+# each held their own copies (of the warm-up solve and the cycles' solve); measured on the
+# default fit, trace + XLA compilation fell from 50 to about 15 CPU s (docs/FITTING.md).
+#
+#: XLA options of the fit's programs: the CPU backend's older (non-"fusion emitter")
+#: code generation compiles the solve's large loop body about twice as fast, at the same
+#: run time (measured on the default fit: forward-mode program 31 -> 16 CPU s, residual
+#: program 9 -> 5 s; per evaluation 2.4 / 0.4 CPU s either way). A CPU-backend flag,
+#: ignored elsewhere; part of the persistent compilation cache's key.
+XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u), compiler_options=XLA_OPTIONS)
+_COLS_JIT = eqx.filter_jit(lambda m, u: m.ad_columns(u), compiler_options=XLA_OPTIONS)
+_FULL_JIT = eqx.filter_jit(lambda m, u: m.evaluate_jacobian(u), compiler_options=XLA_OPTIONS)
 _ASSEMBLE_JIT = eqx.filter_jit(lambda m, cols, lag_col: m.assemble(cols, lag_col))
 _LAG_COL_JIT = eqx.filter_jit(lambda p, q: (p - q) / (2.0 * LAG_FD_STEP))
 
@@ -326,13 +417,23 @@ def _RAW_JIT(m, u):  # noqa: N802
 
 
 def _JAC_JIT(m, u):  # noqa: N802
-    """``m.jacobian(u)`` from the two compiled solves (the lag columns by two primal
-    evaluations with the residuals' own program)."""
+    """``m.jacobian(u)`` from two compiled programs with the solve (the lag columns by two
+    primal evaluations with the residuals' own program): the route of the diffrax solver,
+    whose forward-mode solve cannot take the lag variants as lanes."""
     lag_col = None
     if m.uses_lag_fd:
         e = m.lag_fd_step(u)
         lag_col = _LAG_COL_JIT(_RES_JIT(m, u + e), _RES_JIT(m, u - e))
     return _ASSEMBLE_JIT(m, _COLS_JIT(m, u), lag_col)
+
+
+def _FULL(m, u):  # noqa: N802
+    """``(r, J, residual blocks, solver results)`` at ``u``: one program (batched solver) or
+    the separate residual and Jacobian programs (diffrax)."""
+    if m.solver == "batch":
+        return _FULL_JIT(m, u)
+    r, blocks, results = _EVAL_JIT(m, u)
+    return r, _JAC_JIT(m, u), blocks, results
 
 
 def _jit_fns(model: _Model):
@@ -398,7 +499,16 @@ def fit(
             "fit fewer cycles (--max-cycles) or no per-cycle nuisances (--cycle-nuisance none)"
         )
     u0 = jnp.concatenate([to_unconstrained(params, props), jnp.zeros(len(nuis_index) + n_cyc_par)])
-    res_fn, jac_fn, raw_fn = _jit_fns(model)
+    res_fn, _, _ = _jit_fns(model)
+    recent = []  # the last two (u, _FULL(u)): the LM driver's final point was evaluated
+
+    def full_fn(v):
+        for w, out in recent:
+            if np.array_equal(w, np.asarray(v)):
+                return out
+        out = _FULL(model, v)
+        recent[:] = recent[-1:] + [(np.asarray(v), out)]
+        return out
     t_start = time.perf_counter()
 
     def values_of(u):
@@ -417,8 +527,7 @@ def fit(
     t_compile = 0.0
     if s.method == "lm":
         t0 = time.perf_counter()
-        r0 = res_fn(model, u0)
-        jac0 = jac_fn(model, u0)
+        r0, jac0, _, _ = full_fn(u0)
         jax.block_until_ready(jac0)
         t_compile = time.perf_counter() - t0  # includes the first evaluation
         state = lm_init(u0, r0, jac0)
@@ -426,16 +535,30 @@ def fit(
         converged, reason, rejections = False, "max_iter", 0
         n_obs = int(sum(int(np.asarray(g.mask).sum()) for g in groups))
         it = 0
+        eval_mode = False  # state.r from the residual program (while steps are rejected)
         while it < s.max_iter:
             it += 1
+            # Trial points: after an accepted step (the usual case) the residuals and the
+            # Jacobian in one call of the one program with the solve; after a rejection
+            # (the next trial is likely rejected too: LM near its optimum) the residuals
+            # alone, from the residual program (compiled then, if ever), and the Jacobian
+            # only if the step is accepted. Within a run of rejections the current point's
+            # residuals come from the same program as the trials', so that accepting is not
+            # decided by the two programs' rounding (they differ at the solve's tolerance).
             step, pred = lm_propose(state)
-            r_new = res_fn(model, state.u + step)
+            if eval_mode:
+                r_new, jac_new = res_fn(model, state.u + step), state.jac
+            else:
+                r_new, jac_new, _, _ = full_fn(state.u + step)
             loss_old = float(0.5 * jnp.sum(state.r**2))
-            state, rho = lm_update(state, step, pred, r_new, state.jac)
+            state, rho = lm_update(state, step, pred, r_new, jac_new)
             accepted = bool(rho > 1e-4)
             if accepted:
                 rejections = 0
-                state = state._replace(jac=jac_fn(model, state.u))
+                if eval_mode:
+                    r_f, jac_f, _, _ = full_fn(state.u)
+                    state = state._replace(r=r_f, jac=jac_f)
+                    eval_mode = False
                 loss_new = float(0.5 * jnp.sum(state.r**2))
                 d_gn, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
                 step_se = float(np.max(np.abs(np.asarray(step)) / se_u))
@@ -443,7 +566,9 @@ def fit(
                                                    step_se=step_se, gn_distance_se=d_gn))
                 u_max = float(jnp.max(jnp.abs(state.u)))
                 small_step = float(jnp.max(jnp.abs(step))) <= s.xtol * (u_max + s.xtol)
-                small_f = (loss_old - loss_new) <= s.ftol * max(loss_old, 1e-300)
+                # the trial's loss, from the same program as loss_old
+                loss_trial = float(0.5 * jnp.sum(r_new**2))
+                small_f = (loss_old - loss_trial) <= s.ftol * max(loss_old, 1e-300)
                 if step_se <= s.se_tol or d_gn <= s.gn_tol or small_step or small_f:
                     converged = True
                     reason = (f"step below {s.se_tol:g} standard errors" if step_se <= s.se_tol
@@ -453,6 +578,10 @@ def fit(
                     break
             else:
                 rejections += 1
+                if not eval_mode:
+                    state = state._replace(r=res_fn(model, state.u))
+                    loss_old = float(0.5 * jnp.sum(state.r**2))
+                    eval_mode = True
                 # No step makes progress: either the predicted gain is below the ODE
                 # solve's own noise, or MAX_REJECTIONS steps in a row failed. The point is
                 # an optimum if the local Gauss-Newton model agrees (within stall_gn_tol
@@ -478,11 +607,12 @@ def fit(
                         # along the damped path down to steepest descent, nor the model's
                         # optimum, lowers the loss, which is then flat to its resolution.
                         step_gn = gauss_newton_step(state.jac, state.r)
-                        r_gn = res_fn(model, state.u + step_gn)
+                        r_gn = res_fn(model, state.u + step_gn)  # as the rejected trials
                         loss_gn = float(0.5 * jnp.sum(r_gn**2))
                         if np.isfinite(loss_gn) and loss_gn < loss_old:
-                            state = state._replace(u=state.u + step_gn, r=r_gn,
-                                                   jac=jac_fn(model, state.u + step_gn))
+                            r_f, jac_f, _, _ = full_fn(state.u + step_gn)
+                            state = state._replace(u=state.u + step_gn, r=r_f, jac=jac_f)
+                            eval_mode = False
                             d_new, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
                             step_se = float(np.max(np.abs(np.asarray(step_gn)) / se_u))
                             record(it, loss_gn, state.u,
@@ -553,9 +683,8 @@ def fit(
     wall = time.perf_counter() - t_start
 
     # ---- statistics at the optimum
-    r = np.asarray(res_fn(model, u))
-    jac_u = np.asarray(jac_fn(model, u))
-    lifts_raw, results = raw_fn(model, u)
+    r, jac_u, lifts_raw, results = full_fn(u)
+    r, jac_u = np.asarray(r), np.asarray(jac_u)
     if any(np.any(np.asarray(x) != 0) for x in results):
         raise EpvaError("the level-one solve failed at the fitted parameters")
     mask = np.concatenate([np.asarray(g.mask).reshape(-1) for g in groups])
@@ -694,7 +823,7 @@ def fit(
         params=model.split(u)[0],
         _model=model,
         _u=u,
-        _raw_fn=raw_fn,
+        _raw_fn=lambda m, v: _FULL(m, v)[2:],
     )
 
 

@@ -4,7 +4,8 @@ Every cycle of every recording is its own experiment: it runs one solenoid perio
 level-one model from its own initial state, at its own drive (the supply pressure of that
 cycle where the recording has a supply channel, else the stated one), and its samples are
 compared with the measured lift. Cycles of the same sample period form a *group* (of
-any periods), simulated as the lanes of one ``epvajax.simulate_batch`` solve.
+any periods), simulated as the lanes of one batched solve (``epvajax._rk``, as
+``epvajax.simulate_batch`` runs it; ``group_lift_raw``).
 
 Initial state of a cycle (``warmup``): ``"recording"`` (default) starts cycle ``k`` of a
 recording (its index in the recording, from 0) from the state the nominal drive reaches
@@ -33,8 +34,15 @@ import numpy as np
 
 from epvajax import Drive, EpvaError
 from epvajax._bench_csv import Recording
-from epvajax._level_one import rest_state
-from epvajax._simulate import simulate_batch, simulate_cycle
+from epvajax._level_one import LIFT_INDEX, rest_state
+from epvajax._simulate import (  # _solve_batch: the batched solver, lift-only saves
+    ATOL,
+    MAX_STEPS,
+    RTOL,
+    _broadcast_params,
+    _solve_batch,
+    simulate_cycle,
+)
 from epvajax._units import MM, PSI
 
 from ._bijectors import Interval
@@ -204,27 +212,16 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
     shift = jnp.zeros(c) if shift is None else shift
     dlag = jnp.zeros(c) if dlag is None else dlag
     grid = jnp.arange(n, dtype=jnp.float64) * dt
+    if adjoint == "forward":
+        lift, result = group_lift_raw(params, group, supply_dp, warmup, dlag[None], rtol,
+                                      max_steps)
+        return delay_offset(group, lift[0], shift, offsets), result[0]
     tol = {} if rtol is None else dict(rtol=rtol, atol=rtol)
     if max_steps is not None:
         tol["max_steps"] = int(max_steps)
     drives = _shift_supply(group.drive, supply_dp[group.rec])
     lag = jnp.clip(drives.lag + dlag, 0.0, drives.on_time - dt)  # keep 0 <= lag < on-time
     cyc_drives = Drive(drives.supply, drives.oil, drives.period, drives.on_time, lag)
-    if adjoint == "forward":
-        # the batched segment solver (epvajax.simulate_batch): all cycles of the group as
-        # lanes of one solve, forward-differentiable also in the lag
-        if warmup == "rest":
-            y0 = None
-        else:
-            if warmup == "cycle":
-                wd, lane = drives, jnp.arange(c)
-            else:
-                wd = _shift_supply(group.warm_drive, supply_dp[group.warm_rec])
-                lane = group.warm_lane
-            y0 = _warm_states(params, wd, group.n_warm, n, dt, tol)[group.warm_periods, lane]
-        trace, _ = simulate_batch(params, cyc_drives, y0, n_samples=n, dt=dt, **tol)
-        lift = jax.vmap(_delayed, (0, 0, 0, None))(shift, trace.lift, group.n_cycle, grid)
-        return lift + offsets[group.rec][:, None], trace.result
 
     def one(drive, cyc_drive, lane, r, sh, periods, n_cyc):  # diffrax per cycle (reverse mode)
         if warmup == "rest":
@@ -243,29 +240,78 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
                          group.warm_periods, group.n_cycle)
 
 
+def _tol(rtol, max_steps):
+    tol = dict(rtol=RTOL, atol=ATOL) if rtol is None else dict(rtol=rtol, atol=rtol)
+    tol["max_steps"] = MAX_STEPS if max_steps is None else int(max_steps)
+    return tol
+
+
+def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None,
+                   max_steps=None):
+    """Model lift of every cycle of a group before the shift and offset, for ``K`` variants
+    of the lag correction ``dlag`` (K, C) s at once: ``(lift (K, C, n) m, result (K, C))``
+    (``result`` nonzero where a lane's solve, its warm-up included, ran out of steps).
+
+    One batched solve (``epvajax._rk``, lift saved only) whose lanes are the K x C cycle
+    variants, run over ``n_warm + 1`` periods in one ``lax.scan``: lane ``c`` starts from
+    rest at period ``n_warm - warm_periods[c]``, runs its warm-up periods at the warm-up
+    drive (the recording's nominal drive, or with ``warmup="cycle"`` the cycle's own
+    without the lag correction), then its own period. The compiled program thus holds a
+    single copy of the solve (and of its forward-mode derivative), where a separate
+    warm-up solve was a second one: measured, it halves the XLA compilation of the fit's
+    programs (docs/FITTING.md, compile time). Lanes that have not started yet run from
+    rest and are discarded (the solve's cost per step depends little on the lane count).
+    """
+    n, dt = group.n, group.dt
+    c = group.meas.shape[0]
+    k = dlag.shape[0]
+    tol = _tol(rtol, max_steps)
+
+    def tile(x):
+        return jnp.tile(x, (k,) + (1,) * (jnp.ndim(x) - 1))
+
+    drives = _shift_supply(group.drive, supply_dp[group.rec])
+    lag = jnp.clip(drives.lag[None, :] + dlag, 0.0, (drives.on_time - dt)[None, :])
+    cyc = Drive(tile(drives.supply), tile(drives.oil), tile(drives.period),
+                tile(drives.on_time), lag.reshape(-1))
+    if warmup == "cycle":
+        wd = drives
+    else:
+        wd = jax.tree.map(lambda x: x[group.warm_lane],
+                          _shift_supply(group.warm_drive, supply_dp[group.warm_rec]))
+    wd = jax.tree.map(tile, wd)
+    y_rest = jax.vmap(lambda d: rest_state(params, d))(wd)
+    nw = 0 if warmup == "rest" else group.n_warm
+    start = tile(nw - group.warm_periods) if nw else jnp.zeros(k * c, dtype=jnp.int32)
+    params_b = _broadcast_params(params, k * c)
+
+    def period(carry, s):
+        y, _, res = carry
+        y_in = jnp.where((s <= start)[:, None], y_rest, y)
+        d = jax.tree.map(lambda a, b: jnp.where(s < nw, a, b), wd, cyc)
+        ys, y_end, r, _ = _solve_batch(params_b, d, y_in, 1, n, dt, tol["rtol"], tol["atol"],
+                                       tol["max_steps"], save=(LIFT_INDEX,))
+        return (y_end, ys[:, :, 0], jnp.maximum(res, jnp.where(s >= start, r, 0))), None
+
+    init = (y_rest, jnp.zeros((k * c, n)), jnp.zeros(k * c, dtype=jnp.int32))
+    (_, lift, res), _ = jax.lax.scan(period, init, jnp.arange(nw + 1))
+    return lift.reshape(k, c, n), res.reshape(k, c)
+
+
+def delay_offset(group: Group, lift, shift, offsets):
+    """The raw lift (C, n) of a group's cycles delayed by ``shift`` (C,) s and offset by
+    their recording's ``offsets`` (m)."""
+    grid = jnp.arange(group.n, dtype=jnp.float64) * group.dt
+    lift = jax.vmap(_delayed, (0, 0, 0, None))(shift, lift, group.n_cycle, grid)
+    return lift + offsets[group.rec][:, None]
+
+
 def _delayed(shift, lift, n_cyc, grid):
-    """``lift`` (samples of one cycle, valid for the first ``n_cyc``, NaN after) delayed by
+    """``lift`` (samples of one cycle, valid for the first ``n_cyc``) delayed by
     ``shift`` s by linear interpolation, held at the cycle's first and last sample (as
     ``np.interp`` clamps at the ends of the cycle's own grid)."""
     held = lift[jnp.minimum(jnp.arange(grid.shape[0]), n_cyc - 1)]
     return jnp.interp(grid - shift, grid, held)
-
-
-def _warm_states(params, drives: Drive, periods: int, n: int, dt: float, tol: dict):
-    """States of the lanes ``drives`` after 0, 1, ..., ``periods`` periods from rest,
-    shape (periods + 1, L, N): one batched solve per period, chained in a ``lax.scan``
-    (one copy of the solve in the compiled program however many periods)."""
-    y_rest = jax.vmap(lambda d: rest_state(params, d))(drives)
-
-    def period(y, _):
-        _, y_end = simulate_batch(params, drives, y, n_samples=n, dt=dt, **tol)
-        return y_end, y_end
-
-    if periods == 1:  # no scan for the common single period
-        ys = period(y_rest, None)[1][None]
-    else:
-        ys = jax.lax.scan(period, y_rest, None, length=periods)[1]
-    return jnp.concatenate([y_rest[None], ys])
 
 
 def huber(r, scale):

@@ -143,6 +143,17 @@ def test_jacobian_matches_central_differences():
     t = jnp.linspace(-1.0, 1.0, 8)
     jvp = eqx.filter_jit(lambda mm, v, dv: jax.jvp(mm.residuals_ad, (v,), (dv,))[1])(m_fd, u, t)
     np.testing.assert_allclose(np.asarray(jvp), jac @ np.asarray(t), rtol=1e-9, atol=1e-9)
+    # the LM driver's one program (residuals, Jacobian with the lag variants as lanes of
+    # the same solve, the solve's tangents only along the parameters that reach it) gives
+    # the same residuals and Jacobian; batches of other widths round differently, which
+    # the adaptive steps carry to about the solve's tolerance
+    full = eqx.filter_jit(lambda mm, v: mm.evaluate_jacobian(v))
+    for mm, want in ((m_fd, jac), (m_ad, jac_ad)):
+        r_f, jac_f, blocks, results = full(mm, u)
+        np.testing.assert_allclose(np.asarray(r_f), np.asarray(res_j(mm, u)), atol=1e-7)
+        np.testing.assert_allclose(np.asarray(jac_f), want, atol=1e-6 * np.max(np.abs(want)))
+        assert [np.asarray(b).shape for b in blocks] == [(2, 600)]
+        assert [np.asarray(x).tolist() for x in results] == [[0, 0]]
 
 
 @pytest.mark.slow

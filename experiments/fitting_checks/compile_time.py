@@ -1,61 +1,36 @@
 # ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
-"""Compile time of each program of the default fit (lower + compile), process and wall time."""
+"""Compile time of each program of the default fit (lower + compile), process and wall time:
+the LM driver's one program with the solve (``_FULL_JIT``: residuals, Jacobian, blocks)
+and the residual program (``_EVAL_JIT``: trial points after a rejected step, optimistix
+and optax). ``CACHE=dir`` to use a persistent cache; ``BENCH=1`` for the benchmark's
+problem (the 5000 rpm recording, 3 cycles)."""
 
 import os
+import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
-jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _default_model import default_model  # enables x64
+
 if os.environ.get("CACHE"):
     jax.config.update("jax_compilation_cache_dir", os.environ["CACHE"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-import fitting
 import fitting._fit as F
-from epvajax import default_params
-from epvajax._bench_csv import read_bench_csv
-from epvajax.cli._fit import DEFAULT_DATA, data_dir
-from fitting._problem import build_groups, select_cycles
-from fitting._properties import default_properties, to_unconstrained
+from epvajax.cli._fit import DEFAULT_DATA
 
-print(fitting.__file__)
-recs = [read_bench_csv(os.path.join(data_dir(), f))[0] for f in DEFAULT_DATA]
-s = fitting.FitSettings()
-params = default_params("bench")
-sels = [select_cycles(r, 5, f"r{k}") for k, r in enumerate(recs)]
-groups = build_groups(sels)
-props = default_properties(s.free)
-m = F._Model(
-    base=params,
-    props=props,
-    groups=groups,
-    n_rec=2,
-    n_phys=4,
-    nuis_index=(("offset", 0), ("offset", 1)),
-    cycle_kinds=("shift", "lag"),
-    n_cycles=10,
-    warmup="recording",
-    loss="l2",
-    robust_scale_mm=0.05,
-)
-u = jnp.concatenate([to_unconstrained(params, props), jnp.zeros(22)])
-progs = [("eval", F._EVAL_JIT, (m, u))]
-if hasattr(F, "_COLS_JIT"):
-    progs.append(("ad_columns", F._COLS_JIT, (m, u)))
-else:
-    progs.append(("jacobian", F._JAC_JIT, (m, u)))
-for name, fn, args in progs:
+m, u = default_model(DEFAULT_DATA[1:], 3) if os.environ.get("BENCH") else default_model()
+print(f"load average {os.getloadavg()[0]:.1f}")
+for name, fn in (("full", F._FULL_JIT), ("eval", F._EVAL_JIT)):
     c0, w0 = time.process_time(), time.perf_counter()
-    low = fn.lower(*args)
+    low = fn.lower(m, u)
     c1, w1 = time.process_time(), time.perf_counter()
     comp = low.compile()
     c2, w2 = time.process_time(), time.perf_counter()
-    out = comp(*args) if False else fn(*args)
-    jax.block_until_ready(out)
+    jax.block_until_ready(comp(m, u))
     c3, w3 = time.process_time(), time.perf_counter()
-    out = fn(*args)
-    jax.block_until_ready(out)
+    jax.block_until_ready(comp(m, u))
     c4, w4 = time.process_time(), time.perf_counter()
     txt = low.as_text()
     print(
