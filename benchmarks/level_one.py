@@ -60,21 +60,15 @@ def scipy_lift(method, rtol, op=OP):
     return y[ode.lift_index], nfev
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
-    args = ap.parse_args()
-    reps = 2 if args.quick else 5
-    print(f"# level-one benchmark ({platform.processor() or platform.machine()}, "
-          f"jax {jax.__version__}, {jax.device_count()} device(s) {jax.devices()[0].platform})")
-
+def sections_1_to_3(args, reps):
     # reference: our solver at a very tight tolerance, checked against Radau
     t0 = time.perf_counter()
     ref = np.asarray(ours(1e-11, max_steps=200_000))
     assert np.all(np.isfinite(ref)), "reference solve failed"
     print(f"reference (Tsit5, tol 1e-11) in {time.perf_counter() - t0:.1f} s (incl. compile)")
     radau_ref, _ = scipy_lift("Radau", 1e-10)
-    print(f"reference check: |Tsit5 1e-11 - Radau 1e-10| max = {np.max(np.abs(radau_ref - ref)):.2e} m")
+    err = np.max(np.abs(radau_ref - ref))
+    print(f"reference check: |Tsit5 1e-11 - Radau 1e-10| max = {err:.2e} m")
 
     # 1. work-precision of ours
     print("\n## work-precision, epvajax Tsit5 (one 100 ms cycle)\n")
@@ -150,6 +144,20 @@ def main():
         print(f"SciPy {method} (tol {tol:g}) point by point: {t_sp * 1e3:.0f} ms -> "
               f"ratio {t_sp / t_mat:.1f}x (vmapped diffrax: {t_sp / t_vmap:.1f}x)")
 
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
+    ap.add_argument("--gradients-only", action="store_true",
+                    help="only section 4 (value and gradient against one forward solve)")
+    args = ap.parse_args()
+    reps = 2 if args.quick else 5
+    print(f"# level-one benchmark ({platform.processor() or platform.machine()}, "
+          f"jax {jax.__version__}, {jax.device_count()} device(s) {jax.devices()[0].platform})")
+
+    if not args.gradients_only:
+        sections_1_to_3(args, reps)
+
     # 4. value + gradient
     ref_lift = e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.65, cd_out=0.7,
                                            alpha_p=0.85), OP).lift
@@ -162,20 +170,31 @@ def main():
     fwd = jax.jit(lambda x: loss(x, None))
     fwd_b = jax.jit(lambda x: loss(x, "forward"))
     vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
+    rca = diffrax.RecursiveCheckpointAdjoint()
+    vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
     fm = diffrax.ForwardMode()
     jac_fm = jax.jit(lambda x: (loss(x, fm), jax.jacfwd(lambda z: loss(z, fm))(x)))
     print("\n## value and gradient of a trace loss (4 parameters)\n")
-    rows = []
-    for name, fn in (("forward solve", fwd), ("forward solve (batched segment solver)", fwd_b),
-                     ("value+grad, reverse", vg_rev),
-                     ("value+jacfwd, forward (batched segment solver)", jac_fwd),
-                     ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm)):
+    calls = (("forward solve", fwd), ("forward solve (batched segment solver)", fwd_b),
+             ("value+grad, reverse (stored-step discrete adjoint)", vg_rev),
+             ("value+grad, reverse (diffrax RecursiveCheckpointAdjoint)", vg_rca),
+             ("value+jacfwd, forward (batched segment solver)", jac_fwd),
+             ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm))
+    comps = []
+    for name, fn in calls:
         t0 = time.perf_counter()
         jax.block_until_ready(fn(x0))
-        comp = time.perf_counter() - t0
-        dt, _ = best_time(lambda fn=fn: fn(x0), reps)
-        rows.append((name, dt, comp))
+        comps.append(time.perf_counter() - t0)
+    # Interleaved rounds, best of each: a burst of load on a shared machine then hits
+    # every call alike instead of one of them.
+    best = [np.inf] * len(calls)
+    for _ in range(3 * reps):
+        for k, (_, fn) in enumerate(calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(x0))
+            best[k] = min(best[k], time.perf_counter() - t0)
+    rows = [(name, dt, comp) for (name, _), dt, comp in zip(calls, best, comps)]
     base, base_b = rows[0][1], rows[1][1]
     print("| call | time (ms) | ratio to forward solve (diffrax) | ratio to the batched "
           "solver's forward solve | compile + first call (s) |")

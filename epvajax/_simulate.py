@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._adjoint import stored_step_solve
 from ._errors import EpvaError
 from ._level_one import (
     I1,
@@ -181,7 +182,19 @@ def _traces_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max
 
 
 def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps):
-    """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1."""
+    """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1.
+
+    ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
+    steps (``epvajax._adjoint``; the forward values are the same diffrax solve); a diffrax
+    adjoint instance is used as given.
+    """
+    if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
+        solve = stored_step_solve(_vector_field_scaled, _segment_field, int(max_steps))
+        us, uend, result, nsteps = solve(
+            params, drive, jnp.asarray(y0) / _SCALE, ts, jump_ts, jnp.asarray(t1, jnp.float64),
+            jnp.asarray(rtol, jnp.float64), jnp.asarray(atol, jnp.float64),
+        )
+        return us * _SCALE[None, :], uend * _SCALE, result, nsteps
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
     )

@@ -1,0 +1,271 @@
+"""Reverse mode through diffrax's Tsit5 by the discrete adjoint of its recorded steps.
+
+``simulate(..., adjoint="reverse")`` differentiates this. The forward pass is the same
+``diffrax.diffeqsolve`` (Tsit5, PI step control, the solenoid edges as jump times) as the
+plain solve, and it also saves every accepted step (``SubSaveAt(steps=True)``: the step's
+end time and state, a (max_steps, 20) buffer). The backward pass then runs over the steps
+from the last to the first and pulls the cotangent back through each one with ``jax.vjp``
+of the Tsit5 step map (its seven stages, the update and the dense output), with the step
+sizes held as the forward pass chose them. This is discretise-then-optimise: the gradient
+is that of the computed trace, to rounding, like diffrax's ``RecursiveCheckpointAdjoint``,
+but with every step stored there is no recomputation from checkpoints, and each step's
+vector-field VJP is taken only with respect to the inputs that are being differentiated
+(``custom_vjp`` with symbolic zeros: a loss in four parameters pays for four, not for the
+60 leaves of :class:`epvajax.Params`). The cost is measured in ``benchmarks/level_one.py``.
+
+Sample times: sample j at t_j lies in the step (t0_n, t1_n] that contains it and is the
+Tsit5 dense output y_n + sum_i b_i(theta_j) h_n k_i, theta_j = (t_j - t0_n) / h_n. Its
+cotangent is linear in the stage increments h_n k_i, so the per-step sums
+sum_j b_i(theta_j) g_j are gathered before the loop with one segment sum.
+
+Switching times: a step that ends on a solenoid edge has t1 = edge (diffrax stops one ulp
+before it); every other step has a fixed size, so t1 = t0 + h. Carrying the cotangent of
+the step times through these two relations gives the derivative with respect to the edges
+(``drive.lag``, ``drive.on_time``, ``drive.period``), the same discrete sensitivity the
+batched solver propagates in forward mode. Sample times themselves are not differentiated
+(the samples past the end of the run, clamped to it, are masked in the trace).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import jax
+import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
+
+from ._level_one import commands
+from ._rk import _A_PAD, _dense_weights
+
+_DENSE_DERIV = jax.vmap(jax.jacfwd(_dense_weights))
+
+
+def _stages(field, u0, h):
+    """Tsit5's stage inputs U_i and stage increments h k_i = h f(U_i), i = 1..7.
+
+    U_i = u0 + sum_m a_im h k_m; Tsit5's last row of ``a`` is its ``b``, so U_7 is the new
+    state u1 (first same as last). Unrolled: the forward stages fuse well.
+    """
+    us, kk = [], []
+    for i in range(7):
+        ui = u0
+        for m in range(i):
+            if _A_PAD[i, m] != 0.0:
+                ui = ui + _A_PAD[i, m] * kk[m]
+        us.append(ui)
+        kk.append(h * field(ui))
+    return jnp.stack(us), jnp.stack(kk)
+
+
+def _step_vjp(field_vjp, us, kk, h, u1_bar, k_bar, theta_bar):
+    """Pull (u1_bar, k_bar) back through one Tsit5 step whose stages were ``(us, kk)``.
+
+    ``field_vjp(u, v) -> (u_bar, theta_bar)`` is the VJP of the vector field at ``u``
+    (``theta_bar`` the cotangent of the differentiated parameters, a pytree like
+    ``theta_bar`` given, to which it is added). Returns ``(u0_bar, h_bar, theta_bar)``.
+    In reverse order of :func:`_stages`: the cotangent of h k_i is its direct part
+    ``k_bar[i]`` plus sum_{j > i} a_ji U_j_bar, and U_i_bar is the field's pull-back of
+    h times it (plus ``u1_bar`` for U_7 = u1). One copy of the field's VJP in a loop over
+    the stages: unrolled, XLA's CPU program for one step's pull-back grew to 87 s of
+    compilation and 0.74 ms a step (measured), against ~0.1 ms in this form.
+    """
+    at = jnp.asarray(_A_PAD.T)
+
+    def stage(j, c):
+        i = 6 - j
+        ubars, th = c
+        ki_bar = k_bar[i] + jnp.sum(at[i][:, None] * ubars, axis=0)
+        ui_bar, th_i = field_vjp(us[i], h * ki_bar)
+        ui_bar = ui_bar + (i == 6) * u1_bar
+        th = jax.tree_util.tree_map(jnp.add, th, th_i)
+        return ubars.at[i].set(ui_bar), th
+
+    ubars, th = jax.lax.fori_loop(0, 7, stage, (jnp.zeros_like(us), theta_bar))
+    k_all = k_bar + jnp.sum(at[:, :, None] * ubars[None], axis=1)
+    return jnp.sum(ubars, axis=0), jnp.sum(k_all * kk) / h, th
+
+
+def _split(tree, perturbed):
+    """The perturbed leaves of ``tree`` (a list) and a function putting them back."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    flags = jax.tree_util.tree_leaves(perturbed)
+    idx = [i for i, f in enumerate(flags) if f]
+
+    def merge(diff):
+        full = list(leaves)
+        for i, v in zip(idx, diff):
+            full[i] = v
+        return jax.tree_util.tree_unflatten(treedef, full)
+
+    return [leaves[i] for i in idx], merge, idx, treedef, len(leaves)
+
+
+def _value(x):
+    return jax.tree_util.tree_map(lambda p: p.value, x)
+
+
+def _flags(x):
+    return jax.tree_util.tree_map(lambda p: p.perturbed, x)
+
+
+def _diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, steps):
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
+    )
+    subs = [diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]
+    if steps:
+        subs.append(diffrax.SubSaveAt(steps=True))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field_t),
+        diffrax.Tsit5(),
+        0.0,
+        t1,
+        dt0=1e-6,
+        y0=u0,
+        args=args,
+        saveat=diffrax.SaveAt(subs=subs),
+        stepsize_controller=controller,
+        adjoint=diffrax.RecursiveCheckpointAdjoint(),
+        max_steps=max_steps,
+        throw=False,
+    )
+    return sol
+
+
+@functools.cache
+def stored_step_solve(field_t, field_seg, max_steps: int):
+    """Build ``solve(params, drive, u0, ts, edges, t1, rtol, atol) -> (us, u_end, result,
+    num_steps)``, one diffrax solve from 0 to ``t1`` with the ``edges`` as jump times.
+
+    - `field_t(t, u, (params, drive))`: the scaled vector field, time-dependent through
+      the solenoid commands (what diffrax integrates).
+    - `field_seg(u, (params, drive), cmd)`: the same field with the commands of the segment
+      given (what the backward pass differentiates; equal to ``field_t`` inside a segment).
+
+    ``us`` are the scaled states at ``ts`` (in [0, t1]), ``u_end`` the scaled state at
+    ``t1``. Differentiable in reverse mode with respect to ``params``, ``drive``, ``u0``,
+    ``edges`` and ``t1``; ``max_steps`` bounds the accepted and rejected steps.
+    """
+
+    def primal(params, drive, u0, ts, edges, t1, rtol, atol):
+        sol = _diffrax_solve(
+            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, False
+        )
+        us, uend = sol.ys
+        return us, uend[-1], sol.result._value, sol.stats["num_steps"]
+
+    solve = jax.custom_vjp(primal)
+
+    def fwd(params, drive, u0, ts, edges, t1, rtol, atol):
+        flags = (_flags(params), _flags(drive), u0.perturbed, (edges.perturbed, t1.perturbed))
+        params, drive, u0 = _value(params), _value(drive), u0.value
+        ts, edges, t1, rtol, atol = ts.value, edges.value, t1.value, rtol.value, atol.value
+        sol = _diffrax_solve(
+            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, True
+        )
+        us, uend, ustep = sol.ys
+        _, _, tstep = sol.ts
+        out = (us, uend[-1], sol.result._value, sol.stats["num_steps"])
+        naccepted = sol.stats["num_accepted_steps"]
+        return out, (flags, params, drive, u0, ts, edges, t1, tstep, ustep, naccepted)
+
+    def bwd(res, cts):
+        flags, params, drive, u0, ts, edges, t1, tstep, ustep, nsteps = res
+        p_flags, d_flags, u0_flag, (e_flag, t1_flag) = flags
+        with_times = e_flag or t1_flag
+        us_bar, uend_bar = cts[0], cts[1]
+        n = u0.shape[0]
+        if isinstance(us_bar, SymbolicZero):
+            us_bar = jnp.zeros((ts.shape[0], n), dtype=u0.dtype)
+        if isinstance(uend_bar, SymbolicZero):
+            uend_bar = jnp.zeros((n,), dtype=u0.dtype)
+        all_edges = jnp.concatenate([edges, jnp.reshape(t1, (1,))])
+
+        # The steps: (t0, t1, u0) of step m; past nsteps they are padding.
+        live = jnp.arange(max_steps) < nsteps
+        t1s = jnp.where(live, tstep, jnp.inf)
+        t0s = jnp.concatenate([jnp.zeros(1, t1s.dtype), t1s[:-1]])
+        u0s = jnp.concatenate([u0[None], ustep[:-1]])
+        mids = jnp.where(live, 0.5 * (t0s + t1s), 0.0)
+        c1, c2 = commands(mids, drive)
+        cmds = jnp.stack([c1, c2], axis=-1)
+        hs = jnp.where(live, t1s - t0s, 1.0)
+        # Which steps end on an edge (diffrax ends them one ulp before it).
+        dist = jnp.abs(t1s[:, None] - all_edges[None, :])
+        edge_idx = jnp.argmin(dist, axis=1)
+        scale = jnp.maximum(jnp.abs(all_edges[edge_idx]), 1e-9)
+        near = jnp.min(dist, axis=1) <= 1e-14 * scale
+
+        # Sample cotangents gathered per step (see the module docstring).
+        step_of = jnp.clip(jnp.searchsorted(t1s, ts, side="left"), 0, nsteps - 1)
+        theta = (ts - t0s[step_of]) / hs[step_of]
+        w = _dense_weights(theta)  # (7, n_samples)
+        g_direct = jax.ops.segment_sum(us_bar, step_of, num_segments=max_steps)
+        g_k = jax.ops.segment_sum(
+            w.T[:, :, None] * us_bar[:, None, :], step_of, num_segments=max_steps
+        )  # (max_steps, 7, n)
+        if with_times:
+            dw = _DENSE_DERIV(theta)  # (n_samples, 7)
+            h_j = hs[step_of]
+            g_t0 = jax.ops.segment_sum(
+                (dw * ((theta - 1.0) / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
+                step_of, num_segments=max_steps,
+            )
+            g_t1 = jax.ops.segment_sum(
+                (dw * (-theta / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
+                step_of, num_segments=max_steps,
+            )
+
+        diff_p, merge_p, idx_p, tdef_p, nleaf_p = _split(params, p_flags)
+        diff_d, merge_d, idx_d, tdef_d, nleaf_d = _split(drive, d_flags)
+
+        def body(carry):
+            m, lam, t_bar, gp, gd, ge = carry
+            u_start, cmd = u0s[m], cmds[m]
+            h = hs[m]
+
+            def f(u, dp, dd):
+                return field_seg(u, (merge_p(dp), merge_d(dd)), cmd)
+
+            def field_vjp(u, v):
+                _, vjp = jax.vjp(f, u, diff_p, diff_d)
+                u_bar, dp_bar, dd_bar = vjp(v)
+                return u_bar, (dp_bar, dd_bar)
+
+            us, kk = _stages(lambda u: f(u, diff_p, diff_d), u_start, h)
+            u_bar, h_bar, (gp, gd) = _step_vjp(field_vjp, us, kk, h, lam, g_k[m], (gp, gd))
+            if with_times:
+                t0_bar = -h_bar + jnp.sum(g_t0[m] * kk)
+                t1_bar = h_bar + jnp.sum(g_t1[m] * kk) + t_bar
+                on_edge = near[m]
+                ge = ge.at[edge_idx[m]].add(jnp.where(on_edge, t1_bar, 0.0))
+                t_bar = t0_bar + jnp.where(on_edge, 0.0, t1_bar)
+            return m - 1, u_bar + g_direct[m], t_bar, gp, gd, ge
+
+        zeros_p = [jnp.zeros_like(x) for x in diff_p]
+        zeros_d = [jnp.zeros_like(x) for x in diff_d]
+        carry = (nsteps - 1, uend_bar, jnp.zeros((), u0.dtype), zeros_p, zeros_d,
+                 jnp.zeros_like(all_edges))
+        _, lam, _, gp, gd, ge = jax.lax.while_loop(lambda c: c[0] >= 0, body, carry)
+
+        p_full = [None] * nleaf_p
+        for i, v in zip(idx_p, gp):
+            p_full[i] = v
+        d_full = [None] * nleaf_d
+        for i, v in zip(idx_d, gd):
+            d_full[i] = v
+        p_bar = jax.tree_util.tree_unflatten(tdef_p, p_full)
+        d_bar = jax.tree_util.tree_unflatten(tdef_d, d_full)
+        e_bar = t1_bar = None
+        if e_flag:
+            e_bar = ge[:-1]
+        if t1_flag:
+            t1_bar = ge[-1]
+        return p_bar, d_bar, (lam if u0_flag else None), None, e_bar, t1_bar, None, None
+
+    solve.defvjp(fwd, bwd, symbolic_zeros=True)
+    return solve
+
+
+__all__ = ["stored_step_solve"]
