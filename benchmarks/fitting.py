@@ -29,9 +29,16 @@ tolerances (``ftol = xtol = 1e-12``) and is stopped there, or after ``--scipy-bu
 seconds (then only a lower bound of the ratio is known, and it says so). SciPy's own
 stop at ``ftol = xtol = 1e-8`` is reported beside it from the same run's history.
 
-Reported: both times to the target (ours with the compile/first evaluation included and
-apart) and their ratios, each side's iterations and evaluations, final losses, and the
-distance between the two solutions in units of our standard errors.
+**Compilation.** Our side runs twice, each in a fresh Python process, with JAX's persistent
+compilation cache in a temporary directory (never the user's; removed afterwards): the
+first run compiles cold (the cache empty; it fills it), the second loads the compiled
+programs from it (as a repeated ``epvajax fit`` does; tracing is not cached). Reported,
+each as a ratio to SciPy's time: cold, warm cache, and without compilation (the cold run's
+time to the target less its first evaluation, plus one evaluation's run time measured
+after the fit).
+
+Reported besides: each side's iterations and evaluations, wall and CPU time, final losses,
+and the distance between the two solutions in units of our standard errors.
 
 Run: ``.venv/bin/python benchmarks/fitting.py [--cycles N] [--target T] [--scipy-budget S]``.
 """
@@ -40,9 +47,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 
 # Run as a script, this file's folder comes first on sys.path and this module would shadow
@@ -174,6 +185,65 @@ def scipy_problem(selections, base):
     return fun, x0, (np.asarray(lo), np.asarray(hi)), diff_step, sparsity, counter
 
 
+def _selections(args):
+    files = DEFAULT_DATA if args.default_fit else DEFAULT_DATA[1:]
+    ncyc = 5 if args.default_fit else args.cycles
+    recs = [read_bench_csv(os.path.join(DATA_DIR, f))[0] for f in files]
+    return files, recs, [select_cycles(r, ncyc, f) for r, f in zip(recs, files)], ncyc
+
+
+def ours_only(args):
+    """Our side alone (run in a fresh subprocess by :func:`main`): the fit, then one more
+    evaluation of its one program at the optimum (its run time after compilation); the
+    figures as JSON to ``args.ours_only``."""
+    files, recs, sels, ncyc = _selections(args)
+    base = e.default_params("bench")
+    settings = fitting.FitSettings(max_cycles=ncyc, xtol=XTOL, ftol=FTOL, max_iter=100)
+    cpu = []
+    c0, t0 = time.process_time(), time.perf_counter()
+    res = fitting.fit(recs, base, settings,
+                      callback=lambda *a: cpu.append(time.process_time() - c0) if not cpu else None)
+    t_total, cpu_total = time.perf_counter() - t0, time.process_time() - c0
+    from fitting._fit import _FULL
+
+    one = []
+    for _ in range(2):
+        t1 = time.perf_counter()
+        jax.block_until_ready(_FULL(res._model, res._u))
+        one.append(time.perf_counter() - t1)
+    doc = dict(
+        wall_s=t_total, cpu_s=cpu_total, first_evaluation_s=res.compile_time_s,
+        first_evaluation_cpu_s=cpu[0], one_evaluation_s=min(one),
+        iterations=res.iterations, converged=res.converged, reason=res.reason,
+        sigma_mm=res.residual_stats["sigma_mm"],
+        history=[dict(iteration=h["iteration"], loss=h["loss"], time_s=h["time_s"])
+                 for h in res.history],
+        values=[res.parameters[k].value for k in FREE],
+        stderr=[res.parameters[k].stderr for k in FREE],
+    )
+    with open(args.ours_only, "w") as f:
+        json.dump(doc, f)
+
+
+def _run_ours(args, cache_dir, label):
+    """Our side in a fresh Python process with JAX's persistent compilation cache in
+    ``cache_dir`` (as ``epvajax fit`` keeps one): its figures, and the cache's file count."""
+    out = os.path.join(cache_dir, "..", f"ours-{label}.json")
+    cmd = [sys.executable, os.path.abspath(__file__), "--ours-only", out,
+           "--cycles", str(args.cycles)] + (["--default-fit"] if args.default_fit else [])
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=cache_dir)
+    subprocess.run(cmd, check=True, env=env)
+    with open(out) as f:
+        doc = json.load(f)
+    doc["cache_files"] = sum(len(fs) for _, _, fs in os.walk(cache_dir))
+    return doc
+
+
+def _to_target(doc, target):
+    h = next(h for h in doc["history"] if h["loss"] <= target)
+    return h["time_s"], h["iteration"]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=3, help="cycles per recording (default 3)")
@@ -184,45 +254,58 @@ def main():
                     help="accuracy target: loss within this many s^2 of our optimum (0.05)")
     ap.add_argument("--scipy-budget", type=float, default=400.0,
                     help="wall-time budget of the SciPy side, s (default 400)")
+    ap.add_argument("--ours-only", metavar="JSON", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.ours_only:
+        return ours_only(args)
     from scipy.optimize import least_squares
 
     print(f"# fitting benchmark ({platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, jax {jax.__version__}, {jax.devices()[0].platform}; "
           f"load average {os.getloadavg()[0]:.1f})")
-    files = DEFAULT_DATA if args.default_fit else DEFAULT_DATA[1:]
-    ncyc = 5 if args.default_fit else args.cycles
-    recs = [read_bench_csv(os.path.join(DATA_DIR, f))[0] for f in files]
+    files, recs, sels, ncyc = _selections(args)
     base = e.default_params("bench")
-    sels = [select_cycles(r, ncyc, f) for r, f in zip(recs, files)]
     for f, sel in zip(files, sels):
         print(f"data: {f}, cycles {list(sel.cycles)}")
     print(f"free {', '.join(FREE)}; nuisances: offset per recording, shift and lag per cycle")
 
-    settings = fitting.FitSettings(max_cycles=ncyc, xtol=XTOL, ftol=FTOL, max_iter=100)
-    t0 = time.perf_counter()
-    res = fitting.fit(recs, base, settings)
-    t_ours = time.perf_counter() - t0
-    ours_x = np.asarray([res.parameters[k].value for k in FREE])
-    ours_se = np.asarray([res.parameters[k].stderr for k in FREE])
-    ours_loss = res.history[-1]["loss"]
-    s2 = res.residual_stats["sigma_mm"] ** 2
+    # Our side twice, each in a fresh process, sharing a temporary persistent compilation
+    # cache (never the user's): the first compiles cold (the cache empty; it fills it),
+    # the second loads from it, as a repeated `epvajax fit` does.
+    tmp = tempfile.mkdtemp(prefix="epvajax-fit-bench-")
+    cache = os.path.join(tmp, "jax-cache")
+    os.makedirs(cache)
+    try:
+        cold = _run_ours(args, cache, "cold")
+        warm = _run_ours(args, cache, "warm")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    ours_x, ours_se = np.asarray(cold["values"]), np.asarray(cold["stderr"])
+    ours_loss = cold["history"][-1]["loss"]
+    s2 = cold["sigma_mm"] ** 2
     target = ours_loss + args.target * s2
-    t_ours_target = next(h["time_s"] for h in res.history if h["loss"] <= target)
-    it_target = next(h["iteration"] for h in res.history if h["loss"] <= target)
-    tc = res.compile_time_s
-    print(f"\nepvajax (scaled LM, forward sensitivities): {t_ours:.1f} s wall to its stop "
-          f"(first evaluation incl. compile {tc:.1f} s), {res.iterations} iterations, "
-          f"{'converged' if res.converged else 'NOT converged'} ({res.reason}), "
-          f"loss {ours_loss:.6g} mm^2 (s = {res.residual_stats['sigma_mm'] * 1e3:.2f} um)")
+    t_cold, it_target = _to_target(cold, target)
+    t_warm, _ = _to_target(warm, target)
+    # run time without compilation: to the target less the first evaluation, plus that
+    # evaluation's own run time (one more call of the compiled program at the end)
+    t_run = t_cold - cold["first_evaluation_s"] + cold["one_evaluation_s"]
+    for label, d in (("cold", cold), ("warm", warm)):
+        print(f"\nepvajax (scaled LM, forward sensitivities), {label} persistent cache "
+              f"({d['cache_files']} files in it after the run): {d['wall_s']:.1f} s wall / "
+              f"{d['cpu_s']:.1f} CPU s to its stop (first evaluation incl. compile "
+              f"{d['first_evaluation_s']:.1f} s wall / {d['first_evaluation_cpu_s']:.1f} CPU s), "
+              f"{d['iterations']} iterations, "
+              f"{'converged' if d['converged'] else 'NOT converged'} ({d['reason']}), "
+              f"loss {d['history'][-1]['loss']:.6g} mm^2 (s = {d['sigma_mm'] * 1e3:.2f} um)")
     print(f"accuracy target: loss <= {target:.6g} mm^2 (optimum + {args.target:g} s^2); "
-          f"epvajax reached it at iteration {it_target}, {t_ours_target:.1f} s "
-          f"({t_ours_target - tc:.1f} s after the first evaluation)")
+          f"epvajax reached it at iteration {it_target}: cold {t_cold:.1f} s, warm cache "
+          f"{t_warm:.1f} s, without compilation {t_run:.1f} s (one evaluation "
+          f"{cold['one_evaluation_s']:.2f} s)")
 
     fun, x0, bounds, diff_step, sparsity, counter = scipy_problem(
         [(r, sel.cycles) for r, sel in zip(recs, sels)], base)
     counter["target"] = target
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     counter["deadline"] = t0 + args.scipy_budget
     outcome, sp = "stopped", None
     try:
@@ -234,11 +317,11 @@ def main():
         outcome, x_sp = "reached", np.asarray(hit.args[0])
     except _OutOfTime as late:
         outcome, x_sp = "out of time", np.asarray(late.args[0])
-    t_scipy = time.perf_counter() - t0
+    t_scipy, c_scipy = time.perf_counter() - t0, time.process_time() - c0
     log = counter["log"]
     sp_loss = min(v for _, v in log)
     print(f"SciPy least_squares (trf, sparse FD Jacobian) over solve_ivp LSODA: "
-          f"{t_scipy:.1f} s wall, {counter['fun']} residual evaluations "
+          f"{t_scipy:.1f} s wall / {c_scipy:.1f} CPU s, {counter['fun']} residual evaluations "
           f"({counter['solves']} ODE solves), best loss {sp_loss:.6g} mm^2 "
           f"({(sp_loss - ours_loss) / s2:+.2f} s^2 from our optimum); "
           + ("reached the target" if outcome == "reached" else
@@ -249,9 +332,10 @@ def main():
     for k, a, s, b in zip(FREE, ours_x, ours_se, x_sp[: len(FREE)]):
         print(f"| {k} | {a:.6g} | {s:.3g} | {b:.6g} | {(b - a) / s:+.2f} |")
     bound = "" if outcome == "reached" else " at least (SciPy did not get there)"
-    print(f"\ntime to the target, SciPy / epvajax: {t_scipy / t_ours_target:.1f}x{bound} with "
-          f"our compile included, {t_scipy / max(t_ours_target - tc, 1e-9):.1f}x{bound} "
-          "without")
+    print(f"\ntime to the target, SciPy / epvajax{bound}: {t_scipy / t_cold:.1f}x cold "
+          f"(compilation included, no cached programs), {t_scipy / t_warm:.1f}x with the "
+          f"persistent cache warm, {t_scipy / max(t_run, 1e-9):.1f}x without compilation "
+          f"(load average at the end {os.getloadavg()[0]:.1f})")
 
 
 if __name__ == "__main__":
