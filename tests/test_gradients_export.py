@@ -63,3 +63,58 @@ def test_scipy_integration_agrees_with_simulate():
     assert np.all(np.isfinite(lift)) and nfev > 0
     assert np.max(np.abs(lift - np.asarray(tr.lift))) < 2e-6  # 2 um on a 5 mm lift
     assert np.max(lift) == pytest.approx(float(np.max(tr.lift)), rel=1e-3)
+
+
+def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
+    """The stored-step discrete adjoint (adjoint="reverse") is the gradient of the same
+    computed trace as diffrax's RecursiveCheckpointAdjoint: equal to rounding, alone and
+    under vmap (simulate_matrix)."""
+    import diffrax
+
+    x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
+    ref = e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.65, cd_out=0.7, alpha_p=0.85), OP).lift
+
+    def loss(x, adjoint):
+        p = e.replace_params(P, **dict(zip(NAMES, x)))
+        return jnp.mean((e.simulate(p, OP, adjoint=adjoint).lift - ref) ** 2) * 1e6
+
+    g_new = jax.jit(jax.grad(lambda x: loss(x, "reverse")))(x0)
+    g_rca = jax.jit(jax.grad(lambda x: loss(x, diffrax.RecursiveCheckpointAdjoint())))(x0)
+    assert np.all(np.abs(np.asarray(g_rca)) > 1e-4)
+    np.testing.assert_allclose(np.asarray(g_new), np.asarray(g_rca), rtol=1e-9)
+
+    ops = [OP, e.OperatingPoint(40.0, 24.0, 0.30, 3.0)]
+
+    def mloss(cf, adjoint):
+        tr = e.simulate_matrix(e.replace_params(P, c_f=cf), ops, adjoint=adjoint)
+        return jnp.nansum(tr.lift**2) * 1e6
+
+    m_new = jax.grad(lambda c: mloss(c, "reverse"))(80.0)
+    m_rca = jax.grad(lambda c: mloss(c, diffrax.RecursiveCheckpointAdjoint()))(80.0)
+    assert abs(float(m_rca)) > 1.0
+    np.testing.assert_allclose(float(m_new), float(m_rca), rtol=1e-9)
+
+
+def test_reverse_mode_switching_time_derivative():
+    """jax.grad with respect to the lag (a solenoid edge) in reverse mode: the discrete
+    sensitivity the batched solver propagates in forward mode, and central differences."""
+    drive0 = OP.drive()
+    ref = e.simulate(e.replace_params(P, c_f=70.0), OP).lift
+    n = ref.shape[0]
+
+    def loss(lag, adjoint):
+        d = type(drive0)(drive0.supply, drive0.oil, drive0.period, drive0.on_time, lag)
+        tr, _ = e.simulate_cycle(P, d, e.rest_state(P, d), n, adjoint=adjoint, rtol=TOL, atol=TOL)
+        return jnp.nanmean((tr.lift - ref) ** 2) * 1e6
+
+    lag0 = float(drive0.lag)
+    g_rev = float(jax.jit(jax.grad(lambda lag: loss(lag, "reverse")))(lag0))
+    g_fwd = float(jax.jit(jax.jacfwd(lambda lag: loss(lag, "forward")))(lag0))
+    value = jax.jit(lambda lag: loss(lag, None))
+    h = 1e-6  # 1 us on a 5 ms lag
+    fd = (float(value(lag0 + h)) - float(value(lag0 - h))) / (2 * h)
+    assert abs(fd) > 1.0
+    np.testing.assert_allclose(g_rev, fd, rtol=2e-3)
+    # the two solvers take their own step sequences (diffrax's jump clipping, the batched
+    # solver's segments): their discrete sensitivities agree to ~3e-4 at this tolerance
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-3)
