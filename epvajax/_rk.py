@@ -15,7 +15,7 @@ It is the same method as ``diffrax.Tsit5`` with ``diffrax.PIDController`` (the s
 tableau, imported from diffrax, the same dense output and the same PI step rule with
 ``factor`` non-differentiable), and ``tests/test_batched.py`` checks it against diffrax. It is
 forward-differentiable (``jax.jvp``/``jax.jacfwd``; ``lax.while_loop`` has no reverse rule:
-reverse mode stays with diffrax's checkpointed adjoint).
+reverse mode goes through diffrax and ``epvajax._adjoint``).
 
 Segments: each lane's time axis is cut at known edges (solenoid switches, period ends); the
 vector field in a segment is given the segment's solenoid commands explicitly, no step

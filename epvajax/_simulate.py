@@ -46,8 +46,8 @@ from ._units import BENCH_DT
 RTOL = 1e-6
 ATOL = 1e-6
 #: Step budget per simulated period (a 100 ms cycle takes ~1,400 steps at the default
-#: tolerance). It sizes the reverse-mode checkpointing: a budget 3x the need keeps
-#: value-and-gradient at ~3.5x one solve, where 16,384 made it ~6x (benchmarks/level_one.py).
+#: tolerance). In reverse mode it also sizes the stored steps (max_steps x 20 states, and
+#: the per-step sample cotangents, max_steps x 7 x 20, about 4.6 MB a period).
 MAX_STEPS = 4096
 
 _SCALE = np.asarray(STATE_SCALE)  # NumPy: importing epvajax must not start a JAX backend
@@ -318,8 +318,9 @@ def simulate(
     - `op`: an :class:`epvajax.OperatingPoint` or an SI :class:`epvajax.Drive`.
     - `cycles`: number of solenoid periods, starting from rest (or from `y0`).
     - `dt`: sample period of the returned trace, s (default the bench's 40 us).
-    - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5 with its checkpointed adjoint, for
-      ``jax.grad``) or ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same
+    - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5, for ``jax.grad`` by the discrete
+      adjoint of its recorded steps, ``epvajax._adjoint``, which also gives derivatives with
+      respect to the switching times), a ``diffrax.AbstractAdjoint`` used as given, or ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same
       Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with
       respect to the switching times ``drive.lag`` and ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
