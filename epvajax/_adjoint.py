@@ -109,7 +109,10 @@ def _flags(x):
     return jax.tree_util.tree_map(lambda p: p.perturbed, x)
 
 
-def _diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, steps):
+def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, steps=False,
+                  t0=0.0, adjoint=None):
+    """The level-one model's diffrax solve: Tsit5, PI steps clipped to the jump times,
+    saving at ``ts``, at ``t1`` and (``steps``) at every accepted step."""
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
     )
@@ -119,14 +122,14 @@ def _diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, st
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field_t),
         diffrax.Tsit5(),
-        0.0,
+        t0,
         t1,
         dt0=1e-6,
         y0=u0,
         args=args,
         saveat=diffrax.SaveAt(subs=subs),
         stepsize_controller=controller,
-        adjoint=diffrax.RecursiveCheckpointAdjoint(),
+        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
         max_steps=max_steps,
         throw=False,
     )
@@ -149,9 +152,7 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
     """
 
     def primal(params, drive, u0, ts, edges, t1, rtol, atol):
-        sol = _diffrax_solve(
-            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, False
-        )
+        sol = diffrax_solve(field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps)
         us, uend = sol.ys
         return us, uend[-1], sol.result._value, sol.stats["num_steps"]
 
@@ -161,8 +162,8 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
         flags = (_flags(params), _flags(drive), u0.perturbed, (edges.perturbed, t1.perturbed))
         params, drive, u0 = _value(params), _value(drive), u0.value
         ts, edges, t1, rtol, atol = ts.value, edges.value, t1.value, rtol.value, atol.value
-        sol = _diffrax_solve(
-            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, True
+        sol = diffrax_solve(
+            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, steps=True
         )
         us, uend, ustep = sol.ys
         _, _, tstep = sol.ts
@@ -268,4 +269,4 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
     return solve
 
 
-__all__ = ["stored_step_solve"]
+__all__ = ["diffrax_solve", "stored_step_solve"]

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._adjoint import stored_step_solve
+from ._adjoint import diffrax_solve, stored_step_solve
 from ._errors import EpvaError
 from ._level_one import (
     I1,
@@ -195,23 +195,9 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
             jnp.asarray(rtol, jnp.float64), jnp.asarray(atol, jnp.float64),
         )
         return us * _SCALE[None, :], uend * _SCALE, result, nsteps
-    controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
-    )
-    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field_scaled),
-        diffrax.Tsit5(),
-        t0,
-        t1,
-        dt0=1e-6,
-        y0=y0 / _SCALE,
-        args=(params, drive),
-        saveat=saveat,
-        stepsize_controller=controller,
-        adjoint=_adjoint(adjoint),
-        max_steps=max_steps,
-        throw=False,
+    sol = diffrax_solve(
+        _vector_field_scaled, (params, drive), y0 / _SCALE, t1, ts, jump_ts, rtol, atol,
+        max_steps, t0=t0, adjoint=_adjoint(adjoint),
     )
     ys, yend = sol.ys
     return ys * _SCALE[None, :], yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
@@ -320,8 +306,8 @@ def simulate(
     - `dt`: sample period of the returned trace, s (default the bench's 40 us).
     - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5, for ``jax.grad`` by the discrete
       adjoint of its recorded steps, ``epvajax._adjoint``, which also gives derivatives with
-      respect to the switching times), a ``diffrax.AbstractAdjoint`` used as given, or ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same
-      Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with
+      respect to the switching times), a ``diffrax.AbstractAdjoint`` used as given, or
+      ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with
       respect to the switching times ``drive.lag`` and ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
