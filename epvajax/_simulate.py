@@ -307,8 +307,9 @@ def simulate(
     - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5, for ``jax.grad`` by the discrete
       adjoint of its recorded steps, ``epvajax._adjoint``, which also gives derivatives with
       respect to the switching times), a ``diffrax.AbstractAdjoint`` used as given, or
-      ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with
-      respect to the switching times ``drive.lag`` and ``drive.on_time``).
+      ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same Tsit5 and step
+      rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with respect to the
+      switching times ``drive.lag`` and ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
     - `max_steps`: solver step budget (default ``MAX_STEPS`` per period).
