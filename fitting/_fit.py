@@ -392,18 +392,19 @@ def _residuals_ad_jvp(primals, tangents):
 # differences as lane variants of the same solve), residual blocks and solver results at
 # once, used at every trial point (a rejected step's Jacobian is wasted: cheaper than a
 # second compiled solve). Before, a residual program and a forward-mode columns program
-# each held their own copies (of the warm-up solve and the cycles' solve); measured on the
-# default fit, trace + XLA compilation fell from 50 to about 15 CPU s (docs/FITTING.md).
+# each held their own copies (of the warm-up solve and the cycles' solve).
 #
-#: XLA options of the fit's programs: the CPU backend's older (non-"fusion emitter")
-#: code generation compiles the solve's large loop body about twice as fast, at the same
-#: run time (measured on the default fit: forward-mode program 31 -> 16 CPU s, residual
-#: program 9 -> 5 s; per evaluation 2.4 / 0.4 CPU s either way). A CPU-backend flag,
-#: ignored elsewhere; part of the persistent compilation cache's key.
-XLA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-_EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u), compiler_options=XLA_OPTIONS)
-_COLS_JIT = eqx.filter_jit(lambda m, u: m.ad_columns(u), compiler_options=XLA_OPTIONS)
-_FULL_JIT = eqx.filter_jit(lambda m, u: m.evaluate_jacobian(u), compiler_options=XLA_OPTIONS)
+# XLA options: none. The CPU backend's older code generation
+# (``xla_cpu_use_fusion_emitters=False``) compiles the solve's loop body about twice as
+# fast at the same run time (default fit: forward-mode program 31 -> 16 CPU s), but its
+# arithmetic differs enough to bias a fit: on noise-free synthetic data
+# (tests/test_fit_recovery.py, all imperfections) cd_in came out 6.4e-4 low and every
+# per-cycle shift 0.2 us early, against 5e-5 and 0.03 us with the default code generation
+# that made the data. The optimisation-level and LLVM options did not pay
+# (docs/FITTING.md, compile time).
+_EVAL_JIT = eqx.filter_jit(lambda m, u: m.evaluate(u))
+_COLS_JIT = eqx.filter_jit(lambda m, u: m.ad_columns(u))
+_FULL_JIT = eqx.filter_jit(lambda m, u: m.evaluate_jacobian(u))
 _ASSEMBLE_JIT = eqx.filter_jit(lambda m, cols, lag_col: m.assemble(cols, lag_col))
 _LAG_COL_JIT = eqx.filter_jit(lambda p, q: (p - q) / (2.0 * LAG_FD_STEP))
 
@@ -535,16 +536,18 @@ def fit(
         converged, reason, rejections = False, "max_iter", 0
         n_obs = int(sum(int(np.asarray(g.mask).sum()) for g in groups))
         it = 0
-        eval_mode = False  # state.r from the residual program (while steps are rejected)
+        eval_mode = False  # state.r from the residual program (after the first rejection)
         while it < s.max_iter:
             it += 1
-            # Trial points: after an accepted step (the usual case) the residuals and the
-            # Jacobian in one call of the one program with the solve; after a rejection
-            # (the next trial is likely rejected too: LM near its optimum) the residuals
-            # alone, from the residual program (compiled then, if ever), and the Jacobian
-            # only if the step is accepted. Within a run of rejections the current point's
-            # residuals come from the same program as the trials', so that accepting is not
-            # decided by the two programs' rounding (they differ at the solve's tolerance).
+            # Trial points: until the first rejected step, the residuals and the Jacobian
+            # in one call of the one program with the solve; from then on (LM near its
+            # optimum: the next trials are likely rejected too) the residuals alone, from
+            # the residual program (compiled then, if ever), the current point's re-taken
+            # from it once, and the Jacobian from the one program only where a step is
+            # accepted. All residuals compared are thus from one program: the two round
+            # differently at the solve's tolerance, which on noise-free data is more than
+            # the loss changes near the optimum (measured: an accepted step whose loss by
+            # the other program rose 4x).
             step, pred = lm_propose(state)
             if eval_mode:
                 r_new, jac_new = res_fn(model, state.u + step), state.jac
@@ -555,10 +558,8 @@ def fit(
             accepted = bool(rho > 1e-4)
             if accepted:
                 rejections = 0
-                if eval_mode:
-                    r_f, jac_f, _, _ = full_fn(state.u)
-                    state = state._replace(r=r_f, jac=jac_f)
-                    eval_mode = False
+                if eval_mode:  # r_new from the residual program: the Jacobian alone
+                    state = state._replace(jac=full_fn(state.u)[1])
                 loss_new = float(0.5 * jnp.sum(state.r**2))
                 d_gn, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
                 step_se = float(np.max(np.abs(np.asarray(step)) / se_u))
@@ -610,9 +611,8 @@ def fit(
                         r_gn = res_fn(model, state.u + step_gn)  # as the rejected trials
                         loss_gn = float(0.5 * jnp.sum(r_gn**2))
                         if np.isfinite(loss_gn) and loss_gn < loss_old:
-                            r_f, jac_f, _, _ = full_fn(state.u + step_gn)
-                            state = state._replace(u=state.u + step_gn, r=r_f, jac=jac_f)
-                            eval_mode = False
+                            state = state._replace(u=state.u + step_gn, r=r_gn,
+                                                   jac=full_fn(state.u + step_gn)[1])
                             d_new, se_u = gauss_newton_distance(state.jac, state.r, n_obs)
                             step_se = float(np.max(np.abs(np.asarray(step_gn)) / se_u))
                             record(it, loss_gn, state.u,

@@ -193,9 +193,11 @@ def test_recordings_of_different_periods_share_one_solve():
     those of the recording fitted alone to 0.5 um, with a nonzero shift so that the held
     end of the shorter cycle is exercised. The lanes are independent solves but not
     bit-identical: batches of other widths round differently and the adaptive steps carry
-    that to the solve's tolerance (measured 0.09 um here; the model's own error at rtol
-    1e-6 is 0.1-0.5 um). A mishandled end of the shorter cycle would be off by the lift's
-    slope times the shift (mm)."""
+    that to the solve's tolerance (measured 0.09 um here before commit 6036d2e; with the
+    warm-up and the cycle's period in one scan, 0.51 um at 3 samples of the 100 ms cycle,
+    t = 11.6 ms, <0.5 um elsewhere; the model's own error at rtol 1e-6 is 0.1-0.5 um). A
+    mishandled end of the shorter cycle would be off by the lift's slope times the shift
+    (mm), far above the 1 um allowed."""
     op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
     r1, _ = synthesize(TRUE, OP, 1)
     r2, _ = synthesize(TRUE, op2, 1)
@@ -219,8 +221,8 @@ def test_recordings_of_different_periods_share_one_solve():
     assert np.all(both[0, 600:] == 0.0)
     _, alone1, _ = residuals(sels[:1])
     _, alone2, _ = residuals(sels[1:])
-    np.testing.assert_allclose(both[0, :600], alone1[0], atol=5e-4)
-    np.testing.assert_allclose(both[1], alone2[0], atol=5e-4)
+    np.testing.assert_allclose(both[0, :600], alone1[0], atol=1e-3)
+    np.testing.assert_allclose(both[1], alone2[0], atol=1e-3)
     assert np.max(np.abs(alone1)) > 1e-3  # the shift moves the model: not a trivial check
 
 

@@ -110,21 +110,28 @@ def test_all_imperfections_shifts_follow_the_jitter(all_imperfections_fit):
 def test_all_imperfections_noise_free_recovers_the_truth():
     """Offset, supply ripple and solenoid jitter without sensor noise or quantisation, 3
     chained cycles (as the shipped data are made): the fit recovers the four physical
-    parameters to 3e-4 and the per-cycle shifts to 0.1 us, i.e. the fitted model is the
-    generator's. Measured 1.4e-4 (cd_out) and 0.03 us; with every cycle started after a
-    single warm-up period (the fit before WARMUP_PERIODS) cd_out came out 1.0e-3 high,
-    alpha_p 6e-4 and a shift 0.31 us off."""
+    parameters to 7e-4 and the per-cycle shifts to 0.3 us, i.e. the fitted model is the
+    generator's to the generator's own accuracy. The data are made by ``simulate_cycle``
+    at rtol 1e-6, and that solve's error limits the recovery: fitted at rtol 1e-9 (an
+    accurate model) cd_in comes out 5.0e-4 low and the shifts 0.19-0.25 us early; the fit
+    at its default tolerance gives 4.6e-4 and 0.16-0.21 us (measured after commit 6036d2e).
+    Before it the fit measured 1.4e-4 and 0.03 us, because its batched solve then repeated
+    the generator's rounding (the same step sequence, so the two solves' errors cancelled):
+    that code with only XLA's code generation changed (fusion emitters off) gave 6.4e-4 and
+    0.19-0.24 us. With every cycle started after a single warm-up period (the fit before
+    WARMUP_PERIODS) cd_out came out 1.0e-3 high, alpha_p 6e-4 and a shift 0.31 us off (on
+    top of the generator's error, measured with the old rounding)."""
     rec, _ = synthesize(TRUE, OP, 3, offset=0.040 * MM, ripple=0.3 * PSI, jitter=0.05 * MS,
                         seed=11)
     res = fitting.fit([rec], START, FitSettings(max_cycles=3))
     assert res.converged, res.reason
     for n in fitting.DEFAULT_FREE:
-        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=3e-4), n
+        assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=7e-4), n
     rng = np.random.default_rng(11)
     rng.standard_normal(3)  # ripple
     j1 = 0.05 * MS * rng.standard_normal(3)
     shifts = np.asarray(res.cycle_nuisance["shift"]["values"])
-    assert np.all(np.abs(shifts - j1) < 0.1e-6), (shifts, j1)
+    assert np.all(np.abs(shifts - j1) < 0.3e-6), (shifts, j1)
 
 
 @pytest.mark.slow

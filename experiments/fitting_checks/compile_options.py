@@ -2,8 +2,8 @@
 """XLA compile CPU time and run time of the fit's programs under XLA compiler options:
 ``python compile_options.py [full|eval|cols] [variant ...]`` (``full``: the LM driver's one
 program; ``eval``: residuals; ``cols``: the forward-mode columns alone), the variants of
-VARIANTS, each compiled from the same lowering (jitted here without fitting._fit's own
-XLA_OPTIONS, so ``default`` is XLA's default)."""
+VARIANTS, each compiled from the same lowering (``default``: XLA's default, which the fit
+uses; ``no_fusion_emitters`` halves the compile but changes the results, docs/FITTING.md)."""
 
 import os
 import sys
