@@ -64,9 +64,10 @@ def add_parser(sub):
 
 
 #: Where ``epvajax fit`` keeps JAX's persistent compilation cache (``$XDG_CACHE_HOME`` or
-#: ``~/.cache``). Measured on the default fit (2 shared cores): the two programs with the
-#: ODE solve take 13 + 37 s of XLA compilation cold and 0.5 + 1.7 s loaded from the cache
-#: (2.2 MB); tracing (~7 s) is not cached (docs/FITTING.md).
+#: ``~/.cache``). Measured on the default fit (2 shared cores): the LM driver's program
+#: with the ODE solve takes 3 s to trace and 14-17 s of XLA compilation cold (the residual
+#: program, used after a rejected step, 1 + 6 s); loaded from the cache the compilation
+#: is a few seconds; tracing is not cached (docs/FITTING.md).
 _CACHE_HINT = "$XDG_CACHE_HOME/epvajax/jax"
 
 
