@@ -193,10 +193,17 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
         cmds = jnp.stack([c1, c2], axis=-1)
         hs = jnp.where(live, t1s - t0s, 1.0)
         # Which steps end on an edge (diffrax ends them one ulp before it).
-        dist = jnp.abs(t1s[:, None] - all_edges[None, :])
-        edge_idx = jnp.argmin(dist, axis=1)
-        scale = jnp.maximum(jnp.abs(all_edges[edge_idx]), 1e-9)
-        near = jnp.min(dist, axis=1) <= 1e-14 * scale
+        # (nearest edge by a sorted search: O(steps log edges) memory and time, where the
+        # table of all distances grew with the square of the number of cycles)
+        order = jnp.argsort(all_edges)
+        sorted_edges = all_edges[order]
+        hi = jnp.clip(jnp.searchsorted(sorted_edges, t1s), 0, all_edges.shape[0] - 1)
+        lo = jnp.maximum(hi - 1, 0)
+        pick = jnp.where(jnp.abs(t1s - sorted_edges[lo]) <= jnp.abs(t1s - sorted_edges[hi]),
+                         lo, hi)
+        edge_idx = order[pick]
+        dist = jnp.abs(t1s - all_edges[edge_idx])
+        near = dist <= 1e-14 * jnp.maximum(jnp.abs(all_edges[edge_idx]), 1e-9)
 
         # Sample cotangents gathered per step (see the module docstring).
         step_of = jnp.clip(jnp.searchsorted(t1s, ts, side="left"), 0, nsteps - 1)

@@ -118,3 +118,22 @@ def test_reverse_mode_switching_time_derivative():
     # the two solvers take their own step sequences (diffrax's jump clipping, the batched
     # solver's segments): their discrete sensitivities agree to ~3e-4 at this tolerance
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-3)
+
+
+def test_reverse_mode_over_two_periods_matches_central_differences():
+    """Over two periods (jumps at the period boundary as well): the stored-step adjoint
+    against central differences. (diffrax's RecursiveCheckpointAdjoint gave 1.5 % off
+    here: 3.3778e-3 against 3.3279e-3; measured when this test was written.)"""
+    ref = e.simulate(e.replace_params(P, c_f=70.0), OP, cycles=2).lift
+
+    def loss(cf, adjoint):
+        tr = e.simulate(e.replace_params(P, c_f=cf), OP, cycles=2, adjoint=adjoint,
+                        rtol=1e-9, atol=1e-9)
+        return jnp.mean((tr.lift - ref) ** 2) * 1e6
+
+    g = float(jax.grad(lambda c: loss(c, "reverse"))(80.0))
+    value = jax.jit(lambda c: loss(c, None))
+    h = 0.1
+    fd = (float(value(80.0 + h)) - float(value(80.0 - h))) / (2 * h)
+    assert abs(fd) > 1e-3
+    np.testing.assert_allclose(g, fd, rtol=2e-4)
