@@ -157,6 +157,12 @@ def solve_segments(
     def body(s):
         t, y, h, seg = s["t"], s["y"], s["h"], s["seg"]
         active = ~s["done"]
+        # Stage 1: FSAL, except after an edge (new commands) where it is recomputed.
+        k1 = jax.lax.cond(
+            jnp.any(~s["fsal"] & active),
+            lambda: jnp.where(s["fsal"][None, :], s["f"], rhs(y, seg)),
+            lambda: s["f"],
+        )
         t_edge = edges[lanes, jnp.clip(seg + 1, 0, n_seg)]
         # Cap the step so that it covers at most `block` output samples.
         t_cap = t_start + (s["jout"] + block - 1).astype(jnp.float64) * dt
@@ -167,21 +173,13 @@ def solve_segments(
         h_safe = jnp.where(h_try > 0, h_try, 1.0)
 
         # Stages 2..7 in a loop (one copy of the vector field in the compiled program).
-        # All seven stages in one loop, so that the loop body holds one copy of the vector
-        # field (XLA's CPU code for a loop body gets slower than linearly with its size; a
-        # separate stage-1 evaluation in a lax.cond made the forward-mode Jacobian and the
-        # matrix ~15-20 % slower, benchmarks/level_one.py). Stage 1 is the FSAL value
-        # except after an edge (new commands); the loop evaluates the field there anyway,
-        # one evaluation a step more, cheaper than the second copy.
-        kk = jnp.zeros((7,) + y.shape, dtype=y.dtype)
+        kk = jnp.zeros((7,) + y.shape, dtype=y.dtype).at[0].set(k1)
 
         def stage(i, kk):
             yi = y + h_try[None, :] * jnp.tensordot(jnp.asarray(_A_PAD)[i], kk, axes=1)
-            fi = rhs(yi, seg)
-            fi = jnp.where((i == 0) & s["fsal"][None, :], s["f"], fi)
-            return kk.at[i].set(fi)
+            return kk.at[i].set(rhs(yi, seg))
 
-        kk = jax.lax.fori_loop(0, 7, stage, kk)
+        kk = jax.lax.fori_loop(1, 7, stage, kk)
         y_new = y + h_try[None, :] * jnp.tensordot(_B_SOL, kk, axes=1)
         y_err = h_try[None, :] * jnp.tensordot(_B_ERR, kk, axes=1)
 
