@@ -87,18 +87,20 @@ def _step_vjp(field_vjp, us, kk, h, u1_bar, k_bar, theta_bar):
 
 
 def _split(tree, perturbed):
-    """The perturbed leaves of ``tree`` (a list) and a function putting them back."""
+    """The perturbed leaves of ``tree`` (a list), a function putting values for them back
+    into ``tree``, and one building the cotangent tree (those values, None elsewhere)."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     flags = jax.tree_util.tree_leaves(perturbed)
     idx = [i for i, f in enumerate(flags) if f]
 
-    def merge(diff):
-        full = list(leaves)
+    def put(diff, fill):
+        full = list(fill)
         for i, v in zip(idx, diff):
             full[i] = v
         return jax.tree_util.tree_unflatten(treedef, full)
 
-    return [leaves[i] for i in idx], merge, idx, treedef, len(leaves)
+    return ([leaves[i] for i in idx], lambda diff: put(diff, leaves),
+            lambda diff: put(diff, [None] * len(leaves)))
 
 
 def _value(x):
@@ -225,8 +227,8 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
                 step_of, num_segments=max_steps,
             )
 
-        diff_p, merge_p, idx_p, tdef_p, nleaf_p = _split(params, p_flags)
-        diff_d, merge_d, idx_d, tdef_d, nleaf_d = _split(drive, d_flags)
+        diff_p, merge_p, cot_p = _split(params, p_flags)
+        diff_d, merge_d, cot_d = _split(drive, d_flags)
 
         def body(carry):
             m, lam, t_bar, gp, gd, ge = carry
@@ -257,14 +259,7 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
                  jnp.zeros_like(all_edges))
         _, lam, _, gp, gd, ge = jax.lax.while_loop(lambda c: c[0] >= 0, body, carry)
 
-        p_full = [None] * nleaf_p
-        for i, v in zip(idx_p, gp):
-            p_full[i] = v
-        d_full = [None] * nleaf_d
-        for i, v in zip(idx_d, gd):
-            d_full[i] = v
-        p_bar = jax.tree_util.tree_unflatten(tdef_p, p_full)
-        d_bar = jax.tree_util.tree_unflatten(tdef_d, d_full)
+        p_bar, d_bar = cot_p(gp), cot_d(gd)
         e_bar = t1_bar = None
         if e_flag:
             e_bar = ge[:-1]
