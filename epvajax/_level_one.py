@@ -267,12 +267,22 @@ def cup_rates(y, s1, s2, p: Params, drive: Drive):
 
 
 def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
-    """The level-one vector field dy/dt (SI units), Eqs. (2.1)-(2.55).
+    """The level-one vector field dy/dt (SI units), Eqs. (2.1)-(2.55), as one vector.
+
+    The stacked form of :func:`level_one_terms` (same arguments); returns shape (20,).
+    """
+    return jnp.stack(level_one_terms(t, y, params, drive, f_ext, cmds))
+
+
+def level_one_terms(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
+    """The level-one vector field dy/dt (SI units), Eqs. (2.1)-(2.55), term by term.
 
     **Arguments:**
 
     - `t`: time, s (the commands repeat every ``drive.period``).
-    - `y`: state vector of shape (18,), see the module docstring.
+    - `y`: the state, indexable by the constants above: a vector of shape (20,) or a
+      tuple of 20 scalars (the batched solver passes a tuple, one array per component,
+      so that no intermediate of the field is larger than a few bytes per lane).
     - `params`: :class:`epvajax.Params`.
     - `drive`: :class:`epvajax.Drive` (absolute supply and oil pressures, timing).
     - `f_ext`: extra force on the valve, N, positive opening (e.g. minus the cylinder
@@ -280,7 +290,7 @@ def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=No
     - `cmds`: optional (c1, c2) solenoid commands overriding ``commands(t, drive)``; used by
       the time-scaled solve, which knows the segment between two edges it integrates.
 
-    **Returns:** dy/dt, shape (18,).
+    **Returns:** the 20 components of dy/dt, as a tuple in state order.
     """
     p = params
     k, rg, pa, ta = p.gas_k, p.gas_r, p.p_atm, p.t_atm
@@ -351,13 +361,11 @@ def level_one_derivatives(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=No
     dlock = _lock_rate(y[Y], y[YD], y[Y_LOCK], s1)
     dp_cup_r, dp_cup_l, md_cups = cup_rates(y, s1, obs["s2"], p, drive)
 
-    return jnp.stack(
-        [
-            di1, di2, y[V1], a1, y[V2], a2,
-            y[WD], f_w / p.m_cr, y[ZD], f_z / p.m_cl,
-            dp_p, dm_p, dp_l, dm_l,
-            y[YD], f_y / p.mass, dlock, md_in + md_cups, dp_cup_r, dp_cup_l,
-        ]
+    return (
+        di1, di2, y[V1], a1, y[V2], a2,
+        y[WD], f_w / p.m_cr, y[ZD], f_z / p.m_cl,
+        dp_p, dm_p, dp_l, dm_l,
+        y[YD], f_y / p.mass, dlock, md_in + md_cups, dp_cup_r, dp_cup_l,
     )  # fmt: skip
 
 

@@ -34,6 +34,7 @@ from ._level_one import (
     Z,
     commands,
     level_one_derivatives,
+    level_one_terms,
     observe,
     rest_state,
 )
@@ -129,6 +130,18 @@ def _segment_field(u, lane, cmd):
     return level_one_derivatives(0.0, u * _SCALE, params, drive, cmds=(cmd[0], cmd[1])) / _SCALE
 
 
+_SCALE_F = tuple(float(x) for x in _SCALE)
+
+
+def _segment_terms(u, lane, cmd):
+    """``_segment_field`` term by term: ``u`` a tuple of the 20 scaled components, and the
+    scaled rates returned as a tuple (the batched solver's layout, ``epvajax._rk``)."""
+    params, drive = lane
+    y = tuple(uc * sc for uc, sc in zip(u, _SCALE_F))
+    rates = level_one_terms(0.0, y, params, drive, cmds=(cmd[0], cmd[1]))
+    return tuple(r / sc for r, sc in zip(rates, _SCALE_F))
+
+
 def _solve_batch(
     params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps, save=None
 ):
@@ -150,6 +163,7 @@ def _solve_batch(
         atol=atol,
         max_steps=max_steps,
         save=save,
+        field_terms=_segment_terms,
     )
     cols = _SCALE if save is None else _SCALE[np.asarray(save, dtype=int)]
     return ys * cols[None, None, :], yend * _SCALE[None, :], result, nsteps

@@ -54,6 +54,64 @@ def test_piecewise_oscillator_matches_exact_solution():
         np.testing.assert_allclose(np.asarray(yend[lane]), exact(lane, t_end), atol=2e-8)
 
 
+def _oscillator_terms(y, lane, seg):
+    """The same field term by term (the one-lane forward-mode layout of epvajax._rk)."""
+    w = seg[0]
+    return (y[1], -(w**2) * y[0])
+
+
+def test_one_lane_jvp_in_the_component_layout():
+    # One lane: with field_terms the values are the block layout's, bit for bit, and the
+    # forward-mode tangent (integrated term by term) is the exact sensitivity.
+    edges = jnp.array([[0.0, 0.3, 0.7, 1.0]])
+    y0 = jnp.array([[1.0, 0.0]])
+    n, dt = 101, 0.01
+
+    def solve(w, y0, terms):
+        return solve_segments(
+            _oscillator, y0, edges, jnp.zeros(1), w, n, dt, rtol=1e-10, atol=1e-12,
+            max_steps=4000, field_terms=_oscillator_terms if terms else None,
+        )
+
+    w = jnp.array([[[3.0], [7.0], [1.5]]])
+    plain = solve(w, y0, False)
+    fast = solve(w, y0, True)
+    for a, b in zip(plain, fast):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    dw = jnp.array([[[0.0], [1.0], [0.0]]])  # d/d of the middle segment's frequency
+    dy0 = jnp.array([[0.3, -0.2]])
+    _, (t_ys, t_end) = jax.jvp(lambda w, y: solve(w, y, True)[:2], (w, y0), (dw, dy0))
+    _, (b_ys, b_end) = jax.jvp(lambda w, y: solve(w, y, False)[:2], (w, y0), (dw, dy0))
+    # the two layouts differ only in rounding: same steps, same tangent to 1e-10
+    np.testing.assert_allclose(np.asarray(t_ys), np.asarray(b_ys), rtol=0, atol=1e-10)
+    # against central differences of the exact solution at the end
+    def exact_end(om2, y):
+        y = np.asarray(y, dtype=float)
+        for om, tau in ((3.0, 0.3), (om2, 0.4), (1.5, 0.3)):
+            c, s = np.cos(om * tau), np.sin(om * tau)
+            y = np.array([c * y[0] + s * y[1] / om, -om * s * y[0] + c * y[1]])
+        return y
+
+    eps = 1e-6
+    y0n = np.asarray(y0[0])
+    dy0n = np.asarray(dy0[0])
+    fd = (exact_end(7.0 + eps, y0n + eps * dy0n) - exact_end(7.0 - eps, y0n - eps * dy0n)) / (
+        2 * eps
+    )
+    np.testing.assert_allclose(np.asarray(t_end[0]), fd, rtol=1e-7, atol=1e-8)
+    # and under jax.jacfwd (the tangents batched) the same columns
+    jac = jax.jacfwd(lambda w: solve(w, y0, True)[1])(w)
+    np.testing.assert_allclose(
+        np.asarray(jac[0, :, 0, 1, 0]), np.asarray(jax.jvp(
+            lambda w: solve(w, y0, True)[1], (w,), (dw,))[1][0]), rtol=0, atol=1e-12
+    )
+    # jax.linearize (optimistix's solvers use it) works, with the same tangent
+    end, lin = jax.linearize(lambda w: solve(w, y0, True)[1], w)
+    np.testing.assert_array_equal(np.asarray(end), np.asarray(plain[1]))
+    np.testing.assert_allclose(np.asarray(lin(dw)), np.asarray(
+        jax.jvp(lambda w: solve(w, y0, True)[1], (w,), (dw,))[1]), rtol=0, atol=1e-12)
+
+
 def test_step_budget_is_reported_not_raised():
     op = e.OperatingPoint(30, 24, 0.3, 5.0)
     tr = e.simulate(P, op, adjoint="forward", max_steps=40)
