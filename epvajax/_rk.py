@@ -126,9 +126,11 @@ def solve_segments(
     vector field is a few hundred tiny kernels, so this decides its cost: measured on the
     level-one field with 4 forward-mode tangents (one lane), 20 us per evaluation with the
     state as one array against 7 us with a tuple of components; with up to 9 tangents
-    the per-component stages of one lane stay under the 512 bytes. Without tangents the
-    block layout is the faster one (its field output is one fused kernel), so the values
-    come from it; the rule's own values agree to the solver's tolerance, not bitwise.
+    the per-component stages of one lane stay under the 512 bytes (beyond, the block
+    layout is used again). Without tangents the block layout is the faster one (its field
+    output is one fused kernel), so the values always come from it, bit for bit; the
+    tangents are those of the component solve, whose trajectory rounds differently (its
+    derivatives differ from the block layout's at the solver's tolerance).
 
     **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, n),
     ``y_end`` (B, n), ``result`` (B,) int (0 ok, 1 step budget exhausted), ``num_steps``
@@ -156,7 +158,6 @@ def solve_segments(
             k for k, tl in enumerate(t_leaves)
             if not isinstance(tl, SymbolicZero) and tl.dtype != jax.dtypes.float0
         ]
-
         dead = [k for k in range(len(leaves)) if k not in live]
 
         def of_live(components, xs, others):
@@ -181,10 +182,10 @@ def solve_segments(
     return solve(*args)
 
 
-#: Most tangents integrated in the component layout: one lane's stages of one component
-#: and their tangents, (1 + n) x 7 doubles, stay within XLA:CPU's 512-byte sequential limit
-#: up to n = 8 (n = 9 measured just as fast). Beyond, the block layout is faster (16 tangents:
-#: 151 ms against 207 ms on the benchmark loss).
+#: Most tangents integrated in the component layout: the tangents of one lane's stages of
+#: one component, n x 7 doubles, stay within XLA:CPU's 512-byte sequential limit up to
+#: n = 9. Beyond, the block layout is faster (the benchmark loss's Jacobian at 16 tangents:
+#: 151 ms against 207 ms).
 MAX_COMPONENT_TANGENTS = 9
 
 
