@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ep
-from epvajax._units import MM, MS
+from epvajax.units import MM, MS
 from epvajax.exhaust import default_settings, icp, make_config, pdc
 from epvajax.exhaust._control import _select_observer, run_with_draws
 from epvajax.exhaust._cylinder import draw_p_evo

@@ -66,10 +66,10 @@ import numpy as np  # noqa: E402
 
 import epvajax as e  # noqa: E402
 import fitting  # noqa: E402
-from epvajax._bench_csv import read_bench_csv  # noqa: E402
-from epvajax._units import MM  # noqa: E402
+from epvajax.bench._csv import read_bench_csv  # noqa: E402
+from epvajax.units import MM  # noqa: E402
 from epvajax.cli._fit import DEFAULT_DATA  # noqa: E402
-from fitting._problem import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles  # noqa: E402
+from epvajax.fitting._problem import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles  # noqa: E402
 
 DATA_DIR = os.path.join(_HERE, "..", "data")
 FREE = fitting.DEFAULT_FREE
@@ -204,7 +204,7 @@ def ours_only(args):
     res = fitting.fit(recs, base, settings,
                       callback=lambda *a: cpu.append(time.process_time() - c0) if not cpu else None)
     t_total, cpu_total = time.perf_counter() - t0, time.process_time() - c0
-    from fitting._fit import _FULL
+    from epvajax.fitting._fit import _FULL
 
     one = []
     for _ in range(2):

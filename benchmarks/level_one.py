@@ -10,7 +10,7 @@ What it measures, in one run on this machine:
    jitted Jacobian, restarting at the solenoid edges) at the loosest SciPy tolerance that
    is at least as accurate as ours against the reference.
 3. The 18-point thesis matrix: one batched call (``simulate_matrix``: the batched segment
-   solver of ``epvajax._rk``; and, for comparison, ``jax.vmap`` over diffrax) against SciPy
+   solver of ``epvajax._solver._rk``; and, for comparison, ``jax.vmap`` over diffrax) against SciPy
    point by point (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
    reverse mode (jax.grad) and forward mode (jax.jacfwd), against one forward solve.
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as e
-from epvajax._simulate import ATOL, RTOL
+from epvajax.level_one._simulate import ATOL, RTOL
 
 P = e.default_params()
 OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
@@ -74,8 +74,8 @@ def sections_1_to_3(args, reps):
     print("\n## work-precision, epvajax Tsit5 (one 100 ms cycle)\n")
     print("| tolerance | max lift error (um) | steps | time per cycle (ms) |")
     print("|---|---|---|---|")
-    from epvajax._level_one import rest_state
-    from epvajax._simulate import _simulate_drive
+    from epvajax.level_one._model import rest_state
+    from epvajax.level_one._simulate import _simulate_drive
 
     drive = OP.drive()
     tols = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8) if not args.quick else (1e-5, 1e-6, 1e-7)

@@ -57,7 +57,7 @@ def make_points(n: int, seed: int = 0) -> list[dict]:
 
 
 def grid_of(points, chunk_size=None):
-    from epvajax._sweep import Grid
+    from epvajax.sweeps._sweep import Grid
 
     return Grid(points=tuple(points), chunk_size=chunk_size, source="benchmark")
 

@@ -9,8 +9,11 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import _units as units  # noqa: E402
+from . import units as units  # noqa: E402
 from ._errors import EpvaError as EpvaError  # noqa: E402
+from ._io import atomic_write_bytes as atomic_write_bytes  # noqa: E402
+from ._io import atomic_write_text as atomic_write_text  # noqa: E402
+from ._io import save_figure as save_figure  # noqa: E402
 from ._operating import Drive as Drive  # noqa: E402
 from ._operating import OperatingPoint as OperatingPoint  # noqa: E402
 from ._operating import stack_drives as stack_drives  # noqa: E402
@@ -27,38 +30,46 @@ from ._params import replace_params as replace_params  # noqa: E402
 __version__ = "0.1.0"
 
 # --- level-one model (chapter 2)
-from . import _metrics as metrics  # noqa: E402
-from ._export import ExportedODE as ExportedODE  # noqa: E402
-from ._export import export_ode as export_ode  # noqa: E402
-from ._export import solve_ivp_restarting as solve_ivp_restarting  # noqa: E402
-from ._level_one import LIFT_INDEX as LIFT_INDEX  # noqa: E402
-from ._level_one import N_STATES as N_STATES  # noqa: E402
-from ._level_one import STATE_NAMES as STATE_NAMES  # noqa: E402
-from ._level_one import VELOCITY_INDEX as VELOCITY_INDEX  # noqa: E402
-from ._level_one import level_one_derivatives as level_one_derivatives  # noqa: E402
-from ._level_one import rest_state as rest_state  # noqa: E402
-from ._metrics import Metrics as Metrics  # noqa: E402
-from ._simulate import Trace as Trace  # noqa: E402
-from ._simulate import check_trace as check_trace  # noqa: E402
-from ._simulate import simulate as simulate  # noqa: E402
-from ._simulate import simulate_cycle as simulate_cycle  # noqa: E402
-from ._simulate import simulate_batch as simulate_batch  # noqa: E402
-from ._simulate import simulate_matrix as simulate_matrix  # noqa: E402
-from ._simulate import thesis_matrix as thesis_matrix  # noqa: E402
+from . import level_one as level_one  # noqa: E402
+from .level_one import LIFT_INDEX as LIFT_INDEX  # noqa: E402
+from .level_one import N_STATES as N_STATES  # noqa: E402
+from .level_one import STATE_NAMES as STATE_NAMES  # noqa: E402
+from .level_one import VELOCITY_INDEX as VELOCITY_INDEX  # noqa: E402
+from .level_one import ExportedODE as ExportedODE  # noqa: E402
+from .level_one import Metrics as Metrics  # noqa: E402
+from .level_one import Trace as Trace  # noqa: E402
+from .level_one import check_trace as check_trace  # noqa: E402
+from .level_one import export_ode as export_ode  # noqa: E402
+from .level_one import level_one_derivatives as level_one_derivatives  # noqa: E402
+from .level_one import metrics as metrics  # noqa: E402
+from .level_one import rest_state as rest_state  # noqa: E402
+from .level_one import simulate as simulate  # noqa: E402
+from .level_one import simulate_batch as simulate_batch  # noqa: E402
+from .level_one import simulate_cycle as simulate_cycle  # noqa: E402
+from .level_one import simulate_matrix as simulate_matrix  # noqa: E402
+from .level_one import solve_ivp_restarting as solve_ivp_restarting  # noqa: E402
+from .level_one import thesis_matrix as thesis_matrix  # noqa: E402
 
-# --- sweeps at scale (issue 6): grids, chunked vmapped solves, devices, hosts
-from ._sharding import shard_map_batch as shard_map_batch  # noqa: E402
-from ._sweep import Grid as Grid  # noqa: E402
-from ._sweep import SweepModel as SweepModel  # noqa: E402
-from ._sweep import SweepResult as SweepResult  # noqa: E402
-from ._sweep import grid_from_dict as grid_from_dict  # noqa: E402
-from ._sweep import load_grid as load_grid  # noqa: E402
-from ._sweep import plot_sweep as plot_sweep  # noqa: E402
-from ._sweep import sweep as sweep  # noqa: E402
-
-# --- exhaust valve (chapter 4, issue 5)
-from . import exhaust as exhaust  # noqa: E402
-
-# --- level-two model and intake control (chapters 3 and 5, issue 4)
-from . import intake as intake  # noqa: E402
+# --- level-two model (chapter 3)
 from . import level_two as level_two  # noqa: E402
+
+# --- bench recordings
+from . import bench as bench  # noqa: E402
+from .bench import Recording as Recording  # noqa: E402
+from .bench import read_bench_csv as read_bench_csv  # noqa: E402
+from .bench import write_bench_csv as write_bench_csv  # noqa: E402
+
+# --- controllers: intake (chapters 3 and 5) and exhaust (chapter 4)
+from . import exhaust as exhaust  # noqa: E402
+from . import intake as intake  # noqa: E402
+
+# --- sweeps of operating matrices: grids, chunked vmapped solves, devices, hosts
+from . import sweeps as sweeps  # noqa: E402
+from ._sharding import shard_map_batch as shard_map_batch  # noqa: E402
+from .sweeps import Grid as Grid  # noqa: E402
+from .sweeps import SweepModel as SweepModel  # noqa: E402
+from .sweeps import SweepResult as SweepResult  # noqa: E402
+from .sweeps import grid_from_dict as grid_from_dict  # noqa: E402
+from .sweeps import load_grid as load_grid  # noqa: E402
+from .sweeps import plot_sweep as plot_sweep  # noqa: E402
+from .sweeps import sweep as sweep  # noqa: E402

@@ -18,7 +18,7 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._units import MS, PSI, P_ATM
+from .units import MS, PSI, P_ATM
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,9 +27,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 import epvajax as e
-from epvajax._metrics import trace_metrics
-from epvajax._simulate import simulate_matrix, thesis_matrix
-from epvajax._thesis import CH2_REPORTED
+from epvajax.level_one._metrics import trace_metrics
+from epvajax.level_one._simulate import simulate_matrix, thesis_matrix
+from epvajax.level_one._thesis import CH2_REPORTED
 
 FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off", "v_dead_p", "mass")
 

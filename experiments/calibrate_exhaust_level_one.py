@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ep
-from epvajax._units import MS, P_ATM, PSI
+from epvajax.units import MS, P_ATM, PSI
 from epvajax.exhaust import _plant_l1 as l1
 from epvajax.exhaust._control import replace_settings_chamber
 from epvajax.exhaust._cylinder import chamber_gas

@@ -10,8 +10,8 @@ Run: ``.venv/bin/python experiments/ch2_operating_matrix.py [--out docs/ch2_matr
 import argparse
 
 import epvajax as e
-from epvajax._plots import plot_matrix
-from epvajax._thesis import CH2_REPORTED
+from epvajax.level_one._plots import plot_matrix
+from epvajax.level_one._thesis import CH2_REPORTED
 from epvajax.cli._matrix import matrix_rows, print_table
 
 

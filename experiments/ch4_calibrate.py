@@ -18,7 +18,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 import epvajax as ep
-from epvajax._units import MS, PSI
+from epvajax.units import MS, PSI
 from epvajax.exhaust._control import make_config
 from epvajax.exhaust._lags import _SWEEP_MS, _batch
 from epvajax.exhaust._settings import default_settings, replace_settings

@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 import epvajax as ep
-from epvajax._units import MM, PSI
+from epvajax.units import MM, PSI
 from epvajax.exhaust import control_exhaust, exhaust_lags
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import epvajax as ej
 from epvajax._io import atomic_write_text
 from epvajax._operating import Drive, OperatingPoint
-from epvajax._units import BENCH_DT, MS, PSI
+from epvajax.units import BENCH_DT, MS, PSI
 from epvajax.intake._variation import calibrate_variation
 
 OUT = os.path.join(os.path.dirname(__file__), "out", "ch5_calibration.json")

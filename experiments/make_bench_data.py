@@ -16,10 +16,10 @@ import sys
 import time
 
 import epvajax
-from epvajax._bench_csv import write_bench_csv
-from epvajax._simulate import thesis_matrix
-from epvajax._synth import synthesize
-from epvajax._units import MM, MS, PSI
+from epvajax.bench._csv import write_bench_csv
+from epvajax.level_one._simulate import thesis_matrix
+from epvajax.bench._synth import synthesize
+from epvajax.units import MM, MS, PSI
 
 #: True value = preset value * factor, for the parameters `epvajax fit` frees by default.
 TRUE_FACTORS = {"c_f": 1.10, "cd_in": 0.95, "cd_out": 1.05, "alpha_p": 0.97}

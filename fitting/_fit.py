@@ -14,8 +14,8 @@ import numpy as np
 import optax
 
 from epvajax import EpvaError, Params, default_params
-from epvajax._bench_csv import Recording
-from epvajax._units import MM, PSI
+from epvajax.bench import Recording
+from epvajax.units import MM, PSI
 
 from ._lm import lm_init, lm_propose, lm_update
 from ._problem import (

@@ -33,17 +33,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from epvajax import Drive, EpvaError
-from epvajax._bench_csv import Recording
-from epvajax._level_one import LIFT_INDEX, rest_state
-from epvajax._simulate import (  # _solve_batch: the batched solver, lift-only saves
+from epvajax.bench import Recording
+from epvajax.level_one import (
     ATOL,
+    LIFT_INDEX,
     MAX_STEPS,
     RTOL,
-    _broadcast_params,
-    _solve_batch,
+    broadcast_params,
+    rest_state,
     simulate_cycle,
+    solve_batch,
 )
-from epvajax._units import MM, PSI
+from epvajax.units import MM, PSI
 
 from ._bijectors import Interval
 
@@ -283,14 +284,15 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
     y_rest = jax.vmap(lambda d: rest_state(params, d))(wd)
     nw = 0 if warmup == "rest" else group.n_warm
     start = tile(nw - group.warm_periods) if nw else jnp.zeros(k * c, dtype=jnp.int32)
-    params_b = _broadcast_params(params, k * c)
+    params_b = broadcast_params(params, k * c)
 
     def period(carry, s):
         y, _, res = carry
         y_in = jnp.where((s <= start)[:, None], y_rest, y)
         d = jax.tree.map(lambda a, b: jnp.where(s < nw, a, b), wd, cyc)
-        ys, y_end, r, _ = _solve_batch(params_b, d, y_in, 1, n, dt, tol["rtol"], tol["atol"],
-                                       tol["max_steps"], save=(LIFT_INDEX,))
+        ys, y_end, r, _ = solve_batch(params_b, d, y_in, 1, n, dt, rtol=tol["rtol"],
+                                      atol=tol["atol"], max_steps=tol["max_steps"],
+                                      save=(LIFT_INDEX,))
         return (y_end, ys[:, :, 0], jnp.maximum(res, jnp.where(s >= start, r, 0))), None
 
     init = (y_rest, jnp.zeros((k * c, n)), jnp.zeros(k * c, dtype=jnp.int32))

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from epvajax._units import MM, MS
+from epvajax.units import MM, MS
 
 
 def report_figure(result, path, max_cycles_shown: int = 3) -> None:
@@ -62,6 +62,6 @@ def report_figure(result, path, max_cycles_shown: int = 3) -> None:
         lines.append("warning: " + (w if len(w) < 90 else w[:87] + "..."))
     axt.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=7.5)
     fig.tight_layout()
-    from epvajax._io import save_figure
+    from epvajax import save_figure
 
     save_figure(fig, path)

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from epvajax._bench_csv import atomic_write_text
-from epvajax._units import MM, PSI
+from epvajax import atomic_write_text
+from epvajax.units import MM, PSI
 
 
 @dataclasses.dataclass(frozen=True)

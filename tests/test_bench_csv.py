@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from epvajax import EpvaError, OperatingPoint, default_params, get_param
-from epvajax._bench_csv import Recording, read_bench_csv, split_cycles, write_bench_csv
-from epvajax._paramfile import load_params_file
-from epvajax._units import P_ATM, PSI
+from epvajax.bench._csv import Recording, read_bench_csv, split_cycles, write_bench_csv
+from epvajax.bench._paramfile import load_params_file
+from epvajax.units import P_ATM, PSI
 
 DT = 40e-6
 PERIOD_MS, DUTY, LAG_MS = 24.0, 0.25, 5.0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import epvajax as ep
-from epvajax._units import MM
+from epvajax.units import MM
 from epvajax.cli._control_exhaust import add_parsers
 from epvajax.exhaust import control_exhaust, exhaust_lags, make_config, run, run_jit
 from epvajax.exhaust._settings import default_settings

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import epvajax as ep
-from epvajax._flow import choked_gamma
-from epvajax._units import PSI
+from epvajax.level_one._flow import choked_gamma
+from epvajax.units import PSI
 from epvajax.exhaust._cylinder import (
     blowdown_gas,
     cylinder_volume,

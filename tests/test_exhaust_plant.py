@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import epvajax as ep
-from epvajax._units import MM, MS, P_ATM, PSI
+from epvajax.units import MM, MS, P_ATM, PSI
 from epvajax.exhaust import SegmentModel, icp
 from epvajax.exhaust import _plant_l1 as l1
 from epvajax.exhaust._cylinder import chamber_gas

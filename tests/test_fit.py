@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 import epvajax
-import fitting
+from epvajax import fitting
 from epvajax import EpvaError, OperatingPoint
-from epvajax._bench_csv import read_bench_csv
-from epvajax._synth import synthesize
-from fitting._fit import FitSettings, _Model
-from fitting._lm import lm_init, lm_propose, lm_update
-from fitting._problem import build_groups, huber, select_cycles
-from fitting._properties import default_properties, from_unconstrained, to_unconstrained
+from epvajax.bench._csv import read_bench_csv
+from epvajax.bench._synth import synthesize
+from epvajax.fitting._fit import FitSettings, _Model
+from epvajax.fitting._lm import lm_init, lm_propose, lm_update
+from epvajax.fitting._problem import build_groups, huber, select_cycles
+from epvajax.fitting._properties import default_properties, from_unconstrained, to_unconstrained
 
 OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
 TRUE = epvajax.default_params("bench")
@@ -173,7 +173,7 @@ def test_noise_free_recovery_within_half_percent(clean_rec):
 def test_warm_up_periods_per_cycle(clean_rec):
     """Cycle k of a recording is warmed up over min(k + lead_periods, WARMUP_PERIODS)
     periods from rest; a lead that is not a whole number >= 0 is one EpvaError."""
-    from fitting._problem import WARMUP_PERIODS
+    from epvajax.fitting._problem import WARMUP_PERIODS
 
     sel = select_cycles(clean_rec, None, "r")
     for lead, want in ((0, 0), (1, 1), (2, 2), (10, WARMUP_PERIODS)):
@@ -297,7 +297,7 @@ def test_cli_fit_missing_and_directory(tmp_path):
 def test_gauss_newton_step_and_distance_on_a_linear_problem():
     """On a linear least-squares problem r(u) = A u - b the undamped Gauss-Newton step lands
     on the exact minimiser, and the Mahalanobis distance is sqrt(g^T (A^T A)^-1 g / s^2)."""
-    from fitting._fit import gauss_newton_distance, gauss_newton_step
+    from epvajax.fitting._fit import gauss_newton_distance, gauss_newton_step
 
     rng = np.random.default_rng(3)
     a = rng.normal(size=(40, 3))

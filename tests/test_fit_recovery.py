@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import epvajax
-import fitting
+from epvajax import fitting
 from epvajax import OperatingPoint
-from epvajax._synth import synthesize
-from epvajax._units import MM, MS, PSI
-from fitting import FitSettings
+from epvajax.bench._synth import synthesize
+from epvajax.units import MM, MS, PSI
+from epvajax.fitting import FitSettings
 
 OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
 TRUE = epvajax.replace_params(  # as the shipped data: the bench preset moved off
@@ -55,7 +55,7 @@ def test_95_intervals_cover_the_truth_about_95_percent(clean_rec):
         assert res.converged, (seed, res.reason)
         z.extend(_z(res, names).values())
     z = np.asarray(z)
-    covered = np.mean(np.abs(z) <= fitting._fit.Z95)
+    covered = np.mean(np.abs(z) <= epvajax.fitting._fit.Z95)
     assert 81 / 90 <= covered <= 1.0, covered
     assert 0.75 < np.std(z) < 1.3, np.std(z)
     assert abs(np.mean(z)) < 0.4, np.mean(z)  # no bias beyond sampling (s.e. of mean ~0.1)

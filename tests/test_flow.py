@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from epvajax._flow import choked_gamma, critical_ratio, flow_function, mass_flow
+from epvajax.level_one._flow import choked_gamma, critical_ratio, flow_function, mass_flow
 
 K = 1.4
 R = 287.05

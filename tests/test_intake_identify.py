@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import epvajax as ej
-from epvajax._bench_csv import Recording, split_cycles, write_bench_csv
+from epvajax.bench._csv import Recording, split_cycles, write_bench_csv
 from epvajax.cli import main
 from epvajax.intake import bench_air_fraction, solenoid_current
 from epvajax.level_two import cycle_trace, level_two_cycle, level_two_params

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import epvajax as e
-from epvajax._thesis import CH2_REPORTED
-from epvajax._flow import mass_flow
-from epvajax._level_one import M_IN, M_P, P_L, P_P, W, Y, Z, commands
-from epvajax._simulate import _edges, _simulate_drive, _solve
+from epvajax.level_one._thesis import CH2_REPORTED
+from epvajax.level_one._flow import mass_flow
+from epvajax.level_one._model import M_IN, M_P, P_L, P_P, W, Y, Z, commands
+from epvajax.level_one._simulate import _edges, _simulate_drive, _solve
 
 P = e.default_params()
 OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
@@ -273,7 +273,7 @@ def test_bench_delays_and_damper(bench):
 def test_cups_instantaneous_without_volume():
     """cup_volume = 0 (chapter2): the cup states do not move and the cups follow the
     spools (Sec. 2.2); cup_volume > 0 (bench): the cup pressures are the states."""
-    from epvajax._level_one import P_CL, P_CR, X1, observe
+    from epvajax.level_one._model import P_CL, P_CR, X1, observe
 
     d = OP.drive()
     y = e.rest_state(P, d).at[X1].set(0.5 * float(P.spool_travel))

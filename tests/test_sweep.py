@@ -18,8 +18,8 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 import epvajax  # noqa: E402
-from epvajax import _sweep  # noqa: E402
-from epvajax._sweep import Grid, expand, grid_from_dict, load_grid, plot_sweep, sweep  # noqa: E402
+from epvajax.sweeps import _sweep  # noqa: E402
+from epvajax.sweeps._sweep import Grid, expand, grid_from_dict, load_grid, plot_sweep, sweep  # noqa: E402
 from epvajax.cli import main  # noqa: E402
 from test_sweep_standin import (  # noqa: E402
     TRACES,

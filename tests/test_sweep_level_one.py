@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import epvajax
-from epvajax._sweep import LEVEL_ONE_COLUMNS, grid_from_dict, plot_sweep, sweep
+from epvajax.sweeps._sweep import LEVEL_ONE_COLUMNS, grid_from_dict, plot_sweep, sweep
 
 pytestmark = pytest.mark.slow
 

@@ -62,7 +62,7 @@ SHARDED = _PRELUDE + _GRID + textwrap.dedent(
     """
     import numpy as np
     import epvajax
-    from epvajax._sweep import grid_from_dict, sweep
+    from epvajax.sweeps._sweep import grid_from_dict, sweep
     from epvajax._sharding import shard_map_batch
     from test_sweep_standin import oscillator_model, oscillator_point_fn, standin_params
 
@@ -115,7 +115,7 @@ DISTRIBUTED = _PRELUDE + _GRID + textwrap.dedent(
     jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
                                process_id=pid, initialization_timeout=120)
     import epvajax
-    from epvajax import _sweep
+    from epvajax.sweeps import _sweep
     from test_sweep_standin import oscillator_model, standin_params
 
     solved = []
@@ -171,7 +171,7 @@ def test_two_process_distributed_sweep(tmp_path):
 
     # the assembled CSV equals a one-process sweep of the same grid
     sys.path.insert(0, HERE)
-    from epvajax._sweep import grid_from_dict, sweep
+    from epvajax.sweeps._sweep import grid_from_dict, sweep
     from test_sweep_standin import oscillator_model, standin_params
 
     ns = {}

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax
-from epvajax._sweep import SweepModel
+from epvajax.sweeps._sweep import SweepModel
 
 MAX_STEPS = 2048
 #: One entry per trace of a point function (tests count compilations with it).

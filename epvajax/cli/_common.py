@@ -1,7 +1,7 @@
 """Options shared by several subcommands: parameters (--preset, --params, --set), output.
 
 Every subcommand that simulates takes ``--preset NAME``, ``--params result.json`` (start
-from a fit result, see :mod:`epvajax._paramfile`) and ``--set NAME=VALUE`` (SI units,
+from a fit result, see :func:`epvajax.bench.load_params_file`) and ``--set NAME=VALUE`` (SI units,
 repeatable; an unknown name is an error that lists the valid ones).
 """
 
@@ -12,8 +12,7 @@ import math
 import os
 import sys
 
-from .._errors import EpvaError
-from .._params import PARAM_INFO, PARAM_NAMES, PRESETS, default_params, replace_params
+from epvajax import PARAM_INFO, PARAM_NAMES, PRESETS, EpvaError, default_params, replace_params
 
 
 def add_param_args(p, default_preset="chapter2"):
@@ -50,7 +49,7 @@ def resolve_params(args):
     """The parameters an invocation asks for: preset, then --params file, then --set."""
     params = default_params(args.preset)
     if getattr(args, "params", None):
-        from .._paramfile import load_params_file
+        from epvajax.bench import load_params_file
 
         params = load_params_file(args.params, params)
     values = parse_set(getattr(args, "set_values", []) or [])
@@ -58,7 +57,7 @@ def resolve_params(args):
 
 
 def write_json_atomic(path, obj):
-    from .._bench_csv import atomic_write_text
+    from epvajax import atomic_write_text
 
     atomic_write_text(os.fspath(path), json.dumps(obj, indent=2, sort_keys=False) + "\n")
 

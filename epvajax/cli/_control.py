@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from .._errors import EpvaError
+from epvajax import EpvaError
 from ._common import add_param_args, check_output_path, print_json, resolve_params
 
 
@@ -71,8 +71,13 @@ def add_parser(sub):
 
 
 def run_intake(args):
-    from epvajax.intake import IntakeSettings, intake_run
-    from epvajax.intake._variation import calibrate_variation, level_one_model, level_one_settings
+    from epvajax.intake import (
+        IntakeSettings,
+        calibrate_variation,
+        intake_run,
+        level_one_model,
+        level_one_settings,
+    )
 
     refs = _floats(args.reference, "reference")
     if args.plot:
@@ -115,7 +120,7 @@ def run_intake(args):
     if variation is not None:
         result["meta"]["variation_calibration"] = var_info
     if args.plot:
-        from epvajax.intake._plots import plot_run
+        from epvajax.intake import plot_run
 
         plot_run(result, args.plot)
     if args.json:

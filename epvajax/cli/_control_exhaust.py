@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .._errors import EpvaError
+from epvajax import EpvaError
 
 
 def _floats(text: str, what: str):
@@ -58,7 +58,7 @@ def add_parsers(control_subparsers) -> None:
 
 
 def _run_exhaust(args) -> int:
-    from ..exhaust import control_exhaust
+    from epvajax.exhaust import control_exhaust
 
     refs = _floats(args.reference, "reference")
     if args.cycles_per_step < 1:
@@ -86,7 +86,7 @@ def _run_exhaust(args) -> int:
 
 
 def _run_lags(args) -> int:
-    from ..exhaust import exhaust_lags
+    from epvajax.exhaust import exhaust_lags
 
     rows = exhaust_lags(_floats(args.lifts, "lifts"), supply_psi=args.supply_psi,
                         back_psi=args.back_psi)  # fmt: skip
@@ -121,7 +121,7 @@ def _plot(result, path: str) -> None:
     ax[2].set_ylabel("back pressure, psi")
     ax[2].set_xlabel("cycle")
     fig.tight_layout()
-    from epvajax._io import save_figure
+    from epvajax import save_figure
 
     save_figure(fig, path)
     print(f"wrote {path}", file=sys.stderr)

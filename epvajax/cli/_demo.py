@@ -27,8 +27,7 @@ def run(args):
     print("== chapter-2 operating matrix (level-one model, chapter2 preset)")
     ops, trace, rows = matrix_rows(e.default_params("chapter2"))
     print_table(rows)
-    from epvajax._plots import plot_matrix
-    from epvajax._thesis import CH2_REPORTED
+    from epvajax.level_one import CH2_REPORTED, plot_matrix
 
     fig = os.path.join(args.out, "ch2_matrix.png")
     plot_matrix(ops, trace, fig, {k: v[0] for k, v in CH2_REPORTED.items()})

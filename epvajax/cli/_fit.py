@@ -6,10 +6,8 @@ import json
 import os
 import sys
 
-from .._bench_csv import read_bench_csv
-from .._errors import EpvaError
-from .._paramfile import load_params_file
-from .._params import PRESETS, default_params
+from epvajax import PRESETS, EpvaError, default_params
+from epvajax.bench import load_params_file, read_bench_csv
 
 #: The shipped recordings ``epvajax fit`` uses when given no file (data/README.md).
 DEFAULT_DATA = ("bench_1200rpm_80psi.csv.gz", "bench_5000rpm_80psi.csv.gz")
@@ -111,7 +109,7 @@ def _progress(stream):
 def run(args):
     if not getattr(args, "no_compile_cache", False):
         enable_compile_cache()  # before anything is compiled
-    import fitting
+    from epvajax import fitting
 
     files = list(args.files)
     if not files:
@@ -178,7 +176,7 @@ def run(args):
     doc["preset"] = preset
     doc["files"] = files
     if args.out:
-        from .._bench_csv import atomic_write_text
+        from epvajax import atomic_write_text
 
         atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
     if args.plot:

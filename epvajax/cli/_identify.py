@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .._errors import EpvaError
+from epvajax import EpvaError
 from ._common import add_param_args, check_output_path, print_json, resolve_params
 
 
@@ -41,15 +41,15 @@ def _f(x, scale=1.0, nd=6):
 def run(args):
     import jax.numpy as jnp
 
-    from epvajax._bench_csv import read_bench_csv
+    from epvajax.bench import read_bench_csv
     from epvajax.intake import (
         IntakeSettings,
         cycles_from_recording,
         identify_gradient,
         identify_mit,
+        reduction_start,
         solenoid_delay,
     )
-    from epvajax.intake._variation import reduction_start
     from epvajax.level_two import reduce_level_one
 
     if args.plot:
@@ -127,7 +127,7 @@ def _plot(out, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from epvajax.intake._plots import save_atomic
+    from epvajax import save_figure
 
     rows = out["per_cycle"]
     k = [r["cycle"] for r in rows]
@@ -143,5 +143,5 @@ def _plot(out, path):
         a.legend()
         a.grid(alpha=0.3)
     fig.tight_layout()
-    save_atomic(fig, path)
+    save_figure(fig, path)
     plt.close(fig)

@@ -20,8 +20,7 @@ def add_parser(sub):
 def matrix_rows(params, devices=1):
     """Simulate the thesis matrix; return (ops, trace, rows)."""
     import epvajax as e
-    from epvajax._metrics import trace_metrics
-    from epvajax._thesis import CH2_REPORTED
+    from epvajax.level_one import CH2_REPORTED, trace_metrics
 
     ops = e.thesis_matrix()
     trace = e.simulate_matrix(params, ops, n_devices=devices)
@@ -52,8 +51,7 @@ def run(args):
     params = resolve_params(args)
     ops, trace, rows = matrix_rows(params, args.devices)
     if args.plot:
-        from epvajax._plots import plot_matrix
-        from epvajax._thesis import CH2_REPORTED
+        from epvajax.level_one import CH2_REPORTED, plot_matrix
 
         plot_matrix(ops, trace, args.plot, {k: v[0] for k, v in CH2_REPORTED.items()})
     if args.json:

@@ -46,8 +46,8 @@ def metrics_dict(m, k=None):
 
 def run(args):
     import epvajax as e
-    from epvajax._bench_csv import Recording, split_cycles, write_bench_csv
-    from epvajax._metrics import per_cycle_metrics, trace_metrics
+    from epvajax.bench import Recording, split_cycles, write_bench_csv
+    from epvajax.level_one import per_cycle_metrics, trace_metrics
 
     op = e.OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
     if args.cycles < 1:
@@ -76,7 +76,7 @@ def run(args):
         write_bench_csv(args.out, rec, {"synthetic": True, "source": "epvajax simulate",
                                         "preset": args.preset})
     if args.plot:
-        from epvajax._plots import plot_trace
+        from epvajax.level_one import plot_trace
 
         plot_trace(trace, args.plot, title=_label(op))
     if args.json:

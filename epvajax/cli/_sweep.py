@@ -69,7 +69,7 @@ sys.exit(main(sys.argv[4:]))
 
 
 def _reexec_distributed(args) -> None:
-    from .._errors import EpvaError
+    from epvajax import EpvaError
 
     if ":" not in args.coordinator:
         raise EpvaError(f"--coordinator must be HOST:PORT, got {args.coordinator!r}")
@@ -99,7 +99,7 @@ def _reexec_distributed(args) -> None:
 
 
 def run(args) -> int:
-    from .._errors import EpvaError
+    from epvajax import EpvaError
 
     dist = (args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in dist):
@@ -108,7 +108,7 @@ def run(args) -> int:
         if os.environ.get(_DIST_ENV) != "1":
             _reexec_distributed(args)  # does not return
 
-    from .._sweep import load_grid, plot_sweep, sweep
+    from epvajax.sweeps import load_grid, plot_sweep, sweep
 
     grid = load_grid(args.grid)
     out = args.out or os.path.splitext(os.path.basename(args.grid))[0] + ".csv"

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import math
 
-from .._bench_csv import write_bench_csv
-from .._operating import OperatingPoint
-from .._synth import synthesize
-from .._units import MM, MS, PSI
+from epvajax import OperatingPoint
+from epvajax.bench import synthesize, write_bench_csv
+from epvajax.units import MM, MS, PSI
 from ._common import add_param_args, resolve_params
 
 

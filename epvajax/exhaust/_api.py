@@ -10,7 +10,7 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._params import default_params
-from .._units import MM, MS, PSI
+from ..units import MM, MS, PSI
 from ._control import PLANTS, make_config, run_jit
 from ._lags import lag_table
 from ._settings import default_settings, replace_settings

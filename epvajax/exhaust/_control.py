@@ -36,7 +36,8 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import Drive
-from .._units import MM, MS, P_ATM, PSI, rpm_to_period_s
+from ..units import MM, MS, P_ATM, PSI, rpm_to_period_s
+from ..level_one import rest_state
 from ..level_two import LevelTwoParams, level_two_params
 from . import _plant_l1 as l1
 from ._cylinder import (
@@ -300,7 +301,6 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
 
 def _actuator_rest(cfg: ExhaustConfig):
     """The level-one actuator's states at rest (unused zeros for the level-two plant)."""
-    from .._level_one import rest_state
 
     if cfg.plant == "level_one":
         return rest_state(cfg.params, cfg.drive)

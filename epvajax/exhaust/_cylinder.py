@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._flow import mass_flow
+from ..level_one import mass_flow
 from ._settings import ExhaustSettings
 
 KINDS = ("blowdown", "chamber")

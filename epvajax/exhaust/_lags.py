@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
-from .._units import MS, PSI
+from ..units import MS, PSI
 from ._control import ExhaustConfig, fit_model, make_config, run_with_draws
 from ._settings import ExhaustSettings, replace_settings
 

@@ -23,7 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._units import MM
+from ..units import MM
 from ._linear import peak_displacement, predict_state
 
 BREAKS = (2.0 * MM, 8.0 * MM)  # Sec. 4.3.1

@@ -1,6 +1,6 @@
 """The exhaust actuator with the level-one model of chapter 2 as plant, Eq. (4.1).
 
-State: the ``N_STATES`` level-one states (:mod:`epvajax._level_one`; 20 at present) plus the
+State: the ``N_STATES`` level-one states (:mod:`epvajax.level_one`) plus the
 back-pressure gas mass ``m`` (kg) of :mod:`._cylinder`, one vector. The vector field is
 ``level_one_derivatives(t, y, params, drive, f_ext=-F_b, cmds=(c1, c2))`` with
 ``F_b = (P - P_atm) A_valve`` (Eq. 4.9) from the gas of mass ``m``, and
@@ -26,11 +26,14 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._level_one import N_STATES, P_P, STATE_SCALE, YD, Y, level_one_derivatives, rest_state
+from ..level_one import LIFT_INDEX as Y
+from ..level_one import N_STATES, STATE_INDEX, STATE_SCALE, level_one_derivatives, rest_state
+from ..level_one import VELOCITY_INDEX as YD
 from ._cylinder import CycleGas, back_force, gas_rate
 
 #: Scale of the back-pressure gas mass, kg (cylinder ~0.9 g at EVO, chamber ~3 g).
 M_SCALE = 1e-3
+P_P = STATE_INDEX["p_p"]
 SCALE = np.concatenate([np.asarray(STATE_SCALE), [M_SCALE]])
 RTOL = 1e-6  # as epvajax.simulate
 ATOL = 1e-6

@@ -12,7 +12,7 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._units import BENCH_DT, MM, MS, PSI
+from ..units import BENCH_DT, MM, MS, PSI
 
 # name: (value SI, unit, source or reasoning)
 SETTINGS_INFO: dict[str, tuple[float, str, str]] = {

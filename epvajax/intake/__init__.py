@@ -31,3 +31,8 @@ from ._plant import Variation as Variation
 from ._run import bench_air_fraction as bench_air_fraction
 from ._run import intake_run as intake_run
 from ._run import summarize as summarize
+from ._plots import plot_run as plot_run
+from ._variation import calibrate_variation as calibrate_variation
+from ._variation import level_one_model as level_one_model
+from ._variation import level_one_settings as level_one_settings
+from ._variation import reduction_start as reduction_start

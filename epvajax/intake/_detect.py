@@ -37,7 +37,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._metrics import OPEN_THRESHOLD
+from ..level_one import OPEN_THRESHOLD
 
 
 def smooth(x, width: int = 5):

@@ -22,8 +22,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .. import _metrics
 from .._operating import Drive
+from ..level_one import cycle_metrics, rest_state, simulate_cycle
 from ..level_two import LevelTwoParams, cycle_trace, level_two_cycle
 from ._current import CurrentShape, solenoid_current
 
@@ -88,7 +88,7 @@ def initial_noise_state(key, var: Variation):
 
 
 def _true_metrics(t, lift, vel):
-    m = _metrics.cycle_metrics(t, lift, vel)
+    m = cycle_metrics(t, lift, vel)
     return m.peak_lift, m.opening_time, m.closing_time, m.lift_integral
 
 
@@ -153,13 +153,9 @@ class LevelOnePlant(eqx.Module):
     dt: float = eqx.field(static=True)
 
     def init(self, key):
-        from .. import rest_state
-
         return (initial_noise_state(key, self.variation), rest_state(self.params, self.drive))
 
     def step(self, state, cmd: Command, key):
-        from .. import simulate_cycle
-
         noise, y = state
         noise, supply, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, noise,
                                                          self.n_samples)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import OperatingPoint
-from .._units import BENCH_DT, MM, MS, rpm_to_period_s
+from ..units import BENCH_DT, MM, MS, rpm_to_period_s
 from ..level_two import air_fraction_for_lift, level_two_params
 from ._current import CurrentShape
 from ._loop import IntakeSettings, Schedule, run_loop

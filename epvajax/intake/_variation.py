@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._operating import OperatingPoint
-from .._units import BENCH_DT, MS, PSI, rpm_to_period_s
+from ..units import BENCH_DT, MS, PSI, rpm_to_period_s
 from ._plant import Variation
 
 #: Sensor noise of the laser displacement sensor, m (1 sigma; issue: 10-20 um).

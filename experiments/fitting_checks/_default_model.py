@@ -10,10 +10,10 @@ jax.config.update("jax_enable_x64", True)
 import fitting  # noqa: E402
 import fitting._fit as F  # noqa: E402
 from epvajax import default_params  # noqa: E402
-from epvajax._bench_csv import read_bench_csv  # noqa: E402
+from epvajax.bench._csv import read_bench_csv  # noqa: E402
 from epvajax.cli._fit import DEFAULT_DATA, data_dir  # noqa: E402
-from fitting._problem import build_groups, select_cycles  # noqa: E402
-from fitting._properties import default_properties, to_unconstrained  # noqa: E402
+from epvajax.fitting._problem import build_groups, select_cycles  # noqa: E402
+from epvajax.fitting._properties import default_properties, to_unconstrained  # noqa: E402
 
 
 def default_model(files=DEFAULT_DATA, cycles=5, **kw):

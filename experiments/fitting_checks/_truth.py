@@ -7,8 +7,8 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 import epvajax  # noqa: E402
 from epvajax import OperatingPoint  # noqa: E402
-from epvajax._synth import synthesize  # noqa: E402
-from epvajax._units import MM, MS, PSI  # noqa: E402
+from epvajax.bench._synth import synthesize  # noqa: E402
+from epvajax.units import MM, MS, PSI  # noqa: E402
 
 OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
 B = epvajax.default_params("bench")

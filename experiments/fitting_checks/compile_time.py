@@ -17,7 +17,7 @@ from _default_model import default_model  # enables x64
 if os.environ.get("CACHE"):
     jax.config.update("jax_compilation_cache_dir", os.environ["CACHE"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-import fitting._fit as F
+import epvajax.fitting._fit as F
 from epvajax.cli._fit import DEFAULT_DATA
 
 m, u = default_model(DEFAULT_DATA[1:], 3) if os.environ.get("BENCH") else default_model()

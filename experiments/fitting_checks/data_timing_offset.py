@@ -16,8 +16,8 @@ sys.path.insert(
 )
 from make_bench_data import BENCH_CYCLES, BENCH_POINTS, IMPERFECTIONS, true_params
 
-from epvajax._bench_csv import read_bench_csv
-from epvajax._synth import synthesize
+from epvajax.bench._csv import read_bench_csv
+from epvajax.bench._synth import synthesize
 
 k = int(sys.argv[1]) if len(sys.argv) > 1 else 1
 name, op = list(BENCH_POINTS.items())[k]

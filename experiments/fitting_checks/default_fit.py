@@ -9,8 +9,8 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import fitting
-from epvajax._bench_csv import read_bench_csv
+from epvajax import fitting
+from epvajax.bench._csv import read_bench_csv
 from epvajax.cli._fit import DEFAULT_DATA, data_dir
 
 #: the default fit before the one-program change (commit 0a73938), for comparison

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 from _truth import TRUE, report, synthetic
 
-import fitting
-from fitting._fit import _Model
-from fitting._problem import CYCLE_NUISANCE_BIJECTOR, build_groups, select_cycles
-from fitting._properties import default_properties, to_unconstrained
+from epvajax import fitting
+from epvajax.fitting._fit import _Model
+from epvajax.fitting._problem import CYCLE_NUISANCE_BIJECTOR, build_groups, select_cycles
+from epvajax.fitting._properties import default_properties, to_unconstrained
 
 NC = 6
 rec, rip, j1, j2 = synthetic(NC)

@@ -9,10 +9,10 @@ import numpy as np
 from _truth import MM, OP, TRUE, report, synthetic
 
 from epvajax import Drive
-from epvajax._level_one import STATE_SCALE, rest_state
-from epvajax._simulate import simulate_batch, simulate_cycle
-from epvajax._units import BENCH_DT, PSI
-from fitting._problem import build_groups, select_cycles
+from epvajax.level_one._model import STATE_SCALE, rest_state
+from epvajax.level_one._simulate import simulate_batch, simulate_cycle
+from epvajax.units import BENCH_DT, PSI
+from epvajax.fitting._problem import build_groups, select_cycles
 
 NC = int(sys.argv[1]) if len(sys.argv) > 1 else 3
 rec, rip_unit, j1, j2 = synthetic(NC)

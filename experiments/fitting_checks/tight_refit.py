@@ -10,8 +10,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 import epvajax
-import fitting
-from epvajax._bench_csv import read_bench_csv
+from epvajax import fitting
+from epvajax.bench._csv import read_bench_csv
 from epvajax.cli._fit import DEFAULT_DATA, data_dir
 
 recs = [read_bench_csv(os.path.join(data_dir(), f))[0] for f in DEFAULT_DATA]

@@ -17,9 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._adjoint import diffrax_solve, stored_step_solve
-from ._errors import EpvaError
-from ._level_one import (
+from .._errors import EpvaError
+from ._model import (
     I1,
     I2,
     LIFT_INDEX,
@@ -38,10 +37,11 @@ from ._level_one import (
     observe,
     rest_state,
 )
-from ._operating import Drive, OperatingPoint, stack_drives
-from ._params import Params
-from ._rk import solve_segments
-from ._units import BENCH_DT
+from .._operating import Drive, OperatingPoint, stack_drives
+from .._params import Params
+from .._sharding import shard_map_batch
+from .._solver import diffrax_solve, solve_segments, stored_step_solve
+from ..units import BENCH_DT
 
 #: Default tolerances on the scaled state (see the work-precision table in the README).
 RTOL = 1e-6
@@ -130,6 +130,12 @@ def _segment_field(u, lane, cmd):
     return level_one_derivatives(0.0, u * _SCALE, params, drive, cmds=(cmd[0], cmd[1])) / _SCALE
 
 
+def _segment_commands(ts, lane):
+    """The solenoid commands (c1, c2) at the times ``ts``, shape ts.shape + (2,)."""
+    c1, c2 = commands(ts, lane[1])
+    return jnp.stack([c1, c2], axis=-1)
+
+
 _SCALE_F = tuple(float(x) for x in _SCALE)
 
 
@@ -169,6 +175,41 @@ def _solve_batch(
     return ys * cols[None, None, :], yend * _SCALE[None, :], result, nsteps
 
 
+def solve_batch(
+    params_b, drives, y0_b, cycles: int, n_samples: int, dt: float = BENCH_DT, *,
+    rtol: float = RTOL, atol: float = ATOL, max_steps: int = MAX_STEPS, save=None,
+):
+    """Many independent lanes in one batched Tsit5 solve (forward-differentiable).
+
+    **Arguments:**
+
+    - `params_b`, `drives`: :class:`Params` and :class:`Drive` whose every leaf has a
+      leading lane axis B (see :func:`broadcast_params`).
+    - `y0_b`: initial states (B, 20), SI, at t = 0 of each lane.
+    - `cycles`, `n_samples`, `dt`: periods simulated and the output grid ``j dt``,
+      j < n_samples (samples past a lane's end are extrapolated: mask them).
+    - `rtol`, `atol`, `max_steps`: tolerances on the scaled state and the step budget.
+    - `save`: optional state indices to sample (e.g. ``(LIFT_INDEX,)``).
+
+    **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, N) SI with N
+    the saved states, ``y_end`` (B, 20), ``result`` (B,) 0 ok / 1 step budget exhausted,
+    ``num_steps`` (B,).
+    """
+    return _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps,
+                        save=save)
+
+
+def broadcast_params(params, n_points: int):
+    """``params`` with every leaf given a leading lane axis of ``n_points`` (leaves that
+    have one keep it)."""
+    return _broadcast_params(params, n_points)
+
+
+def sample_count(duration: float, dt: float) -> int:
+    """Samples of a grid ``j dt`` that fall inside ``duration`` (both s)."""
+    return _sample_count(duration, dt)
+
+
 def _broadcast_params(params, n_points):
     """Give every leaf a leading batch axis of ``n_points`` (leaves that have one keep it)."""
 
@@ -203,7 +244,9 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     adjoint instance is used as given.
     """
     if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
-        solve = stored_step_solve(_vector_field_scaled, _segment_field, int(max_steps))
+        solve = stored_step_solve(
+            _vector_field_scaled, _segment_field, _segment_commands, int(max_steps)
+        )
         us, uend, result, nsteps = solve(
             params, drive, jnp.asarray(y0) / _SCALE, ts, jump_ts, jnp.asarray(t1, jnp.float64),
             jnp.asarray(rtol, jnp.float64), jnp.asarray(atol, jnp.float64),
@@ -408,7 +451,6 @@ def simulate_matrix(
         )
     if n_devices == 1:
         return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
-    from ._sharding import shard_map_batch
 
     key = "batch" if batched else adjoint
     fn = _batched_solver(cycles, n, float(dt), key, float(rtol), float(atol), max_steps)

@@ -40,12 +40,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _sharding
-from ._errors import EpvaError
-from ._io import atomic_write_text, save_figure
-from ._operating import Drive, OperatingPoint
-from ._params import PARAM_INFO, PARAM_NAMES, PRESETS, Params, default_params, params_to_dict
-from ._units import BENCH_DT, MS, US, psig_to_pa_abs, rpm_to_period_s, s_to_ms
+from .. import _sharding
+from .._errors import EpvaError
+from .._io import atomic_write_text, save_figure
+from .._operating import Drive, OperatingPoint
+from .._params import PARAM_INFO, PARAM_NAMES, PRESETS, Params, default_params, params_to_dict
+from ..units import BENCH_DT, MS, US, psig_to_pa_abs, rpm_to_period_s, s_to_ms
+from ..level_one import (
+    ATOL,
+    LIFT_INDEX,
+    MAX_STEPS,
+    RTOL,
+    STATE_INDEX,
+    VELOCITY_INDEX,
+    cycle_metrics,
+    rest_state,
+    sample_count,
+    simulate_cycle,
+    solve_batch,
+)
+
+M_IN = STATE_INDEX["m_in"]
 
 #: Operating inputs a grid may name (thesis units). ``rpm`` is an alternative to
 #: ``period_ms`` (period = 120 / rpm s); ``oil_psi`` defaults to the supply pressure.
@@ -460,7 +475,6 @@ _LEVEL_ONE_FNS: dict = {}
 
 def _level_one_row(tr, drive, first_bad, nonfinite):
     """One point's CSV metrics from its last-period trace (see :func:`level_one_point_fn`)."""
-    from ._metrics import cycle_metrics
 
     res = jnp.asarray(tr.result, dtype=jnp.int32)
     inside = tr.t < drive.period
@@ -490,10 +504,8 @@ def level_one_point_fn(cycles: int, dt: float, max_period: float):
     """
     import diffrax
 
-    from ._level_one import rest_state
-    from ._simulate import _sample_count, simulate_cycle
 
-    n = max(2, _sample_count(max_period, dt))
+    n = max(2, sample_count(max_period, dt))
     key = ("point", int(cycles), float(dt), n)
     if key in _LEVEL_ONE_FNS:
         return _LEVEL_ONE_FNS[key]
@@ -535,10 +547,8 @@ def level_one_batch_fn(cycles: int, dt: float, max_period: float):
     (``epvajax.simulate_batch``'s kernel), periods chained in a ``lax.scan``."""
     import diffrax
 
-    from ._level_one import LIFT_INDEX, M_IN, VELOCITY_INDEX, rest_state
-    from ._simulate import ATOL, MAX_STEPS, RTOL, _sample_count, _solve_batch
 
-    n = max(2, _sample_count(max_period, dt))
+    n = max(2, sample_count(max_period, dt))
     key = ("batch", int(cycles), float(dt), n)
     if key in _LEVEL_ONE_FNS:
         return _LEVEL_ONE_FNS[key]
@@ -553,8 +563,9 @@ def level_one_batch_fn(cycles: int, dt: float, max_period: float):
         save = (LIFT_INDEX, VELOCITY_INDEX, M_IN)  # all the metrics need
 
         def period(y):
-            ys, y_end, result, _ = _solve_batch(
-                params, drives, y, 1, n, dt, RTOL, ATOL, MAX_STEPS, save
+            ys, y_end, result, _ = solve_batch(
+                params, drives, y, 1, n, dt, rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS,
+                save=save,
             )
             inside = grid[None, :] < drives.period[:, None]
             ys = jnp.where(inside[..., None], ys, jnp.nan)

@@ -29,13 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._bench_csv import Recording, split_cycles
-from ._errors import EpvaError
-from ._level_one import rest_state
-from ._operating import Drive, OperatingPoint
-from ._params import Params, params_to_dict
-from ._simulate import simulate_cycle
-from ._units import BENCH_DT, MM, MS, PSI
+from ._csv import Recording, split_cycles
+from .._errors import EpvaError
+from ..level_one import rest_state
+from .._operating import Drive, OperatingPoint
+from .._params import Params, params_to_dict
+from ..level_one import simulate_cycle
+from ..units import BENCH_DT, MM, MS, PSI
 
 
 def _check_nonneg(name, v):

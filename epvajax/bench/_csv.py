@@ -29,7 +29,7 @@ start of every period, Fig 2.6). Samples before the first rising edge get cycle 
 and are not used for fitting. A ``cycle`` column, when present, must agree with that split.
 
 Inside, everything is SI with absolute pressures (like :class:`epvajax.Drive`); the CSV's
-pressure columns are gauge Pa, converted at this edge with ``epvajax._units``.
+pressure columns are gauge Pa, converted at this edge with ``epvajax.units``.
 
 Every bad input raises :class:`epvajax.EpvaError` with one line naming the file and the row
 (as its 1-based line number in the file) or column; the file is only ever read.
@@ -49,10 +49,10 @@ import zlib
 
 import numpy as np
 
-from ._errors import EpvaError
-from ._io import atomic_write_bytes, atomic_write_text  # noqa: F401 (re-exported)
-from ._operating import OperatingPoint
-from ._units import MM, MS, P_ATM, PSI
+from .._errors import EpvaError
+from .._io import atomic_write_bytes, atomic_write_text  # noqa: F401 (re-exported)
+from .._operating import OperatingPoint
+from ..units import MM, MS, P_ATM, PSI
 
 #: Column name -> (Recording field, scale to SI, offset to SI) for the numeric channels.
 _OPTIONAL_CHANNELS = {

@@ -18,8 +18,8 @@ import json
 import math
 import os
 
-from ._errors import EpvaError
-from ._params import PARAM_INFO, Params, replace_params
+from .._errors import EpvaError
+from .._params import PARAM_INFO, Params, replace_params
 
 
 def read_params_values(path) -> dict[str, float]:

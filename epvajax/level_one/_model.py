@@ -47,8 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._flow import mass_flow
-from ._operating import Drive
-from ._params import Params
+from .._operating import Drive
+from .._params import Params
 
 (I1, I2, X1, V1, X2, V2, W, WD, Z, ZD, P_P, M_P, P_L, M_L, Y, YD, Y_LOCK, M_IN, P_CR,
  P_CL) = range(20)  # fmt: skip
@@ -59,6 +59,8 @@ STATE_NAMES = (
 )  # fmt: skip
 LIFT_INDEX = Y
 VELOCITY_INDEX = YD
+#: Position of each state in the state vector, by its name in ``STATE_NAMES``.
+STATE_INDEX = {name: k for k, name in enumerate(STATE_NAMES)}
 
 #: Typical magnitude of each state; the integrator works on state / STATE_SCALE so that
 #: one relative and absolute tolerance serve every component.

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._io import save_figure
+from .._io import save_figure
 
-from ._units import P_ATM, PSI
+from ..units import P_ATM, PSI
 
 
 def _figure(*args, **kw):

@@ -35,8 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
-from ._level_one import commands
-from ._rk import _A_PAD, _dense_weights
+from ._tableau import _A_PAD, _dense_weights
 
 _DENSE_DERIV = jax.vmap(jax.jacfwd(_dense_weights))
 
@@ -139,7 +138,7 @@ def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, 
 
 
 @functools.cache
-def stored_step_solve(field_t, field_seg, max_steps: int):
+def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
     """Build ``solve(params, drive, u0, ts, edges, t1, rtol, atol) -> (us, u_end, result,
     num_steps)``, one diffrax solve from 0 to ``t1`` with the ``edges`` as jump times.
 
@@ -147,6 +146,9 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
       the solenoid commands (what diffrax integrates).
     - `field_seg(u, (params, drive), cmd)`: the same field with the commands of the segment
       given (what the backward pass differentiates; equal to ``field_t`` inside a segment).
+    - `segment_arg(ts, (params, drive))`: the ``cmd`` argument of ``field_seg`` at the
+      times ``ts`` (one row per time; the backward pass evaluates it at each step's
+      midpoint).
 
     ``us`` are the scaled states at ``ts`` (in [0, t1]), ``u_end`` the scaled state at
     ``t1``. Differentiable in reverse mode with respect to ``params``, ``drive``, ``u0``,
@@ -191,8 +193,7 @@ def stored_step_solve(field_t, field_seg, max_steps: int):
         t0s = jnp.concatenate([jnp.zeros(1, t1s.dtype), t1s[:-1]])
         u0s = jnp.concatenate([u0[None], ustep[:-1]])
         mids = jnp.where(live, 0.5 * (t0s + t1s), 0.0)
-        c1, c2 = commands(mids, drive)
-        cmds = jnp.stack([c1, c2], axis=-1)
+        cmds = segment_arg(mids, (params, drive))
         hs = jnp.where(live, t1s - t0s, 1.0)
         # Which steps end on an edge (diffrax ends them one ulp before it).
         # (nearest edge by a sorted search: O(steps log edges) memory and time, where the

@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._level_one import LIFT_INDEX, STATE_NAMES, STATE_SCALE, level_one_derivatives, rest_state
-from ._operating import Drive, OperatingPoint
-from ._params import Params
+from ._model import LIFT_INDEX, STATE_NAMES, STATE_SCALE, level_one_derivatives, rest_state
+from .._operating import Drive, OperatingPoint
+from .._params import Params
 from ._simulate import _check_cycles, _edges
 
 

@@ -1,0 +1,14 @@
+"""The solver layer: integrators that know no model.
+
+Each takes the vector field (and, where the model switches, what varies per segment) as
+arguments: the batched segment-aware Tsit5 (:func:`solve_segments`), one diffrax solve
+(:func:`diffrax_solve`) and the stored-step discrete adjoint (:func:`stored_step_solve`).
+The Tsit5 coefficients are diffrax's own (``_tableau``).
+"""
+
+from ._adjoint import diffrax_solve as diffrax_solve
+from ._adjoint import stored_step_solve as stored_step_solve
+from ._rk import MAX_COMPONENT_TANGENTS as MAX_COMPONENT_TANGENTS
+from ._rk import solve_segments as solve_segments
+from ._tableau import RESULT_MAX_STEPS as RESULT_MAX_STEPS
+from ._tableau import RESULT_OK as RESULT_OK
