@@ -9,6 +9,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from . import lsq as lsq  # noqa: E402
 from . import units as units  # noqa: E402
 from ._errors import EpvaError as EpvaError  # noqa: E402
 from ._io import atomic_write_bytes as atomic_write_bytes  # noqa: E402

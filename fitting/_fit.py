@@ -17,7 +17,7 @@ from epvajax import EpvaError, Params, default_params
 from epvajax.bench import Recording
 from epvajax.units import MM, PSI
 
-from ._lm import lm_init, lm_propose, lm_update
+from epvajax.lsq import lm_init, lm_propose, lm_update
 from ._problem import (
     CYCLE_NUISANCE_BIJECTOR,
     CYCLE_NUISANCE_KINDS,

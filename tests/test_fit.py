@@ -16,7 +16,7 @@ from epvajax import EpvaError, OperatingPoint
 from epvajax.bench._csv import read_bench_csv
 from epvajax.bench._synth import synthesize
 from epvajax.fitting._fit import FitSettings, _Model
-from epvajax.fitting._lm import lm_init, lm_propose, lm_update
+from epvajax.lsq import lm_init, lm_propose, lm_update
 from epvajax.fitting._problem import build_groups, huber, select_cycles
 from epvajax.fitting._properties import default_properties, from_unconstrained, to_unconstrained
 

@@ -1,9 +1,9 @@
 """Levenberg-Marquardt with Marquardt scaling and Nielsen's damping update.
 
-Written as an optax-style pair of pure functions over a NamedTuple state, so a fitting loop
-built on it is jit- and scan-ready; the driver in ``_fit.py`` steps it from Python to record
-the history and show progress. The Jacobian comes from forward-mode sensitivities
-(``jax.jacfwd``: one tangent per fitted parameter through the ODE solve).
+Written as optax-style pure functions over a NamedTuple state (``lm_init``, ``lm_propose``,
+``lm_update``), so a loop built on it is jit- and scan-ready; the project's least-squares
+problems (the bench fit in :mod:`epvajax.fitting`, the exhaust actuator's identification)
+all step it. The caller supplies the residuals and the Jacobian.
 
 Why not ``optimistix.LevenbergMarquardt`` by default: on the level-one model it damps with
 a multiple of the identity, which is not invariant to the scale of the parameters; on a
