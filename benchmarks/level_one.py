@@ -10,8 +10,8 @@ What it measures, in one run on this machine:
    jitted Jacobian, restarting at the solenoid edges) at the loosest SciPy tolerance that
    is at least as accurate as ours against the reference.
 3. The 18-point thesis matrix: one batched call (``simulate_matrix``: the batched segment
-   solver of ``epvajax._solver._rk``; and, for comparison, ``jax.vmap`` over diffrax) against SciPy
-   point by point (the best SciPy method at its matched tolerance).
+   solver; and, for comparison, ``jax.vmap`` over diffrax) against SciPy point by point
+   (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
    reverse mode (jax.grad) and forward mode (jax.jacfwd), against one forward solve.
 
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as e
-from epvajax.level_one._simulate import ATOL, RTOL
+from epvajax.level_one import RTOL, rest_state, simulate_with_steps
 
 P = e.default_params()
 OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
@@ -60,8 +60,8 @@ def scipy_lift(method, rtol, op=OP):
     return y[ode.lift_index], nfev
 
 
-def sections_1_to_3(args, reps):
-    # reference: our solver at a very tight tolerance, checked against Radau
+def reference():
+    """Our solver at a very tight tolerance, checked against Radau: the lift trace (m)."""
     t0 = time.perf_counter()
     ref = np.asarray(ours(1e-11, max_steps=200_000))
     assert np.all(np.isfinite(ref)), "reference solve failed"
@@ -69,25 +69,29 @@ def sections_1_to_3(args, reps):
     radau_ref, _ = scipy_lift("Radau", 1e-10)
     err = np.max(np.abs(radau_ref - ref))
     print(f"reference check: |Tsit5 1e-11 - Radau 1e-10| max = {err:.2e} m")
+    return ref
 
-    # 1. work-precision of ours
+
+def work_precision(args, reps, ref):
+    """Section 1: tolerance, max lift error, steps and time per cycle of our solver."""
     print("\n## work-precision, epvajax Tsit5 (one 100 ms cycle)\n")
     print("| tolerance | max lift error (um) | steps | time per cycle (ms) |")
     print("|---|---|---|---|")
-    from epvajax.level_one._model import rest_state
-    from epvajax.level_one._simulate import _simulate_drive
-
     drive = OP.drive()
     tols = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8) if not args.quick else (1e-5, 1e-6, 1e-7)
     for tol in tols:
-        run = lambda tol=tol: _simulate_drive(P, drive, rest_state(P, drive), 1, 2500, 40e-6,  # noqa: E731
-                                              None, tol, tol, 20_000)
+        run = lambda tol=tol: simulate_with_steps(  # noqa: E731
+            P, drive, rest_state(P, drive), 1, 2500, 40e-6, rtol=tol, atol=tol, max_steps=20_000
+        )
         jax.block_until_ready(run())
         dt, (tr, _, nsteps) = best_time(run, reps)
         err = np.max(np.abs(np.asarray(tr.lift) - ref))
         print(f"| {tol:g} | {err * 1e6:.3f} | {int(nsteps)} | {dt * 1e3:.2f} |")
 
-    # 2. one cycle: ours (default) against SciPy at matched accuracy
+
+def one_cycle(reps, ref):
+    """Section 2: one cycle, ours (default) against SciPy at matched accuracy; returns the
+    fastest SciPy method as ``(method, tol, time)`` (None if none matched)."""
     t0 = time.perf_counter()
     jax.block_until_ready(ours(RTOL))
     compile_s = time.perf_counter() - t0
@@ -121,8 +125,11 @@ def sections_1_to_3(args, reps):
               f"{dt / t_ours:.1f}x |")
         if best is None or dt < best[2]:
             best = (method, tol, dt)
+    return best
 
-    # 3. the 18-point matrix
+
+def matrix(reps, best):
+    """Section 3: the 18-point matrix in one batched call against SciPy point by point."""
     ops = e.thesis_matrix()
     t0 = time.perf_counter()
     jax.block_until_ready(e.simulate_matrix(P, ops).lift)
@@ -156,7 +163,9 @@ def main():
           f"jax {jax.__version__}, {jax.device_count()} device(s) {jax.devices()[0].platform})")
 
     if not args.gradients_only:
-        sections_1_to_3(args, reps)
+        ref = reference()
+        work_precision(args, reps, ref)
+        matrix(reps, one_cycle(reps, ref))
 
     # 4. value + gradient
     ref_lift = e.simulate(e.replace_params(P, c_f=70.0, cd_in=0.65, cd_out=0.7,
@@ -201,7 +210,6 @@ def main():
     print("|---|---|---|---|---|")
     for name, dt, comp in rows:
         print(f"| {name} | {dt * 1e3:.1f} | {dt / base:.2f} | {dt / base_b:.2f} | {comp:.1f} |")
-    _ = ATOL
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ On CPU, more than one device exists only if ``XLA_FLAGS`` contains
 Multi-host: after ``jax.distributed.initialize(...)`` every process sees all devices in
 ``jax.devices()`` but can only run on its own ``jax.local_devices()``. The mesh built here
 is always made of local devices, so the same code runs unchanged in every process; the
-split of the work between processes is the caller's (see :mod:`epvajax._sweep`, which gives
+split of the work between processes is the caller's (see :mod:`epvajax.sweeps`, which gives
 process ``p`` of ``P`` every chunk ``c`` with ``c % P == p``).
 """
 

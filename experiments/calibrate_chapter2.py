@@ -22,18 +22,15 @@ from __future__ import annotations
 import argparse
 import time
 
-import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
 import epvajax as e
-from epvajax.level_one._metrics import trace_metrics
-from epvajax.level_one._simulate import simulate_matrix, thesis_matrix
-from epvajax.level_one._thesis import CH2_REPORTED
+from epvajax.level_one import CH2_REPORTED, simulate_matrix, thesis_matrix, trace_metrics
 
 FREE = ("r_p", "delta_p", "k_p", "c_f", "r1", "sol_r_off", "v_dead_p", "mass")
 
-CH2_TARGETS = CH2_REPORTED  # Sec. 2.4.2, see epvajax/_thesis.py
+CH2_TARGETS = CH2_REPORTED  # Sec. 2.4.2 (epvajax.level_one.CH2_REPORTED)
 
 # Bench (Tables 5.1-5.3): 80 psi air, 90 psi oil, 100 ms, 25 % duty: 5 ms lag -> ~9 mm
 # (Table 5.1 means 8.83-9.55 mm), 3.4 ms lag -> ~3.2 mm (Table 5.3 means 2.68-3.51 mm); at
@@ -100,8 +97,8 @@ def main():
     x0 = np.log([float(getattr(base, n)) for n in free])
     t0 = time.time()
     sol = least_squares(
-        residuals, x0, args=(base, ops, targets, free, weights), diff_step=1e-3, max_nfev=args.max_nfev,
-        bounds=(x0 - BOUND, x0 + BOUND),
+        residuals, x0, args=(base, ops, targets, free, weights), diff_step=1e-3,
+        max_nfev=args.max_nfev, bounds=(x0 - BOUND, x0 + BOUND),
     )
     print(f"least_squares: {sol.nfev} evaluations, cost {sol.cost:.4g}, {time.time() - t0:.0f} s")
     vals = dict(zip(free, np.exp(sol.x)))
@@ -115,13 +112,12 @@ def main():
         key = (op.supply_psi, op.period_ms, op.duty, op.lag_ms)
         t = tgt.get(key, (None, None))
         print(
-            f"  {op.supply_psi:4.0f} psi {op.period_ms:5.0f} ms {op.duty:4.2f} lag {op.lag_ms:3.1f}:"
-            f" peak {pk:5.2f} mm (thesis {t[0]}), rise {rs:4.2f} ms (thesis {t[1]}),"
-            f" seat {vs:4.2f} m/s"
+            f"  {op.supply_psi:4.0f} psi {op.period_ms:5.0f} ms {op.duty:4.2f} "
+            f"lag {op.lag_ms:3.1f}: peak {pk:5.2f} mm (thesis {t[0]}), "
+            f"rise {rs:4.2f} ms (thesis {t[1]}), seat {vs:4.2f} m/s"
         )
     if args.preset == "bench":
         print_delays(params, all_ops)
-    _ = jnp  # keep jax imported first for x64
 
 
 def print_delays(params, ops, open_at=0.05e-3):

@@ -16,9 +16,8 @@ import sys
 import time
 
 import epvajax
-from epvajax.bench._csv import write_bench_csv
-from epvajax.level_one._simulate import thesis_matrix
-from epvajax.bench._synth import synthesize
+from epvajax.bench import synthesize, write_bench_csv
+from epvajax.level_one import thesis_matrix
 from epvajax.units import MM, MS, PSI
 
 #: True value = preset value * factor, for the parameters `epvajax fit` frees by default.

@@ -1,5 +1,5 @@
-"""The batched segment solver (epvajax._solver._rk): accuracy, batching, budgets, switching-time
-derivatives."""
+"""The batched segment solver (``epvajax._solver.solve_segments``): accuracy, batching,
+budgets, switching-time derivatives."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import epvajax as e
-from epvajax._operating import Drive
-from epvajax._solver._rk import solve_segments
+from epvajax import Drive
+from epvajax._solver import solve_segments
 
 P = e.default_params("chapter2")
 
@@ -55,7 +55,7 @@ def test_piecewise_oscillator_matches_exact_solution():
 
 
 def _oscillator_terms(y, lane, seg):
-    """The same field term by term (the one-lane forward-mode layout of epvajax._solver._rk)."""
+    """The same field term by term (the solver's one-lane forward-mode component layout)."""
     w = seg[0]
     return (y[1], -(w**2) * y[0])
 

@@ -65,6 +65,7 @@ def test_scipy_integration_agrees_with_simulate():
     assert np.max(lift) == pytest.approx(float(np.max(tr.lift)), rel=1e-3)
 
 
+@pytest.mark.slow
 def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
     """The stored-step discrete adjoint (adjoint="reverse") is the gradient of the same
     computed trace as diffrax's RecursiveCheckpointAdjoint: equal to rounding, alone and
@@ -95,6 +96,7 @@ def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
     np.testing.assert_allclose(float(m_new), float(m_rca), rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_reverse_mode_switching_time_derivative():
     """jax.grad with respect to the lag (a solenoid edge) in reverse mode: the discrete
     sensitivity the batched solver propagates in forward mode, and central differences."""
@@ -122,8 +124,7 @@ def test_reverse_mode_switching_time_derivative():
 
 def test_reverse_mode_over_two_periods_matches_central_differences():
     """Over two periods (jumps at the period boundary as well): the stored-step adjoint
-    against central differences. (diffrax's RecursiveCheckpointAdjoint gave 1.5 % off
-    here: 3.3778e-3 against 3.3279e-3; measured when this test was written.)"""
+    against central differences."""
     ref = e.simulate(e.replace_params(P, c_f=70.0), OP, cycles=2).lift
 
     def loss(cf, adjoint):

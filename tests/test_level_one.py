@@ -28,6 +28,16 @@ def test_trace_shapes_and_grid(trace):
     assert np.all(np.isfinite(np.asarray(trace.lift)))
 
 
+def test_simulate_with_steps_is_simulate_with_the_step_count(trace):
+    drive = OP.drive()
+    tr, y_end, steps = e.level_one.simulate_with_steps(
+        P, drive, e.rest_state(P, drive), 1, trace.lift.shape[0]
+    )
+    np.testing.assert_array_equal(np.asarray(tr.lift), np.asarray(trace.lift))
+    assert y_end.shape == (e.N_STATES,)
+    assert 0 < int(steps) < e.level_one.MAX_STEPS
+
+
 def _full_states(params, op, ts):
     drive = op.drive()
     y0 = e.rest_state(params, drive)
@@ -113,7 +123,7 @@ def test_commands_timing():
         assert (float(a), float(b)) == (c1, c2), t
 
 
-# ---- calibration targets of Sec. 2.4.2 (issue: lift within 10 %, rise time within 1 ms)
+# ---- calibration targets of Sec. 2.4.2 (lift within 10 %, rise time within 1 ms)
 TARGETS_30 = {(k[1], k[3]): v for k, v in CH2_REPORTED.items() if k[0] == 30.0}
 
 
@@ -143,14 +153,16 @@ def test_calibration_40_psi(matrix):
         rise = float(m.rise_time[k]) * 1e3
         assert 3.0 <= rise <= 7.0, op  # "4 to 6 ms", within 1 ms
         if op.period_ms == 24.0:
-            continue  # reported beside the targets, not a target (issue 2, Sec. 3)
+            continue  # reported beside the targets, not a target
         target = 8.0 if op.lag_ms == 5.0 else 6.0
         assert float(m.peak_lift[k]) * 1e3 == pytest.approx(target, rel=0.10), op
 
 
 def test_lag_and_pressure_order_lift(matrix):
     ops, tr, m = matrix
-    peak = {(o.supply_psi, o.period_ms, o.duty, o.lag_ms): float(x) for o, x in zip(ops, m.peak_lift)}
+    peak = {
+        (o.supply_psi, o.period_ms, o.duty, o.lag_ms): float(x) for o, x in zip(ops, m.peak_lift)
+    }
     assert peak[(30, 100, 0.3, 5)] > peak[(30, 100, 0.3, 3)] + 1e-3
     assert peak[(40, 100, 0.3, 5)] > peak[(30, 100, 0.3, 5)] + 1e-3
     # 24 ms: solenoid 1 is released before full expansion, the 5 ms lift is cut
@@ -242,7 +254,7 @@ def bench():
 
 def test_bench_preset_tables_5_1_to_5_3(bench):
     """80 psi air, 90 psi oil, 25 % duty: the peak lift inside the range of the five group
-    means of each table, and within 10 % of the issue's "about 9 mm" / "about 3.2 mm"."""
+    means of each table, and within 10 % of "about 9 mm" / "about 3.2 mm"."""
     tr, m = bench
     assert np.all(np.asarray(tr.result) == 0)
     peak = np.asarray(m.peak_lift) * 1e3

@@ -3,7 +3,8 @@
 Each takes the vector field (and, where the model switches, what varies per segment) as
 arguments: the batched segment-aware Tsit5 (:func:`solve_segments`), one diffrax solve
 (:func:`diffrax_solve`) and the stored-step discrete adjoint (:func:`stored_step_solve`).
-The Tsit5 coefficients are diffrax's own (``_tableau``).
+The Tsit5 coefficients are diffrax's own (``_tableau``). The package is private: the model
+layers use it through these names.
 """
 
 from ._adjoint import diffrax_solve as diffrax_solve

@@ -3,7 +3,7 @@
 ``simulate(..., adjoint="reverse")`` differentiates this. The forward pass is the same
 ``diffrax.diffeqsolve`` (Tsit5, PI step control, the solenoid edges as jump times) as the
 plain solve, and it also saves every accepted step (``SubSaveAt(steps=True)``: the step's
-end time and state, a (max_steps, 20) buffer). The backward pass then runs over the steps
+end time and state, a (max_steps, n) buffer). The backward pass then runs over the steps
 from the last to the first and pulls the cotangent back through each one with ``jax.vjp``
 of the Tsit5 step map (its seven stages, the update and the dense output), with the step
 sizes held as the forward pass chose them. This is discretise-then-optimise: the gradient
@@ -35,9 +35,9 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
-from ._tableau import _A_PAD, _dense_weights
+from ._tableau import A_PAD, dense_weights
 
-_DENSE_DERIV = jax.vmap(jax.jacfwd(_dense_weights))
+_DENSE_DERIV = jax.vmap(jax.jacfwd(dense_weights))
 
 
 def _stages(field, u0, h):
@@ -50,8 +50,8 @@ def _stages(field, u0, h):
     for i in range(7):
         ui = u0
         for m in range(i):
-            if _A_PAD[i, m] != 0.0:
-                ui = ui + _A_PAD[i, m] * kk[m]
+            if A_PAD[i, m] != 0.0:
+                ui = ui + A_PAD[i, m] * kk[m]
         us.append(ui)
         kk.append(h * field(ui))
     return jnp.stack(us), jnp.stack(kk)
@@ -66,10 +66,10 @@ def _step_vjp(field_vjp, us, kk, h, u1_bar, k_bar, theta_bar):
     In reverse order of :func:`_stages`: the cotangent of h k_i is its direct part
     ``k_bar[i]`` plus sum_{j > i} a_ji U_j_bar, and U_i_bar is the field's pull-back of
     h times it (plus ``u1_bar`` for U_7 = u1). One copy of the field's VJP in a loop over
-    the stages: unrolled, XLA's CPU program for one step's pull-back grew to 87 s of
-    compilation and 0.74 ms a step (measured), against ~0.1 ms in this form.
+    the stages: unrolled, the compiled pull-back of one step is many times larger, slower
+    to compile and slower to run.
     """
-    at = jnp.asarray(_A_PAD.T)
+    at = jnp.asarray(A_PAD.T)
 
     def stage(j, c):
         i = 6 - j
@@ -103,17 +103,24 @@ def _split(tree, perturbed):
 
 
 def _value(x):
+    """The values of a pytree of ``custom_vjp`` inputs (with ``symbolic_zeros``)."""
     return jax.tree_util.tree_map(lambda p: p.value, x)
 
 
 def _flags(x):
+    """Whether each leaf of a pytree of ``custom_vjp`` inputs is differentiated."""
     return jax.tree_util.tree_map(lambda p: p.perturbed, x)
 
 
 def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, steps=False,
                   t0=0.0, adjoint=None):
-    """The level-one model's diffrax solve: Tsit5, PI steps clipped to the jump times,
-    saving at ``ts``, at ``t1`` and (``steps``) at every accepted step."""
+    """One ``diffrax.diffeqsolve`` of ``field_t(t, u, args)``: Tsit5, PI steps (pcoeff 0.4,
+    icoeff 0.3) clipped to the jump times ``jump_ts``, from ``t0`` to ``t1`` with first
+    step 1e-6, saving at ``ts``, at ``t1`` and (``steps``) at every accepted step.
+
+    ``adjoint`` is diffrax's (default ``RecursiveCheckpointAdjoint``); failures do not
+    raise (``throw=False``: see ``sol.result``). Returns the ``diffrax.Solution``.
+    """
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
     )
@@ -179,86 +186,25 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
         flags, params, drive, u0, ts, edges, t1, tstep, ustep, nsteps = res
         p_flags, d_flags, u0_flag, (e_flag, t1_flag) = flags
         with_times = e_flag or t1_flag
-        us_bar, uend_bar = cts[0], cts[1]
-        n = u0.shape[0]
-        if isinstance(us_bar, SymbolicZero):
-            us_bar = jnp.zeros((ts.shape[0], n), dtype=u0.dtype)
-        if isinstance(uend_bar, SymbolicZero):
-            uend_bar = jnp.zeros((n,), dtype=u0.dtype)
+        us_bar, uend_bar = _output_cotangents(cts, ts, u0)
         all_edges = jnp.concatenate([edges, jnp.reshape(t1, (1,))])
-
-        # The steps: (t0, t1, u0) of step m; past nsteps they are padding.
-        live = jnp.arange(max_steps) < nsteps
-        t1s = jnp.where(live, tstep, jnp.inf)
-        t0s = jnp.concatenate([jnp.zeros(1, t1s.dtype), t1s[:-1]])
-        u0s = jnp.concatenate([u0[None], ustep[:-1]])
-        mids = jnp.where(live, 0.5 * (t0s + t1s), 0.0)
-        cmds = segment_arg(mids, (params, drive))
-        hs = jnp.where(live, t1s - t0s, 1.0)
-        # Which steps end on an edge (diffrax ends them one ulp before it).
-        # (nearest edge by a sorted search: O(steps log edges) memory and time, where the
-        # table of all distances grew with the square of the number of cycles)
-        order = jnp.argsort(all_edges)
-        sorted_edges = all_edges[order]
-        hi = jnp.clip(jnp.searchsorted(sorted_edges, t1s), 0, all_edges.shape[0] - 1)
-        lo = jnp.maximum(hi - 1, 0)
-        pick = jnp.where(jnp.abs(t1s - sorted_edges[lo]) <= jnp.abs(t1s - sorted_edges[hi]),
-                         lo, hi)
-        edge_idx = order[pick]
-        dist = jnp.abs(t1s - all_edges[edge_idx])
-        near = dist <= 1e-14 * jnp.maximum(jnp.abs(all_edges[edge_idx]), 1e-9)
-
-        # Sample cotangents gathered per step (see the module docstring).
-        step_of = jnp.clip(jnp.searchsorted(t1s, ts, side="left"), 0, nsteps - 1)
-        theta = (ts - t0s[step_of]) / hs[step_of]
-        w = _dense_weights(theta)  # (7, n_samples)
-        g_direct = jax.ops.segment_sum(us_bar, step_of, num_segments=max_steps)
-        g_k = jax.ops.segment_sum(
-            w.T[:, :, None] * us_bar[:, None, :], step_of, num_segments=max_steps
-        )  # (max_steps, 7, n)
-        if with_times:
-            dw = _DENSE_DERIV(theta)  # (n_samples, 7)
-            h_j = hs[step_of]
-            g_t0 = jax.ops.segment_sum(
-                (dw * ((theta - 1.0) / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
-                step_of, num_segments=max_steps,
-            )
-            g_t1 = jax.ops.segment_sum(
-                (dw * (-theta / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
-                step_of, num_segments=max_steps,
-            )
-
+        t0s, t1s, u0s, hs, cmds = _step_table(
+            segment_arg, params, drive, u0, tstep, ustep, nsteps, max_steps
+        )
+        edge_idx, near = _edge_of_step(all_edges, t1s)
+        g = _sample_cotangents(ts, t0s, t1s, hs, us_bar, nsteps, max_steps, with_times)
         diff_p, merge_p, cot_p = _split(params, p_flags)
         diff_d, merge_d, cot_d = _split(drive, d_flags)
-
-        def body(carry):
-            m, lam, t_bar, gp, gd, ge = carry
-            u_start, cmd = u0s[m], cmds[m]
-            h = hs[m]
-
-            def f(u, dp, dd):
-                return field_seg(u, (merge_p(dp), merge_d(dd)), cmd)
-
-            def field_vjp(u, v):
-                _, vjp = jax.vjp(f, u, diff_p, diff_d)
-                u_bar, dp_bar, dd_bar = vjp(v)
-                return u_bar, (dp_bar, dd_bar)
-
-            us, kk = _stages(lambda u: f(u, diff_p, diff_d), u_start, h)
-            u_bar, h_bar, (gp, gd) = _step_vjp(field_vjp, us, kk, h, lam, g_k[m], (gp, gd))
-            if with_times:
-                t0_bar = -h_bar + jnp.sum(g_t0[m] * kk)
-                t1_bar = h_bar + jnp.sum(g_t1[m] * kk) + t_bar
-                on_edge = near[m]
-                ge = ge.at[edge_idx[m]].add(jnp.where(on_edge, t1_bar, 0.0))
-                t_bar = t0_bar + jnp.where(on_edge, 0.0, t1_bar)
-            return m - 1, u_bar + g_direct[m], t_bar, gp, gd, ge
-
+        steps = (u0s, cmds, hs, edge_idx, near)
+        pull_back = functools.partial(
+            _pull_back_step, field_seg, (diff_p, merge_p, diff_d, merge_d), steps, g,
+            with_times,
+        )
         zeros_p = [jnp.zeros_like(x) for x in diff_p]
         zeros_d = [jnp.zeros_like(x) for x in diff_d]
         carry = (nsteps - 1, uend_bar, jnp.zeros((), u0.dtype), zeros_p, zeros_d,
                  jnp.zeros_like(all_edges))
-        _, lam, _, gp, gd, ge = jax.lax.while_loop(lambda c: c[0] >= 0, body, carry)
+        _, lam, _, gp, gd, ge = jax.lax.while_loop(lambda c: c[0] >= 0, pull_back, carry)
 
         p_bar, d_bar = cot_p(gp), cot_d(gd)
         e_bar = t1_bar = None
@@ -270,6 +216,114 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
 
     solve.defvjp(fwd, bwd, symbolic_zeros=True)
     return solve
+
+
+def _output_cotangents(cts, ts, u0):
+    """The cotangents of the sampled states and of the end state, zeros where symbolic."""
+    us_bar, uend_bar = cts[0], cts[1]
+    n = u0.shape[0]
+    if isinstance(us_bar, SymbolicZero):
+        us_bar = jnp.zeros((ts.shape[0], n), dtype=u0.dtype)
+    if isinstance(uend_bar, SymbolicZero):
+        uend_bar = jnp.zeros((n,), dtype=u0.dtype)
+    return us_bar, uend_bar
+
+
+def _step_table(segment_arg, params, drive, u0, tstep, ustep, nsteps, max_steps):
+    """The recorded steps as ``(t0s, t1s, u0s, hs, cmds)``: start and end time, start
+    state, size and segment commands (at the step's midpoint) of step m. Past ``nsteps``
+    they are padding (end time inf, size 1)."""
+    live = jnp.arange(max_steps) < nsteps
+    t1s = jnp.where(live, tstep, jnp.inf)
+    t0s = jnp.concatenate([jnp.zeros(1, t1s.dtype), t1s[:-1]])
+    u0s = jnp.concatenate([u0[None], ustep[:-1]])
+    mids = jnp.where(live, 0.5 * (t0s + t1s), 0.0)
+    cmds = segment_arg(mids, (params, drive))
+    hs = jnp.where(live, t1s - t0s, 1.0)
+    return t0s, t1s, u0s, hs, cmds
+
+
+def _edge_of_step(all_edges, t1s):
+    """The edge nearest each step's end and whether the step ends on it (diffrax ends such
+    a step one ulp before the edge). A sorted search: O(steps log edges) in memory and
+    time. Returns ``(edge_idx, near)``."""
+    order = jnp.argsort(all_edges)
+    sorted_edges = all_edges[order]
+    hi = jnp.clip(jnp.searchsorted(sorted_edges, t1s), 0, all_edges.shape[0] - 1)
+    lo = jnp.maximum(hi - 1, 0)
+    pick = jnp.where(jnp.abs(t1s - sorted_edges[lo]) <= jnp.abs(t1s - sorted_edges[hi]),
+                     lo, hi)
+    edge_idx = order[pick]
+    dist = jnp.abs(t1s - all_edges[edge_idx])
+    near = dist <= 1e-14 * jnp.maximum(jnp.abs(all_edges[edge_idx]), 1e-9)
+    return edge_idx, near
+
+
+def _sample_cotangents(ts, t0s, t1s, hs, us_bar, nsteps, max_steps, with_times):
+    """The sample cotangents gathered per step (see the module docstring).
+
+    Returns ``(g_direct, g_k, g_t0, g_t1)``: per step, the sum of the cotangents of its
+    samples (max_steps, n), their sums weighted by the dense-output weights b_i(theta_j)
+    (max_steps, 7, n), and (``with_times``, else None) those weighted by the derivatives
+    of b_i(theta_j) with respect to the step's start and end times.
+    """
+    step_of = jnp.clip(jnp.searchsorted(t1s, ts, side="left"), 0, nsteps - 1)
+    theta = (ts - t0s[step_of]) / hs[step_of]
+    w = dense_weights(theta)  # (7, n_samples)
+    g_direct = jax.ops.segment_sum(us_bar, step_of, num_segments=max_steps)
+    g_k = jax.ops.segment_sum(
+        w.T[:, :, None] * us_bar[:, None, :], step_of, num_segments=max_steps
+    )  # (max_steps, 7, n)
+    if not with_times:
+        return g_direct, g_k, None, None
+    dw = _DENSE_DERIV(theta)  # (n_samples, 7)
+    h_j = hs[step_of]
+    g_t0 = jax.ops.segment_sum(
+        (dw * ((theta - 1.0) / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
+        step_of, num_segments=max_steps,
+    )
+    g_t1 = jax.ops.segment_sum(
+        (dw * (-theta / h_j)[:, None])[:, :, None] * us_bar[:, None, :],
+        step_of, num_segments=max_steps,
+    )
+    return g_direct, g_k, g_t0, g_t1
+
+
+def _pull_back_step(field_seg, split, steps, g, with_times, carry):
+    """One step of the backward loop: pull the cotangent of step m's end back to its start.
+
+    ``split`` holds the differentiated leaves of params and drive and how to merge them
+    back (:func:`_split`); ``steps`` the step table (start states, commands, sizes, nearest
+    edge and whether the step ends on it), ``g`` the per-step sample cotangents. The carry
+    is ``(m, lambda, t_bar, gp, gd, ge)``: the step, the state cotangent, the cotangent of
+    the step's end time, and the accumulated parameter, drive and edge cotangents. A step
+    ending on an edge passes its end-time cotangent to that edge (t1 = edge), any other to
+    its start time (t1 = t0 + h).
+    """
+    diff_p, merge_p, diff_d, merge_d = split
+    u0s, cmds, hs, edge_idx, near = steps
+    g_direct, g_k, g_t0, g_t1 = g
+    m, lam, t_bar, gp, gd, ge = carry
+    u_start, cmd = u0s[m], cmds[m]
+    h = hs[m]
+
+    def f(u, dp, dd):
+        return field_seg(u, (merge_p(dp), merge_d(dd)), cmd)
+
+    def field_vjp(u, v):
+        _, vjp = jax.vjp(f, u, diff_p, diff_d)
+        u_bar, dp_bar, dd_bar = vjp(v)
+        return u_bar, (dp_bar, dd_bar)
+
+    us, kk = _stages(lambda u: f(u, diff_p, diff_d), u_start, h)
+    u_bar, h_bar, (gp, gd) = _step_vjp(field_vjp, us, kk, h, lam, g_k[m], (gp, gd))
+    if with_times:
+        t0_bar = -h_bar + jnp.sum(g_t0[m] * kk)
+        t1_bar = h_bar + jnp.sum(g_t1[m] * kk) + t_bar
+        on_edge = near[m]
+        ge = ge.at[edge_idx[m]].add(jnp.where(on_edge, t1_bar, 0.0))
+        t_bar = t0_bar + jnp.where(on_edge, 0.0, t1_bar)
+    return m - 1, u_bar + g_direct[m], t_bar, gp, gd, ge
 
 
 __all__ = ["diffrax_solve", "stored_step_solve"]

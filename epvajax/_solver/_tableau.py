@@ -13,13 +13,13 @@ import numpy as np
 
 _TABLEAU = diffrax.Tsit5.tableau
 
-_A = [np.asarray(a, dtype=np.float64) for a in _TABLEAU.a_lower]
-_B_SOL = np.asarray(_TABLEAU.b_sol, dtype=np.float64)
-_B_ERR = np.asarray(_TABLEAU.b_error, dtype=np.float64)
+#: Weights of the new state and of the error estimate over the 7 stages.
+B_SOL = np.asarray(_TABLEAU.b_sol, dtype=np.float64)
+B_ERR = np.asarray(_TABLEAU.b_error, dtype=np.float64)
 #: Row i holds the weights of stages 1..i for stage i + 1 (zero-padded to 7 x 7).
-_A_PAD = np.zeros((7, 7))
-for _i, _row in enumerate(_A):
-    _A_PAD[_i + 1, : _row.size] = _row
+A_PAD = np.zeros((7, 7))
+for _i, _row in enumerate(_TABLEAU.a_lower):
+    A_PAD[_i + 1, : len(_row)] = np.asarray(_row, dtype=np.float64)
 
 #: PI step-size rule (diffrax.PIDController with pcoeff 0.4, icoeff 0.3, error order 5).
 SAFETY, FACTOR_MIN, FACTOR_MAX = 0.9, 0.2, 10.0
@@ -30,7 +30,7 @@ RESULT_OK = 0
 RESULT_MAX_STEPS = 1
 
 
-def _dense_weights(theta):
+def dense_weights(theta):
     """Tsit5's dense-output weights b_i(theta), i = 1..7 (Tsitouras 2011, as in diffrax).
 
     ``theta`` in [0, 1] is the fraction of the step; returns shape (7,) + theta.shape.

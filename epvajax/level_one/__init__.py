@@ -44,7 +44,10 @@ from ._simulate import simulate as simulate
 from ._simulate import simulate_batch as simulate_batch
 from ._simulate import simulate_cycle as simulate_cycle
 from ._simulate import simulate_matrix as simulate_matrix
+from ._simulate import simulate_with_steps as simulate_with_steps
 from ._simulate import solve_batch as solve_batch
 from ._simulate import thesis_matrix as thesis_matrix
+from ._table import format_matrix_table as format_matrix_table
+from ._table import matrix_table as matrix_table
 from ._thesis import CH2_REPORTED as CH2_REPORTED
 from ._thesis import CH2_RISE_40PSI_MS as CH2_RISE_40PSI_MS

@@ -244,8 +244,9 @@ def cup_rates(y, s1, s2, p: Params, drive: Drive):
     The asymmetry Delta t_1 > Delta t_2 of Sec. 3.3.1 follows: to open, the inlet valve
     waits until its cup gauge pressure has fallen below ``1 - (r1/r2)^2`` of the supply's
     (27 % for r1 = 5.1 mm, r2 = 6 mm), a blow-down through the vent; to close, the cup
-    only has to fill back to that 27 % from the supply, a short choked charge. With ``cup_volume = 0`` the rates are zero (the
-    states are unused; ``observe`` then uses the instantaneous cup pressures).
+    only has to fill back to that 27 % from the supply, a short choked charge. With
+    ``cup_volume = 0`` the rates are zero (the states are unused; ``observe`` then uses the
+    instantaneous cup pressures).
 
     Returns ``(dP_cupR/dt, dP_cupL/dt, supply mass flow into the cups)``.
     """
@@ -295,7 +296,6 @@ def level_one_terms(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
     **Returns:** the 20 components of dy/dt, as a tuple in state order.
     """
     p = params
-    k, rg, pa, ta = p.gas_k, p.gas_r, p.p_atm, p.t_atm
     obs = observe(t, y, p, drive, cmds)
     c1, c2, s1 = obs["c1"], obs["c2"], obs["s1"]
 
@@ -305,61 +305,9 @@ def level_one_terms(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
     a1 = spool_accel(y[X1], y[V1], f1, p)
     a2 = spool_accel(y[X2], y[V2], f2, p)
 
-    # Gas states
-    v_p = p.v_dead_p + p.a_p * y[Y]
-    vdot_p = p.a_p * y[YD]
-    t_p = y[P_P] * v_p / (y[M_P] * rg)
-    a_cl = jnp.pi * p.r2**2
-    a_face = jnp.pi * p.r1**2
-    v_l = p.v_dead_l + a_cl * y[Z]
-    vdot_l = a_cl * y[ZD]
-    t_l = y[P_L] * v_l / (y[M_L] * rg)
-
-    # Flow areas: curtain areas of the port valves, capped at the port (Eqs. 2.10, 2.15, 2.45)
-    a_in = jnp.minimum(2.0 * jnp.pi * p.r1 * jnp.maximum(y[W], 0.0), a_face)
-    a_out = jnp.minimum(2.0 * jnp.pi * p.r1 * jnp.maximum(y[Z], 0.0), a_face)
-    a_exh = 2.0 * jnp.pi * p.r1 * jnp.maximum(y[Z], 0.0)
-
-    # Mass flows (2.7)-(2.16), (2.39)-(2.47): supply -> chamber -> volume -> atmosphere
-    md_in, t_up_in = mass_flow(p.cd_in * a_in, drive.supply, ta, y[P_P], t_p, k, rg)
-    cd_valve = jnp.where(y[P_P] >= y[P_L], p.cd_out, p.cd_in_l)
-    md_out, t_up_out = mass_flow(cd_valve * a_out, y[P_P], t_p, y[P_L], t_l, k, rg)
-    md_exh, t_up_exh = mass_flow(p.cd_out_l * a_exh, y[P_L], t_l, pa, ta, k, rg)
-
-    # Energy balances (2.20), (2.48) with a dead volume, and mass balances (2.22), (2.50)
-    dp_p = (k * rg * (t_up_in * md_in - t_up_out * md_out) - p.alpha_p * k * y[P_P] * vdot_p) / v_p
-    dm_p = md_in - md_out
-    dp_l = (k * rg * (t_up_out * md_out - t_up_exh * md_exh) - p.alpha_l * k * y[P_L] * vdot_l) / v_l
-    dm_l = md_out - md_exh
-
-    # Inlet port valve (2.33)-(2.34): supply on the annulus A_inlet, cup pressure behind
-    f_w = (
-        (drive.supply - pa) * (a_cl - a_face)
-        - (obs["p_cup_r"] - pa) * a_cl
-        - p.c_cr * y[WD]
-        - p.k_cr * y[W]
-        + _travel_stops(y[W], y[WD], p.w_max, p.m_cr)
-    )
-    # Outlet port valve (2.51)-(2.52): its face sees the chamber while shut, the volume open
-    seated = 1.0 - _smoothstep(y[Z] / FACE_BLEND)
-    p_face = y[P_L] + seated * (y[P_P] - y[P_L])
-    f_z = (
-        (p_face - pa) * a_face
-        - (obs["p_cup_l"] - pa) * a_cl
-        - p.c_cl * y[ZD]
-        - p.k_cl * (y[Z] + p.delta_cl)
-        + _travel_stops(y[Z], y[ZD], p.z_max, p.m_cl)
-    )
-
-    # Piston and valve (2.23)-(2.24), seat as a stiff stop
-    f_y = (
-        (y[P_P] - pa) * p.a_p
-        + (obs["p_oil"] - pa) * p.a_cap
-        - p.c_f * y[YD]
-        - p.k_p * (y[Y] + p.delta_p)
-        + _contact(-y[Y], -y[YD], p.k_seat, p.c_seat)
-        + f_ext
-    )
+    (dp_p, dm_p, dp_l, dm_l, md_in), (a_cl, a_face) = _gas_rates(y, p, drive)
+    f_w, f_z = _port_valve_forces(y, obs, p, drive, a_cl, a_face)
+    f_y = _piston_force(y, obs, p, f_ext)
     dlock = _lock_rate(y[Y], y[YD], y[Y_LOCK], s1)
     dp_cup_r, dp_cup_l, md_cups = cup_rates(y, s1, obs["s2"], p, drive)
 
@@ -369,6 +317,87 @@ def level_one_terms(t, y, params: Params, drive: Drive, f_ext=0.0, cmds=None):
         dp_p, dm_p, dp_l, dm_l,
         y[YD], f_y / p.mass, dlock, md_in + md_cups, dp_cup_r, dp_cup_l,
     )  # fmt: skip
+
+
+def _gas_rates(y, p, drive):
+    """The chamber's and the outlet volume's pressure and mass rates.
+
+    Gas temperatures from the ideal gas law, curtain flow areas of the port valves capped
+    at the port (Eqs. 2.10, 2.15, 2.45), the mass flows supply -> chamber -> volume ->
+    atmosphere (2.7)-(2.16), (2.39)-(2.47), and the energy (2.20), (2.48) and mass (2.22),
+    (2.50) balances with dead volumes.
+
+    Returns ``((dP_p, dm_p, dP_L, dm_L, supply mass flow), (A_cl, A_face))``, SI, the two
+    areas (cup and port face, m^2) for the valve forces.
+    """
+    k, rg, pa, ta = p.gas_k, p.gas_r, p.p_atm, p.t_atm
+    v_p = p.v_dead_p + p.a_p * y[Y]
+    vdot_p = p.a_p * y[YD]
+    t_p = y[P_P] * v_p / (y[M_P] * rg)
+    a_cl = jnp.pi * p.r2**2
+    a_face = jnp.pi * p.r1**2
+    v_l = p.v_dead_l + a_cl * y[Z]
+    vdot_l = a_cl * y[ZD]
+    t_l = y[P_L] * v_l / (y[M_L] * rg)
+
+    a_in = jnp.minimum(2.0 * jnp.pi * p.r1 * jnp.maximum(y[W], 0.0), a_face)
+    a_out = jnp.minimum(2.0 * jnp.pi * p.r1 * jnp.maximum(y[Z], 0.0), a_face)
+    a_exh = 2.0 * jnp.pi * p.r1 * jnp.maximum(y[Z], 0.0)
+
+    md_in, t_up_in = mass_flow(p.cd_in * a_in, drive.supply, ta, y[P_P], t_p, k, rg)
+    cd_valve = jnp.where(y[P_P] >= y[P_L], p.cd_out, p.cd_in_l)
+    md_out, t_up_out = mass_flow(cd_valve * a_out, y[P_P], t_p, y[P_L], t_l, k, rg)
+    md_exh, t_up_exh = mass_flow(p.cd_out_l * a_exh, y[P_L], t_l, pa, ta, k, rg)
+
+    dp_p = (
+        k * rg * (t_up_in * md_in - t_up_out * md_out) - p.alpha_p * k * y[P_P] * vdot_p
+    ) / v_p
+    dm_p = md_in - md_out
+    dp_l = (
+        k * rg * (t_up_out * md_out - t_up_exh * md_exh) - p.alpha_l * k * y[P_L] * vdot_l
+    ) / v_l
+    dm_l = md_out - md_exh
+    return (dp_p, dm_p, dp_l, dm_l, md_in), (a_cl, a_face)
+
+
+def _port_valve_forces(y, obs, p, drive, a_cl, a_face):
+    """Net forces on the inlet (2.33)-(2.34) and outlet (2.51)-(2.52) port valves, N.
+
+    The inlet valve: supply on the annulus A_inlet, cup pressure behind. The outlet valve:
+    its face sees the chamber while shut, the volume open (blended over ``FACE_BLEND``).
+    Returns ``(F_w, F_z)``.
+    """
+    pa = p.p_atm
+    f_w = (
+        (drive.supply - pa) * (a_cl - a_face)
+        - (obs["p_cup_r"] - pa) * a_cl
+        - p.c_cr * y[WD]
+        - p.k_cr * y[W]
+        + _travel_stops(y[W], y[WD], p.w_max, p.m_cr)
+    )
+    seated = 1.0 - _smoothstep(y[Z] / FACE_BLEND)
+    p_face = y[P_L] + seated * (y[P_P] - y[P_L])
+    f_z = (
+        (p_face - pa) * a_face
+        - (obs["p_cup_l"] - pa) * a_cl
+        - p.c_cl * y[ZD]
+        - p.k_cl * (y[Z] + p.delta_cl)
+        + _travel_stops(y[Z], y[ZD], p.z_max, p.m_cl)
+    )
+    return f_w, f_z
+
+
+def _piston_force(y, obs, p, f_ext):
+    """Net force on the piston and valve (2.23)-(2.24), N, the seat as a stiff stop."""
+    pa = p.p_atm
+    return (
+        (y[P_P] - pa) * p.a_p
+        + (obs["p_oil"] - pa) * p.a_cap
+        - p.c_f * y[YD]
+        - p.k_p * (y[Y] + p.delta_p)
+        + _contact(-y[Y], -y[YD], p.k_seat, p.c_seat)
+        + f_ext
+    )
 
 
 def rest_state(params: Params, drive: Drive):

@@ -3,8 +3,10 @@
 Solver: explicit Tsit5 with a PID step-size controller on the state scaled by
 ``STATE_SCALE`` (one relative and absolute tolerance for every component), and the solenoid
 edges handed to the controller as jump times so that no step straddles a discontinuity.
-Chosen by measurement (``benchmarks/level_one.py``; README table): the PI coefficients
-(pcoeff 0.4, icoeff 0.3) halve the rejected steps of the default integral controller.
+The PI coefficients (pcoeff 0.4, icoeff 0.3) halve the rejected steps of the default
+integral controller (``benchmarks/level_one.py``). Forward mode and the batched forms use the
+batched segment solver of the solver layer (the same Tsit5 and step rule, one loop for many
+lanes); reverse mode the discrete adjoint of diffrax's recorded steps.
 """
 
 from __future__ import annotations
@@ -141,7 +143,7 @@ _SCALE_F = tuple(float(x) for x in _SCALE)
 
 def _segment_terms(u, lane, cmd):
     """``_segment_field`` term by term: ``u`` a tuple of the 20 scaled components, and the
-    scaled rates returned as a tuple (the batched solver's layout, ``epvajax._rk``)."""
+    scaled rates returned as a tuple (the batched solver's one-lane forward-mode layout)."""
     params, drive = lane
     y = tuple(uc * sc for uc, sc in zip(u, _SCALE_F))
     rates = level_one_terms(0.0, y, params, drive, cmds=(cmd[0], cmd[1]))
@@ -151,7 +153,7 @@ def _segment_terms(u, lane, cmd):
 def _solve_batch(
     params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps, save=None
 ):
-    """Many lanes at once with the batched Tsit5 (``epvajax._rk``); all leaves batched.
+    """Many lanes at once with the batched segment solver; all leaves batched.
 
     Returns ``(ys (B, n, N) SI, y_end (B, N) SI, result (B,), num_steps (B,))``; with
     ``save`` (state indices) ``ys`` holds only those columns.
@@ -240,8 +242,8 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1.
 
     ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
-    steps (``epvajax._adjoint``; the forward values are the same diffrax solve); a diffrax
-    adjoint instance is used as given.
+    steps (the solver layer's stored-step adjoint; the forward values are the same diffrax
+    solve); a diffrax adjoint instance is used as given.
     """
     if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
         solve = stored_step_solve(
@@ -362,11 +364,11 @@ def simulate(
     - `cycles`: number of solenoid periods, starting from rest (or from `y0`).
     - `dt`: sample period of the returned trace, s (default the bench's 40 us).
     - `adjoint`: ``"reverse"`` (default; diffrax's Tsit5, for ``jax.grad`` by the discrete
-      adjoint of its recorded steps, ``epvajax._adjoint``, which also gives derivatives with
-      respect to the switching times), a ``diffrax.AbstractAdjoint`` used as given, or
-      ``"forward"`` (the batched segment solver of ``epvajax._rk``, the same Tsit5 and step
-      rule, for ``jax.jvp``/``jax.jacfwd``; it also carries derivatives with respect to the
-      switching times ``drive.lag`` and ``drive.on_time``).
+      adjoint of its recorded steps, which also gives derivatives with respect to the
+      switching times), a ``diffrax.AbstractAdjoint`` used as given, or ``"forward"`` (the
+      batched segment solver, the same Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``;
+      it also carries derivatives with respect to the switching times ``drive.lag`` and
+      ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
     - `max_steps`: solver step budget (default ``MAX_STEPS`` per period).
@@ -412,6 +414,35 @@ def simulate_cycle(
     return trace, yend
 
 
+def simulate_with_steps(
+    params: Params,
+    drive: Drive,
+    y0,
+    cycles: int,
+    n_samples: int,
+    dt: float = BENCH_DT,
+    *,
+    adjoint=None,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+    max_steps: int = MAX_STEPS,
+):
+    """:func:`simulate` from the state ``y0`` with an explicit grid, and the solver's steps.
+
+    **Arguments:** `params`, `drive` (an SI :class:`Drive`), `y0` (20,) SI, `cycles`
+    periods from t = 0, `n_samples` samples of the grid ``j dt`` (s; static; NaN past the
+    end), and `adjoint`, `rtol`, `atol`, `max_steps` as for :func:`simulate`.
+
+    **Returns:** ``(trace, y_end, num_steps)``: the :class:`Trace`, the state at the end
+    (20,) SI, and the steps the solver took (accepted and rejected), e.g. for a
+    work-precision table.
+    """
+    return _simulate_drive(
+        params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
+        rtol, atol, int(max_steps),
+    )
+
+
 def simulate_matrix(
     params: Params,
     ops,
@@ -432,10 +463,10 @@ def simulate_matrix(
     points are sharded over that many devices (``jax.sharding.Mesh``; padded to a multiple
     of it); the result equals the single-device one.
 
-    ``adjoint``: the default (``None`` or ``"forward"``) is the batched segment solver of
-    ``epvajax._rk`` (the fast path; forward-differentiable, including the switching
-    times); ``"reverse"`` is ``jax.vmap`` over diffrax's solve with its checkpointed
-    adjoint, for ``jax.grad`` through the whole matrix.
+    ``adjoint``: the default (``None`` or ``"forward"``) is the batched segment solver
+    (the fast path; forward-differentiable, including the switching times); ``"reverse"``
+    is ``jax.vmap`` over diffrax's solve with its checkpointed adjoint, for ``jax.grad``
+    through the whole matrix.
     """
     cycles = _check_cycles(cycles)
     ops = list(ops)
@@ -478,13 +509,13 @@ def simulate_batch(
     - `params`: one :class:`Params` shared by all runs, or one whose leaves carry a leading
       batch axis (per-run parameters; scalar leaves are shared).
     - `drives`: a :class:`Drive` with a leading batch axis (see :func:`stack_drives`).
-    - `y0`: initial states (B, 18); default each run's :func:`rest_state`.
+    - `y0`: initial states (B, 20), SI; default each run's :func:`rest_state`.
     - `n_samples`: samples of the common ``dt`` grid (static; default ``cycles`` times the
       longest period, which must then be concrete). Samples past a run's own end are NaN.
     - `cycles`: periods per run, from ``t = 0`` (solenoid 1 switches on at the start of each).
 
     **Returns:** ``(trace, y_end)``: a :class:`Trace` with a leading batch axis and the
-    states at each run's end, shape (B, 18). Jittable and forward-differentiable
+    states at each run's end, shape (B, 20). Jittable and forward-differentiable
     (``jax.jvp``, ``jax.jacfwd``; also in the switching times); not reverse-differentiable
     (use :func:`simulate` with ``adjoint="reverse"`` for ``jax.grad``).
     """

@@ -6,7 +6,7 @@ matrix of Tables 2.1-2.2. Keys are ``(supply_psi, period_ms, duty, lag_ms)``; va
 text says of all six figures: "The response rising time of the valve varies from 4ms to
 6ms. The maximum valve lift is around 8mm for the response with 5ms delay and 6mm for the
 response with 3ms delay"; the 24 ms points at 40 psi are reported beside these, not
-calibrated to them (issue 2, Sec. 3).
+calibrated to them.
 """
 
 CH2_REPORTED = {
