@@ -30,14 +30,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BENCH = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(BENCH)
+# Run as a script, only this folder is on sys.path: the repository root is added for the
+# subprocess harness the tests share (tests/helpers/subprocess.py, which needs no pytest).
 sys.path.insert(0, ROOT)
+
+from tests.helpers.subprocess import device_env, run_json  # noqa: E402
 
 
 def make_points(n: int, seed: int = 0) -> list[dict]:
@@ -57,9 +61,9 @@ def make_points(n: int, seed: int = 0) -> list[dict]:
 
 
 def grid_of(points, chunk_size=None):
-    from epvajax.sweeps._sweep import Grid
+    import epvajax
 
-    return Grid(points=tuple(points), chunk_size=chunk_size, source="benchmark")
+    return epvajax.Grid(points=tuple(points), chunk_size=chunk_size, source="benchmark")
 
 
 def run_sweep(points, chunk_size=None, n_devices=1):
@@ -103,9 +107,9 @@ def run_scipy(points, method):
                 peak_lift_mm=peaks)
 
 
+# The children find this module (``sweep``) and the package on PYTHONPATH (device_env).
 _DEVICE_CHILD = """
 import json, sys
-sys.path.insert(0, {root!r}); sys.path.insert(0, {bench!r})
 from sweep import make_points, run_sweep
 n_dev, n, chunk = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 r = run_sweep(make_points(n), chunk, n_dev)
@@ -116,7 +120,6 @@ print(json.dumps(r))
 
 _PAIRED_CHILD = """
 import json, sys, time
-sys.path.insert(0, {root!r}); sys.path.insert(0, {bench!r})
 import numpy as np
 from sweep import make_points, run_sweep, run_scipy
 n_dev, reps, per_rep, scipy_per_rep = (int(a) for a in sys.argv[1:5])
@@ -139,28 +142,16 @@ print(json.dumps(dict(devices=n_dev, sweep_points=sw_n, sweep_points_per_s=sw_n 
 
 def run_paired(n_dev, reps, per_rep, scipy_per_rep):
     """Sweep and SciPy LSODA interleaved in one process, so machine load hits both alike."""
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                        f" --xla_force_host_platform_device_count={n_dev}").strip()
-    code = _PAIRED_CHILD.format(root=ROOT, bench=os.path.dirname(os.path.abspath(__file__)))
     args = [str(v) for v in (n_dev, reps, per_rep, scipy_per_rep)]
-    p = subprocess.run([sys.executable, "-c", code, *args], env=env, capture_output=True,
-                       text=True, timeout=3600)
-    if p.returncode != 0:
-        raise RuntimeError(p.stderr[-2000:])
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return run_json(_PAIRED_CHILD, *args, env=device_env(n_dev, paths=[BENCH]), timeout=3600,
+                    what=f"paired run on {n_dev} device(s)")
 
 
 def run_devices(n_dev, n, chunk):
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                        f" --xla_force_host_platform_device_count={n_dev}").strip()
-    code = _DEVICE_CHILD.format(root=ROOT, bench=os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.run([sys.executable, "-c", code, str(n_dev), str(n), str(chunk)],
-                       env=env, capture_output=True, text=True, timeout=1800)
-    if p.returncode != 0:
-        raise RuntimeError(p.stderr[-2000:])
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    """:func:`run_sweep` of ``n`` points in a fresh process with ``n_dev`` forced CPU devices."""
+    return run_json(_DEVICE_CHILD, str(n_dev), str(n), str(chunk),
+                    env=device_env(n_dev, paths=[BENCH]), timeout=1800,
+                    what=f"sweep on {n_dev} device(s)")
 
 
 def main(argv=None):

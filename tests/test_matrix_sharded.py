@@ -1,11 +1,10 @@
 """simulate_matrix sharded over forced CPU devices equals the single-device result."""
 
-import os
-import subprocess
-import sys
 import textwrap
 
 import pytest
+
+from tests.helpers.subprocess import device_env, run_python
 
 SCRIPT = textwrap.dedent(
     """
@@ -24,9 +23,6 @@ SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow
 def test_sharded_matrix_equals_single_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "OK" in out.stdout
+    out = run_python(SCRIPT, env=device_env(4, cpu_only=True), timeout=600,
+                     what="sharded simulate_matrix")
+    assert "OK" in out

@@ -1,6 +1,6 @@
 """Sweeps: grid files, expansion, chunked solves, failure reporting, resume, CLI, plots.
 
-The machinery is tested against the stand-in oscillator of ``test_sweep_standin.py``
+The machinery is tested against the stand-in oscillator of ``tests/helpers/sweep.py``
 (fast to compile, exact solution known); ``test_sweep_level_one.py`` runs the real model.
 """
 
@@ -9,19 +9,25 @@ from __future__ import annotations
 import csv
 import json
 import os
-import sys
 
 import jax
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
-
-import epvajax  # noqa: E402
-from epvajax.sweeps import _sweep  # noqa: E402
-from epvajax.sweeps._sweep import Grid, expand, grid_from_dict, load_grid, plot_sweep, sweep  # noqa: E402
-from epvajax.cli import main  # noqa: E402
-from test_sweep_standin import (  # noqa: E402
+import epvajax
+from epvajax.cli import main
+from epvajax.sweeps import (
+    Grid,
+    _grid,
+    _models,
+    _run,
+    expand,
+    grid_from_dict,
+    load_grid,
+    plot_sweep,
+    sweep,
+)
+from tests.helpers.sweep import (
     TRACES,
     exact_lift,
     oscillator_model,
@@ -64,7 +70,7 @@ def test_example_grid_loads_and_expands():
     assert t.valid.sum() > 0.8 * t.n
     # the SI drive of a point equals OperatingPoint.drive()
     i = int(np.nonzero(t.valid)[0][3])
-    params, drive = _sweep._drives_and_params(t, epvajax.default_params(), np.array([i]))
+    params, drive = _grid.drives_and_params(t, epvajax.default_params(), np.array([i]))
     op = epvajax.OperatingPoint(
         t.inputs["supply_psi"][i], t.inputs["period_ms"][i], t.inputs["duty"][i],
         t.inputs["lag_ms"][i], t.inputs["oil_psi"][i],
@@ -242,7 +248,7 @@ def _read(path):
 def test_resume_skips_written_chunks(tmp_path, monkeypatch, small_result):
     out = str(tmp_path / "res.csv")
     g = grid_from_dict(SMALL)
-    real = _sweep._solve_chunk
+    real = _run._solve_chunk
     calls = []
 
     def interrupted(*a, **k):
@@ -251,7 +257,7 @@ def test_resume_skips_written_chunks(tmp_path, monkeypatch, small_result):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(_sweep, "_solve_chunk", interrupted)
+    monkeypatch.setattr(_run, "_solve_chunk", interrupted)
     with pytest.raises(KeyboardInterrupt):
         sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK, out=out)
     assert not os.path.exists(out)
@@ -260,7 +266,7 @@ def test_resume_skips_written_chunks(tmp_path, monkeypatch, small_result):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
 
     counted = []
-    monkeypatch.setattr(_sweep, "_solve_chunk", lambda *a, **k: counted.append(1) or real(*a, **k))
+    monkeypatch.setattr(_run, "_solve_chunk", lambda *a, **k: counted.append(1) or real(*a, **k))
     res = sweep(P0, g, model=oscillator_model(), chunk_size=CHUNK, out=out)
     assert len(counted) == 3 and res.chunks_run == 3 and res.chunks_resumed == 3
     assert not os.path.exists(out + ".parts")
@@ -287,7 +293,7 @@ def test_resume_skips_written_chunks(tmp_path, monkeypatch, small_result):
 
 
 def test_cli_sweep_end_to_end(tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(_sweep.MODELS, "level_one", oscillator_model)
+    monkeypatch.setitem(_models.MODELS, "level_one", oscillator_model)
     text = """
 [sweep]
 chunk_size = 8
@@ -311,13 +317,26 @@ lag_ms = [3, 5]
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+def _svg_text(fig, path):
+    return open(epvajax.save_figure(fig, path)).read()
+
+
 def test_plot_sweep_holds_other_axes(tmp_path, small_result):
-    path = plot_sweep(small_result, tmp_path / "m.svg", x="lag_ms", y="supply_psi")
-    text = open(path).read()
+    fig = plot_sweep(small_result, x="lag_ms", y="supply_psi")
+    text = _svg_text(fig, tmp_path / "m.svg")
     assert "period_ms=24" in text and "duty=0.25" in text and "variation=base" in text
     # default: x the last numeric axis (lag_ms), y the first (supply_psi)
-    text = open(plot_sweep(small_result, tmp_path / "d.svg")).read()
+    text = _svg_text(plot_sweep(small_result), tmp_path / "d.svg")
     assert "period_ms=24, duty=0.25, variation=base" in text and "supply_psi=" not in text
+
+
+def test_plot_sweep_draws_into_a_given_figure(small_result):
+    import matplotlib.figure
+
+    fig = matplotlib.figure.Figure()
+    assert plot_sweep(small_result, fig=fig) is fig
+    # three metric columns of the stand-in: three heat maps, each with its colour bar
+    assert len([ax for ax in fig.axes if ax.get_visible()]) == 6
 
 
 def test_grid_dataclass_rejects_bad_values():

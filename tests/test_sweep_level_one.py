@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import epvajax
-from epvajax.sweeps._sweep import LEVEL_ONE_COLUMNS, grid_from_dict, plot_sweep, sweep
+from epvajax.sweeps import LEVEL_ONE_COLUMNS, grid_from_dict, plot_sweep, sweep
 
 pytestmark = pytest.mark.slow
 
@@ -19,6 +19,7 @@ ATOL = (("_mm_ms", 1e-3), ("_m_s", 1e-4), ("_mm", 1e-5), ("_ms", 1e-3), ("_mg", 
 
 def _atol(col):
     return next(tol for suffix, tol in ATOL if col.endswith(suffix))
+
 
 # Four of the thesis's points (Tables 2.1-2.2) plus one whose lag does not fit.
 POINTS = [
@@ -60,7 +61,7 @@ def test_level_one_sweep_equals_simulate(tmp_path):
     # the thesis's 5 ms lag lifts the valve further than 3 ms (Sec. 2.4.2)
     assert t["peak_lift_mm"][2] > t["peak_lift_mm"][3]
     assert 2.0 < t["peak_lift_mm"][0] < 12.0
-    path = plot_sweep(res, tmp_path / "maps.png")
+    path = epvajax.save_figure(plot_sweep(res), tmp_path / "maps.png")
     assert open(path, "rb").read(4) == b"\x89PNG"
 
 

@@ -1,7 +1,8 @@
 """Sharded sweeps equal unsharded ones; two jax.distributed processes equal one.
 
-Both run in subprocesses: forced CPU devices need ``XLA_FLAGS`` before JAX starts, and a
-multi-process run needs processes. The distributed run talks over 127.0.0.1 only.
+Both run in subprocesses (``tests/helpers/subprocess.py``): forced CPU devices need
+``XLA_FLAGS`` before JAX starts, and a multi-process run needs processes. The distributed
+run talks over 127.0.0.1 only.
 """
 
 from __future__ import annotations
@@ -9,65 +10,36 @@ from __future__ import annotations
 import csv
 import json
 import os
-import socket
-import subprocess
 import sys
 import textwrap
 
 import numpy as np
 import pytest
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-N_DEVICES = 4
-TIMEOUT = 240
+from epvajax.sweeps import grid_from_dict, sweep
+from tests.helpers.subprocess import free_port, last_json, python_processes, run_json, run_together
+from tests.helpers.sweep import SHARDING_GRID, oscillator_model, standin_params
 
-_PRELUDE = f"""
-import json, os, sys
-sys.path.insert(0, {HERE!r})
+N_DEVICES = 4
+
+_PRELUDE = """
+import json, sys
 import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")
 """
 
-_GRID = """
-GRID = {
-    "axes": {"supply_psi": [30, 40], "period_ms": [24, 40], "duty": [0.25, 0.3],
-             "lag_ms": [3, 5.5, 8]},
-    "variations": [{"name": "base"}, {"name": "soft", "k_p": 12000.0},
-                   {"name": "stiff", "k_p": 1e10}],
-}
-"""
 
-
-def _env(n_devices):
-    env = dict(os.environ)
-    flags = env.get("XLA_FLAGS", "")
-    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n_devices}".strip()
-    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(HERE), env.get("PYTHONPATH", "")])
-    return env
-
-
-def _run(code, n_devices, *args):
-    p = subprocess.run(
-        [sys.executable, "-c", code, *args],
-        env=_env(n_devices),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-    assert p.returncode == 0, p.stderr[-3000:]
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-SHARDED = _PRELUDE + _GRID + textwrap.dedent(
+SHARDED = _PRELUDE + textwrap.dedent(
     """
     import numpy as np
     import epvajax
-    from epvajax.sweeps._sweep import grid_from_dict, sweep
+    from epvajax.sweeps import grid_from_dict, sweep
     from epvajax._sharding import shard_map_batch
-    from test_sweep_standin import oscillator_model, oscillator_point_fn, standin_params
+    from tests.helpers.sweep import (SHARDING_GRID, oscillator_model, oscillator_point_fn,
+                                     standin_params)
 
     assert len(jax.devices()) == 4, jax.devices()
-    g = grid_from_dict(GRID)
+    g = grid_from_dict(SHARDING_GRID)
     p = standin_params()
     out = {}
     for n_dev in (1, 4):
@@ -94,7 +66,7 @@ SHARDED = _PRELUDE + _GRID + textwrap.dedent(
 
 
 def test_sharded_sweep_equals_unsharded():
-    out = _run(SHARDED, N_DEVICES)
+    out = run_json(SHARDED, n_devices=N_DEVICES, what="sharded sweep")
     one, four = out["1"], out["4"]
     # 72 points: chunks of 10 on one device; rounded up to 12 (a multiple of 4) on four
     assert one["chunk"] == 10 and four["chunk"] == 12
@@ -108,24 +80,24 @@ def test_sharded_sweep_equals_unsharded():
     assert h["sharded"] == [one["peak"][i] for i in (0, 1, 3, 4, 6)]
 
 
-DISTRIBUTED = _PRELUDE + _GRID + textwrap.dedent(
+DISTRIBUTED = _PRELUDE + textwrap.dedent(
     """
     port, pid, out_csv = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     # before importing epvajax: an import that creates an array initialises the backend
     jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2,
                                process_id=pid, initialization_timeout=120)
     import epvajax
-    from epvajax.sweeps import _sweep
-    from test_sweep_standin import oscillator_model, standin_params
+    from epvajax.sweeps import _run, grid_from_dict, sweep
+    from tests.helpers.sweep import SHARDING_GRID, oscillator_model, standin_params
 
     solved = []
-    real = _sweep._solve_chunk
+    real = _run._solve_chunk
     def counting(compiled, batched, table, base, run_idx, n_dev):
         solved.append(int(run_idx[0]) // 8)
         return real(compiled, batched, table, base, run_idx, n_dev)
-    _sweep._solve_chunk = counting
-    r = _sweep.sweep(standin_params(), _sweep.grid_from_dict(GRID), model=oscillator_model(),
-                     chunk_size=8, out=out_csv, progress=False)
+    _run._solve_chunk = counting
+    r = sweep(standin_params(), grid_from_dict(SHARDING_GRID), model=oscillator_model(),
+              chunk_size=8, out=out_csv, progress=False)
     print(json.dumps(dict(pid=jax.process_index(), n=jax.process_count(), chunks=solved,
                           total=r.chunks_total, points=r.n_points,
                           ok=int((r.table["status"] == "ok").sum()))))
@@ -133,50 +105,20 @@ DISTRIBUTED = _PRELUDE + _GRID + textwrap.dedent(
 )
 
 
-def _free_port():
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_two_process_distributed_sweep(tmp_path):
     out_csv = str(tmp_path / "dist.csv")
-    port = str(_free_port())
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", DISTRIBUTED, port, str(pid), out_csv],
-            env=_env(1),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for pid in (0, 1)
-    ]
-    results = []
-    for p in procs:
-        try:
-            so, se = p.communicate(timeout=TIMEOUT)
-        except subprocess.TimeoutExpired:
-            for q in procs:
-                q.kill()
-            pytest.fail("distributed sweep timed out")
-        assert p.returncode == 0, se[-3000:]
-        results.append(json.loads(so.strip().splitlines()[-1]))
-    r0, r1 = sorted(results, key=lambda r: r["pid"])
+    port = str(free_port())
+    outs = python_processes(DISTRIBUTED, [[port, str(pid), out_csv] for pid in (0, 1)],
+                            what="distributed sweep")
+    r0, r1 = sorted((last_json(so) for so in outs), key=lambda r: r["pid"])
     assert r0["n"] == r1["n"] == 2 and r0["total"] == 9
     assert r0["chunks"] == [0, 2, 4, 6, 8] and r1["chunks"] == [1, 3, 5, 7]
     assert r0["points"] == r1["points"] == 72 and r0["ok"] == r1["ok"] == 40
     assert not os.path.exists(out_csv + ".parts")
 
     # the assembled CSV equals a one-process sweep of the same grid
-    sys.path.insert(0, HERE)
-    from epvajax.sweeps._sweep import grid_from_dict, sweep
-    from test_sweep_standin import oscillator_model, standin_params
-
-    ns = {}
-    exec(_GRID, ns)
-    ref = sweep(standin_params(), grid_from_dict(ns["GRID"]), model=oscillator_model(),
+    ref = sweep(standin_params(), grid_from_dict(SHARDING_GRID), model=oscillator_model(),
                 chunk_size=8)
     with open(out_csv, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -198,21 +140,10 @@ def test_cli_two_process_sweep(tmp_path):
         "[[points]]\nsupply_psi = 30\nperiod_ms = 24\nduty = 0.25\nlag_ms = 6.5\n"
     )
     out = str(tmp_path / "r.csv")
-    port = str(_free_port())
+    port = str(free_port())
     cmd = [sys.executable, "-m", "epvajax", "sweep", str(grid), "--out", out, "--json",
            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id"]
-    procs = [subprocess.Popen(cmd + [str(pid)], env=_env(1), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for pid in (0, 1)]
-    outs = []
-    for p in procs:
-        try:
-            so, se = p.communicate(timeout=TIMEOUT)
-        except subprocess.TimeoutExpired:
-            for q in procs:
-                q.kill()
-            pytest.fail("distributed CLI sweep timed out")
-        assert p.returncode == 0, se[-3000:]
-        outs.append(so)
+    outs = run_together([cmd + [str(pid)] for pid in (0, 1)], what="distributed CLI sweep")
     summary = json.loads(outs[0])
     assert summary["processes"] == 2 and summary["points"] == 3 and summary["chunks"] == 3
     assert summary["ok"] == 2 and summary["invalid"] == 1
