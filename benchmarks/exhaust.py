@@ -1,4 +1,4 @@
-"""Exhaust control benchmark (issue 5, Sec. 4): CPU, float64.
+"""Exhaust control benchmark (Sec. 4): CPU, float64.
 
 1. Per-sample cost of the predictive step (Kalman update + ICP over dt2 + piecewise PDC),
    jitted, against the 40 us real-time budget: timed over a lax.scan of many samples
@@ -11,6 +11,7 @@ Compile times are reported separately. Run: .venv/bin/python benchmarks/exhaust.
 """
 
 import argparse
+import dataclasses
 import time
 
 import equinox as eqx
@@ -20,29 +21,30 @@ import numpy as np
 
 import epvajax as ep
 from epvajax.units import MM, MS
-from epvajax.exhaust import default_settings, icp, make_config, pdc
-from epvajax.exhaust._control import _select_observer, run_with_draws
-from epvajax.exhaust._cylinder import draw_p_evo
-from epvajax.exhaust._kalman import observer_step
-from epvajax.exhaust._piecewise import icp_sampled, pdc_sampled, transitions
+from epvajax.exhaust import (
+    default_settings,
+    draw_p_evo,
+    kalman_step,
+    make_config,
+    predict_peak,
+    predict_pulse_end,
+    run_single_cycles,
+)
 
 
 def predictive_step(cfg, xhat, y, ref, parts=("kalman", "icp", "pdc"), sampled=True):
     """One sample of the real-time loop: Kalman update, ICP over dt2, PDC, firing test
     (``sampled``: the per-segment one-sample transitions the loop uses; else the closed
     forms with the break crossings)."""
+    c = cfg if sampled else dataclasses.replace(cfg, predictor="closed_form")
     m = cfg.model
-    j = m.index(xhat[0])
-    _, q, _ = m.by_index(j)
-    u = cfg.p2.f_air + cfg.p2.f_oil - cfg.p2.k_p * cfg.p2.delta_p - q
-    xhat = observer_step(_select_observer(cfg.observers, j), xhat, u, y)
+    xhat = kalman_step(c, m, cfg.observers, xhat, y, True)
     xq, vq = xhat[0], xhat[1]
-    tr = transitions(m, cfg.settings.dt)  # per cycle in the loop; constant-folded here
-    if "icp" in parts:
-        xq, vq = icp_sampled(tr, m, xq, vq, cfg.n_dt2) if sampled else icp(m, xq, vq, cfg.p2.dt2)
+    if "icp" in parts:  # the transitions are per cycle in the loop; constant-folded here
+        xq, vq = predict_pulse_end(c, m, xq, vq)
     xp = xq
     if "pdc" in parts:
-        xp = pdc_sampled(tr, m, xq, vq, cfg.n_pdc) if sampled else pdc(m, xq, vq)[0]
+        xp = predict_peak(c, m, xq, vq)
     return xhat, xp >= ref
 
 
@@ -114,14 +116,10 @@ def main():
     ol = make_config(params, s, full_cycle=False, closed=False, use_icp=False, source="true",
                      model=cfg.model, p_fit=float(cfg.p_fit), sens=cfg.sens)  # fmt: skip
 
-    def batch(c, draws, noise, lags):
-        def one_cycle(d, nz, lag):
-            o = run_with_draws(c, jnp.full(1, 10e-3), d[None], nz[None], lag[None], 0.0)
-            return o.peak[0], o.lag[0]
+    def bj(c, draws, noise, lags):
+        refs = jnp.full(lags.shape, 10e-3)
+        return run_single_cycles(c, refs, lags, 0.0, draws=draws, noise=noise)
 
-        return jax.vmap(one_cycle)(draws, noise, lags)
-
-    bj = eqx.filter_jit(batch)
     peaks_cl, peaks_ol, lags_cl = [], [], []
     t_compile = t_run = 0.0
     for i in range(0, ncyc, ch):

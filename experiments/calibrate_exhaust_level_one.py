@@ -1,12 +1,13 @@
-"""Calibrate the exhaust preset's level-one actuator to Fig 4.19 (issue 5, Sec. 3).
+"""Calibrate the exhaust preset's level-one actuator to Fig 4.19.
 
-Open-loop single cycles of the level-one exhaust plant (``epvajax.exhaust._plant_l1``:
+Open-loop single cycles of the level-one exhaust plant (``epvajax.exhaust.level_one_open_loop``:
 ``level_one_derivatives`` with ``f_ext = -F_b`` of a chamber held at 60 psi gauge before
 opening, plus its gas mass), 120 psi supply, 600 rpm: solenoid 1 at t = 0, solenoid 2 at
 the lag. Measured per cycle: the peak lift, and the delays of the air force on the piston
 ``(P_p - P_atm) A_p`` (Eq. 2.23): ``dt1`` from the solenoid-1 command to half its maximum
 (rising), ``dt2`` from the solenoid-2 command to half its maximum (falling), the same
-definitions as ``epvajax.exhaust.level_one_actuator``.
+definitions as the controller's equivalent pulse (``epvajax.exhaust.identify_level_one``'s
+starting point).
 
 Calibration: least squares (``scipy.optimize.least_squares``) of the lifts at the Fig 4.19
 lags 3.8 / 4.1 / 4.8 ms against 6 / 8 / 10 mm over a few level-one parameters, with all
@@ -23,17 +24,14 @@ import argparse
 import json
 import time
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ep
+from epvajax.exhaust import chamber_gas, chamber_settings, default_settings, level_one_open_loop
+from epvajax.level_one import LIFT_INDEX, STATE_INDEX
 from epvajax.units import MS, P_ATM, PSI
-from epvajax.exhaust import _plant_l1 as l1
-from epvajax.exhaust._control import replace_settings_chamber
-from epvajax.exhaust._cylinder import chamber_gas
-from epvajax.exhaust._settings import default_settings
 
 jax.config.update("jax_enable_x64", True)
 
@@ -47,7 +45,7 @@ LIFTS_FIG419 = np.array([6.0, 8.0, 10.0]) * 1e-3
 
 
 def setup():
-    s = replace_settings_chamber(default_settings(), BACK_PSI)
+    s = chamber_settings(default_settings(), BACK_PSI)
     period = 120.0 / RPM
     drive = ep.Drive(
         supply=jnp.asarray(P_ATM + SUPPLY_PSI * PSI),
@@ -63,33 +61,10 @@ def open_loop(params, lag, s, drive):
     """One open-loop cycle: (peak lift m, dt1 s, dt2 s)."""
     gas = chamber_gas(params, s, 2.0 * jnp.pi / drive.period)
     m0 = (params.p_atm + BACK_PSI * PSI) * s.chamber_volume / (params.gas_r * s.chamber_temp)
-    st = l1.initial_state(params, drive, m0)
-    on = drive.on_time
-
-    def vf(t, u, _):
-        cmds = ((t < on).astype(jnp.float64), ((t >= lag) & (t < lag + on)).astype(jnp.float64))
-        return l1.field("chamber", t, u * l1.SCALE, params, drive, gas, s, cmds)[0] / l1.SCALE
-
     ts = jnp.linspace(0.0, T_END, N_SAVE)
-    ctrl = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=l1.RTOL, atol=l1.ATOL, pcoeff=0.4, icoeff=0.3),
-        jump_ts=jnp.stack([lag]),
-    )
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vf),
-        diffrax.Tsit5(),
-        0.0,
-        T_END,
-        dt0=2e-6,
-        y0=st.u,
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=ctrl,
-        max_steps=16384,
-        throw=False,
-    )
-    y = sol.ys * l1.SCALE[None, :]
-    x = y[:, l1.Y]
-    f = (y[:, l1.P_P] - params.p_atm) * params.a_p
+    y = level_one_open_loop("chamber", params, drive, gas, s, m0, lag, ts, T_END)
+    x = y[:, LIFT_INDEX]
+    f = (y[:, STATE_INDEX["p_p"]] - params.p_atm) * params.a_p
     half = 0.5 * jnp.max(f)
     i_on = jnp.argmax(f >= half)
     t_on = _cross(ts, f, half, i_on)
@@ -99,7 +74,7 @@ def open_loop(params, lag, s, drive):
     # the solenoid delays (electro-magnetic and mechanical, Sec. 5: below 2 ms with the
     # peak-and-hold driver): command to the inlet port valve half open (solenoid 1, via
     # spool 1 and the inlet cup's blow-down) and half shut again (solenoid 2)
-    w = y[:, 6] - 0.5 * params.w_max
+    w = y[:, STATE_INDEX["w"]] - 0.5 * params.w_max
     i_wo = jnp.argmax(w > 0.0)
     i_wc = jnp.argmax((ts > jnp.maximum(lag, ts[i_wo])) & (w < 0.0))
     d_open = _cross(ts, w, 0.0, i_wo)
@@ -197,9 +172,7 @@ def main():
         res["final"] = lag_table(params, run)
         print("fit", json.dumps(best), "\nfinal", json.dumps(res["final"]), flush=True)
     if a.json:
-        from epvajax._io import atomic_write_text
-
-        atomic_write_text(a.json, json.dumps(res, indent=1))
+        ep.atomic_write_text(a.json, json.dumps(res, indent=1))
 
 
 if __name__ == "__main__":

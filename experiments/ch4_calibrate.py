@@ -19,9 +19,13 @@ from scipy.optimize import least_squares
 
 import epvajax as ep
 from epvajax.units import MS, PSI
-from epvajax.exhaust._control import make_config
-from epvajax.exhaust._lags import _SWEEP_MS, _batch
-from epvajax.exhaust._settings import default_settings, replace_settings
+from epvajax.exhaust import (
+    LAG_SWEEP_MS,
+    default_settings,
+    make_config,
+    replace_settings,
+    run_single_cycles,
+)
 
 TARGET_MS = np.array([3.8, 4.1, 4.8])
 LIFTS = np.array([6e-3, 8e-3, 10e-3])
@@ -35,7 +39,7 @@ def main():
                       use_icp=False, source="true", fit=False, full_cycle=False,
                       scale_pressure=False)  # fmt: skip
     m0 = (base.p_atm + BACK_PSI * PSI) * s.chamber_volume / (base.gas_r * s.chamber_temp)
-    lags = jnp.asarray(_SWEEP_MS * MS)
+    lags = jnp.asarray(LAG_SWEEP_MS * MS)
     r_oil = float(base.r_cap + base.damper_clearance)
     dp = SUPPLY_PSI * PSI
 
@@ -45,9 +49,9 @@ def main():
         c2 = eqx.tree_at(lambda c: (c.p2.f_air, c.p2.k_p, c.p2.c_f1, c.p2.delta_p), cfg,
                          (jnp.asarray(f_air), jnp.asarray(k_p * 1e3), jnp.asarray(c_f1),
                           jnp.asarray(d_p * 1e-3)))  # fmt: skip
-        peaks, _ = _batch(c2, jnp.zeros_like(lags), lags, m0)
+        peaks, _ = run_single_cycles(c2, jnp.zeros_like(lags), lags, m0)
         peaks = np.maximum.accumulate(np.asarray(peaks))
-        out = np.interp(LIFTS, peaks, _SWEEP_MS, left=np.nan, right=np.nan)
+        out = np.interp(LIFTS, peaks, LAG_SWEEP_MS, left=np.nan, right=np.nan)
         return np.where(np.isfinite(out), out, 20.0)
 
     x0 = np.array([float(base.r_p) * 1e3, float(base.k_p) * 1e-3, float(base.c_f1),

@@ -46,19 +46,21 @@ def main():
     res["fig4_19"] = exhaust_lags([6.0, 8.0, 10.0])
     res["fig4_19_thesis_lag_ms"] = [3.8, 4.1, 4.8]
     print(json.dumps(res, indent=1))
-    with open(os.path.join(a.out, "ch4_figs.json.tmp"), "w") as f:
-        json.dump(res, f, indent=1)
-    os.replace(os.path.join(a.out, "ch4_figs.json.tmp"), os.path.join(a.out, "ch4_figs.json"))
-    _plot(o410, o, os.path.join(a.out, "ch4_figs.png"))
-
-
-def _plot(o410, o, path):
+    ep.atomic_write_text(os.path.join(a.out, "ch4_figs.json"), json.dumps(res, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
+    ep.save_figure(plot_figs(o410, o), os.path.join(a.out, "ch4_figs.png"))
+
+
+def plot_figs(o410, o, fig=None):
+    """Figs 4.10, 4.11/4.14, 4.11-4.15 and 4.16 on four axes of ``fig`` (a new one by
+    default); returns the Figure."""
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(4, 1, figsize=(9, 11))
+    if fig is None:
+        fig = plt.figure(figsize=(9, 11))
+    ax = fig.subplots(4, 1)
     c = np.arange(1, o410.peak.shape[0] + 1)
     ax[0].plot(c, np.asarray(o410.peak) / MM, "o-", ms=3, label="peak (PDC, known states)")
     ax[0].axhline(11.0, c="k")
@@ -91,8 +93,7 @@ def _plot(o410, o, path):
     ax[3].set_xlabel("cycle")
     ax[3].set_ylabel("peak lift, mm")
     fig.tight_layout()
-    fig.savefig(path + ".tmp.png")
-    os.replace(path + ".tmp.png", path)
+    return fig
 
 
 if __name__ == "__main__":

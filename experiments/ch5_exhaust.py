@@ -13,7 +13,7 @@ import argparse
 import json
 import os
 
-from epvajax._io import atomic_write_text
+from epvajax import atomic_write_text
 from epvajax.exhaust import control_exhaust
 
 

@@ -11,8 +11,7 @@ import pytest
 import epvajax as ep
 from epvajax.units import MM
 from epvajax.cli._control_exhaust import add_parsers
-from epvajax.exhaust import control_exhaust, exhaust_lags, make_config, run, run_jit
-from epvajax.exhaust._settings import default_settings
+from epvajax.exhaust import control_exhaust, default_settings, exhaust_lags, make_config, run
 
 
 def _parser():
@@ -23,7 +22,7 @@ def _parser():
     return ap
 
 
-def test_cli_parsers_have_the_issue_options():
+def test_cli_parsers_have_the_options():
     a = _parser().parse_args(["control", "exhaust", "--rpm", "600", "--supply-psi", "120",
                               "--reference", "11,6,8,11", "--cycles-per-step", "5",
                               "--back-pressure", "chamber", "--noise-mm", "0.05", "--seed",
@@ -82,11 +81,11 @@ def test_run_vmaps_over_keys_and_does_not_recompile():
     assert out.shape == (3, 2)
     assert np.all(np.abs(np.asarray(out) - 8e-3) < 0.8e-3)
     # same shapes, new values: the jitted run is reused
-    before = run_jit._cached._cache_size() if hasattr(run_jit, "_cached") else None
-    run_jit(cfg, refs, keys[0])
-    run_jit(cfg, refs * 1.1, keys[1])
+    before = run._cached._cache_size() if hasattr(run, "_cached") else None
+    run(cfg, refs, keys[0])
+    run(cfg, refs * 1.1, keys[1])
     if before is not None:
-        assert run_jit._cached._cache_size() == before + 1
+        assert run._cached._cache_size() == before + 1
 
 
 @pytest.mark.slow

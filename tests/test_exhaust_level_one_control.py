@@ -1,4 +1,4 @@
-"""The exhaust closed loop on the level-one plant (issue 5): the creeping PDC, the
+"""The exhaust closed loop on the level-one plant: the creeping PDC, the box-bounded
 Levenberg-Marquardt of the identification, and the loop tracking a step."""
 
 import jax
@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 
 from epvajax.exhaust import SegmentModel, control_exhaust
-from epvajax.exhaust._control import _lm
+from epvajax.exhaust._identify import least_squares_box
 from epvajax.exhaust._piecewise import pdc_creep, pdc_sampled, transitions
 
-# Level-one loop tolerance on every cycle of the 11 -> 6 mm step: measured max |error|
-# 0.55 mm (seed 0: -0.11 0.24 0.05 | 0.55 0.09 0.03 mm); the equivalent-rectangle model
-# it replaced gave -5 mm at 11 mm
+# Level-one loop tolerance on every cycle of the 11 -> 6 mm step (an equivalent-rectangle
+# model of the pulse is off by ~5 mm at 11 mm)
 TOL_MM = 1.0
 
 
@@ -50,18 +49,18 @@ def test_levenberg_marquardt_recovers_a_bounded_fit():
     def res(z):
         return z[0] * np.exp(-z[1] * t) + z[2] - y
 
-    z, cost = _lm(res, np.array([1.0, 0.5, 0.0]), np.array([0.0, 0.0, -1.0]), np.full(3, 5.0))
+    z0 = np.array([1.0, 0.5, 0.0])
+    z, cost = least_squares_box(res, z0, np.array([0.0, 0.0, -1.0]), np.full(3, 5.0))
     assert cost < 1e-16 and np.allclose(z, [2.0, 1.5, 0.3], atol=1e-6)
     # a bound that excludes the optimum is respected
-    zb, _ = _lm(res, np.array([1.0, 0.5, 0.0]), np.zeros(3), np.array([5.0, 5.0, 0.1]))
+    zb, _ = least_squares_box(res, z0, np.zeros(3), np.array([5.0, 5.0, 0.1]))
     assert zb[2] <= 0.1 + 1e-12
 
 
 @pytest.mark.slow
 def test_level_one_closed_loop_tracks_a_step():
-    """Blowdown back pressure, 0.1 mm sensor noise, 600 rpm, 120 psi: a step 11 -> 6 mm.
-    With the equivalent rectangular pulse the loop fired at dt1 and stayed at ~6 mm
-    (errors -5 mm at 11 mm); the identified model predicts the peak within ~0.5 mm."""
+    """Blowdown back pressure, 0.1 mm sensor noise, 600 rpm, 120 psi: a step 11 -> 6 mm;
+    the identified model predicts the peak within ~0.5 mm."""
     res, out = control_exhaust(reference_mm=[11.0, 6.0], cycles_per_step=3, plant="level_one",
                                seed=0)  # fmt: skip
     summ = res["summary"]

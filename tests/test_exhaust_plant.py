@@ -1,4 +1,4 @@
-"""The piecewise ICP across the segment breaks, and the level-one exhaust plant (issue 5)."""
+"""The piecewise ICP across the segment breaks, and the level-one exhaust plant."""
 
 import jax
 import jax.numpy as jnp
@@ -8,9 +8,10 @@ from scipy.integrate import solve_ivp
 
 import epvajax as ep
 from epvajax.units import MM, MS, P_ATM, PSI
-from epvajax.exhaust import SegmentModel, icp
+from epvajax.exhaust import SegmentModel
 from epvajax.exhaust import _plant_l1 as l1
 from epvajax.exhaust._cylinder import chamber_gas
+from epvajax.exhaust._piecewise import icp
 from epvajax.exhaust._settings import default_settings, replace_settings
 
 

@@ -69,7 +69,13 @@ def _run_exhaust(args) -> int:
         back_pressure=args.back_pressure, noise_mm=args.noise_mm, seed=args.seed,
     )  # fmt: skip
     if args.plot:
-        _plot(result, args.plot)
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from epvajax import save_figure
+
+        save_figure(_plot(result), args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
@@ -100,14 +106,16 @@ def _run_lags(args) -> int:
     return 0
 
 
-def _plot(result, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _plot(result, fig=None):
+    """Peak lift against the reference, the error and the back pressure per cycle of a
+    :func:`epvajax.exhaust.control_exhaust` result, on three axes of ``fig`` (a new one by
+    default). Returns the Figure."""
     import matplotlib.pyplot as plt
 
     cyc = [c["cycle"] for c in result["cycles"]]
-    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    if fig is None:
+        fig = plt.figure(figsize=(8, 8))
+    ax = fig.subplots(3, 1, sharex=True)
     ax[0].step(cyc, [c["reference_mm"] for c in result["cycles"]], "k", where="mid", label="reference")
     ax[0].plot(cyc, [c["peak_lift_mm"] for c in result["cycles"]], "o-", color="0.5", ms=3,
                label="peak lift (true)")  # fmt: skip
@@ -121,7 +129,4 @@ def _plot(result, path: str) -> None:
     ax[2].set_ylabel("back pressure, psi")
     ax[2].set_xlabel("cycle")
     fig.tight_layout()
-    from epvajax import save_figure
-
-    save_figure(fig, path)
-    print(f"wrote {path}", file=sys.stderr)
+    return fig

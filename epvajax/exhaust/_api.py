@@ -11,8 +11,10 @@ import numpy as np
 from .._errors import EpvaError
 from .._params import default_params
 from ..units import MM, MS, PSI
-from ._control import PLANTS, make_config, run_jit
+from ._config import PLANTS
 from ._lags import lag_table
+from ._loop import run
+from ._make import make_config
 from ._settings import default_settings, replace_settings
 
 
@@ -69,12 +71,20 @@ def control_exhaust(
     cfg = make_config(params, s, rpm=rpm, supply_psi=supply_psi, kind=back_pressure,
                       source=source, use_icp=use_icp, plant=plant,
                       predictor=predictor)  # fmt: skip
-    out = run_jit(cfg, refs, jax.random.PRNGKey(int(seed)))
-    return summarise(out, steps), out
+    out = run(cfg, refs, jax.random.PRNGKey(int(seed)))
+    return summarize(out, steps), out
 
 
-def summarise(out, steps):
-    """The JSON-ready result of a run (see :func:`control_exhaust`)."""
+def summarize(out, steps):
+    """The JSON-ready result of a run in mm, ms and psi (see :func:`control_exhaust`).
+
+    **Arguments:** `out` the :class:`CycleOut` of a run, `steps` the number of cycles at
+    each reference value.
+
+    **Returns:** dict with ``cycles`` (one row per cycle), ``kalman`` and ``prediction``
+    (max errors over the prediction windows) and ``summary`` (per step: the first cycle's
+    error, cycles to 0.5 mm, the steady state over the second half of the step).
+    """
     ref = np.asarray(out.reference)
     peak = np.asarray(out.peak)
     err = peak - ref

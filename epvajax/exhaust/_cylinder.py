@@ -4,7 +4,7 @@ pressurised chamber (Sec. 5.2.1).
 Both are one gas mass ``m`` (kg) as state, emptied through the valve's curtain area
 ``A_ex = 2 pi r_valve x`` (Eq. 4.3) by the choked/unchoked law of Eqs. (4.3)-(4.5), which is
 the same function as Eq. (2.8) (the print of (4.5) lost its square root, THESIS-NOTES):
-:func:`epvajax._flow.mass_flow`, exact critical ratio, laminar band near ratio 1.
+:func:`epvajax.level_one.mass_flow`, exact critical ratio, laminar band near ratio 1.
 
 - ``blowdown``: the cylinder over the piston. Volume from the slider-crank (4.8), written
   correctly, ``s = r [1 + L/r - cos(theta) - sqrt((L/r)^2 - sin^2(theta))]``, plus the

@@ -14,36 +14,27 @@ measured chamber pressure (60 psi at opening), to save real-time throughput. Her
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
 from ..units import MS, PSI
-from ._control import ExhaustConfig, fit_model, make_config, run_with_draws
+from ._identify import fit_model
+from ._loop import run_single_cycles
+from ._make import make_config
 from ._settings import ExhaustSettings, replace_settings
 
-_SWEEP_MS = np.arange(2.6, 8.0 + 1e-9, 0.05)
-
-
-def _one_cycle_batch(cfg: ExhaustConfig, refs, lags, m0):
-    n = refs.shape[0]
-    noise = jnp.zeros((n, 1, cfg.n_window))
-
-    def one(r, lag, nz):
-        out = run_with_draws(cfg, r[None], jnp.zeros(1), nz, lag[None], m0)
-        return out.peak[0], out.lag[0]
-
-    return jax.vmap(one)(refs, lags, noise)
-
-
-_batch = eqx.filter_jit(_one_cycle_batch)
+#: The open-loop lags (ms) of the sweep the open-loop lag is interpolated on.
+LAG_SWEEP_MS = np.arange(2.6, 8.0 + 1e-9, 0.05)
 
 
 def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, back_psi=60.0,
               rpm=600.0):  # fmt: skip
-    """Lags (s) between the solenoid commands for each lift (m) in ``lifts``.
+    """Lags (s) between the solenoid commands for each lift (m) in ``lifts`` (Fig 4.19).
+
+    **Arguments:** `params` the actuator (:class:`epvajax.Params`), `settings`, `lifts` (m),
+    `supply_psi` (psi gauge), `back_psi` the chamber's pressure at opening (psi gauge),
+    `rpm`.
 
     **Returns:** dict with ``lift`` (m), ``lag`` (s, the predictive controller's),
     ``open_loop_lag`` (s, from the open-loop sweep), ``peak`` (m, the lift the predictive
@@ -60,19 +51,20 @@ def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, bac
     ol = make_config(params, s, closed=False, use_icp=False, source="true", fit=False, **base)
     m0 = (params.p_atm + back_psi * PSI) * s.chamber_volume / (params.gas_r * s.chamber_temp)
     model, _, _ = fit_model(ol)
-    lags = jnp.asarray(_SWEEP_MS * MS)
-    peaks, _ = _batch(ol, jnp.zeros_like(lags), lags, m0)
+    lags = jnp.asarray(LAG_SWEEP_MS * MS)
+    peaks, _ = run_single_cycles(ol, jnp.zeros_like(lags), lags, m0)
     peaks = np.asarray(peaks)
     ok = np.all(np.diff(peaks) > 0)
     if not ok:  # keep the monotone part (lift rises with the lag until saturation)
         stop = int(np.argmax(np.diff(peaks) <= 0)) + 1
-        peaks_m, lags_m = peaks[:stop], _SWEEP_MS[:stop] * MS
+        peaks_m, lags_m = peaks[:stop], LAG_SWEEP_MS[:stop] * MS
     else:
-        peaks_m, lags_m = peaks, _SWEEP_MS * MS
+        peaks_m, lags_m = peaks, LAG_SWEEP_MS * MS
     ol_lag = np.where(
         (lifts >= peaks_m[0]) & (lifts <= peaks_m[-1]), np.interp(lifts, peaks_m, lags_m), np.nan
     )
     cl = make_config(params, s, closed=True, use_icp=True, source="true", model=model,
                      **base)  # fmt: skip
-    pk, lag = _batch(cl, jnp.asarray(lifts), jnp.full(lifts.shape, float(s.lag_max)), m0)
+    lag_max = jnp.full(lifts.shape, float(s.lag_max))
+    pk, lag = run_single_cycles(cl, jnp.asarray(lifts), lag_max, m0)
     return dict(lift=lifts, lag=np.asarray(lag), open_loop_lag=ol_lag, peak=np.asarray(pk))

@@ -84,7 +84,7 @@ def icp(model: SegmentModel, x0, v0, horizon, n_sub: int | None = None):
     segment's upper break, the time the valve reaches the break (safeguarded Newton on the
     bracket [0, remaining horizon]) and the state there start the next segment. At most
     three stages (two breaks). ``n_sub`` (optional) splits the horizon into that many equal
-    substeps each in the segment of its starting state, the earlier scheme (kept for
+    substeps each in the segment of its starting state, a coarser scheme (kept for
     comparison: at 3 m/s a 0.5 ms substep runs 1.5 mm past a break in the wrong segment).
     """
     if n_sub is not None:

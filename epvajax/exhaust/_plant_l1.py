@@ -133,3 +133,37 @@ def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas
     ys, yend = sol.ys
     out = L1State(u=yend[-1], h=st.h, fail=st.fail | (sol.result != diffrax.RESULTS.successful))
     return out, ys * SCALE[None, :]
+
+
+def level_one_open_loop(kind: str, params, drive, gas: CycleGas, s, m0, lag, ts, t1,
+                     max_steps=16384):  # fmt: skip
+    """One open-loop cycle of the level-one exhaust plant, Eq. (4.1), in one solve.
+
+    Solenoid 1 on over ``[0, drive.on_time)``, solenoid 2 over ``[lag, lag + on_time)`` (the
+    edge at ``lag`` a jump time), from the actuator at rest with the back-pressure gas of
+    mass ``m0`` (kg); Tsit5 with PID step control at :data:`RTOL`, :data:`ATOL`.
+
+    **Arguments:** `kind` (``"blowdown"`` | ``"chamber"``), `params`, `drive`, `gas` the
+    cycle's :class:`._cylinder.CycleGas`, `s` the exhaust settings, `m0` (kg), `lag` (s),
+    `ts` the save times (s), `t1` the end of the solve (s), `max_steps`.
+
+    **Returns:** the SI states at ``ts``, shape (len(ts), N_STATES + 1) (the level-one
+    states, then the gas mass).
+    """
+    st = initial_state(params, drive, m0)
+    on = drive.on_time
+
+    def vf(t, u, _):
+        cmds = ((t < on).astype(jnp.float64), ((t >= lag) & (t < lag + on)).astype(jnp.float64))
+        return field(kind, t, u * SCALE, params, drive, gas, s, cmds)[0] / SCALE
+
+    ctrl = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=RTOL, atol=ATOL, pcoeff=0.4, icoeff=0.3),
+        jump_ts=jnp.stack([lag]),
+    )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vf), diffrax.Tsit5(), 0.0, t1, dt0=2e-6, y0=st.u,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=ctrl, max_steps=max_steps,
+        throw=False,
+    )  # fmt: skip
+    return sol.ys * SCALE[None, :]

@@ -40,7 +40,7 @@ SETTINGS_INFO: dict[str, tuple[float, str, str]] = {
     "dt_off": (0.5e-3, "s", "solenoid-1 release delay, as the level-two model (epvajax.level_two.DEFAULT_DT_OFF)"),
     "duty": (0.25, "-", "solenoid-1 on-time fraction of the period, as the bench's intake runs (Sec. 5.3)"),
     # --- sensor and estimator (Sec. 4.3.3)
-    "noise": (0.1 * MM, "m", "sensor white noise sigma at the 40 us sample period (issue 5 default; --noise-mm)"),
+    "noise": (0.1 * MM, "m", "sensor white noise sigma at the 40 us sample period (the default of --noise-mm)"),
     "dt": (BENCH_DT, "s", "sample period of the valve controller, 40 us (Sec. 5.2.2)"),
     "kf_qx": (1e-8, "m^2/s", "process-noise PSD on the displacement equation: small (kinematics are exact)"),
     "kf_qv": (40.0, "m^2/s^3", "process-noise PSD on the velocity equation: unmodelled force ~20 N (deviation of F_b from its piecewise fit) with ~1 ms correlation, (20 N / 0.1 kg)^2 * 1 ms"),
