@@ -24,9 +24,9 @@ import time
 
 import jax
 import numpy as np
+from matplotlib.figure import Figure
 
 import epvajax as ej
-from epvajax._io import atomic_write_text
 from epvajax.intake import (
     IntakeSettings,
     bench_air_fraction,
@@ -38,8 +38,7 @@ from epvajax.intake import (
     intake_run,
     return_time_exact,
 )
-from epvajax.intake._plots import save_atomic
-from epvajax.level_two import level_two_params
+from epvajax.level_two import level_two_cycle, level_two_params
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
 
@@ -68,8 +67,6 @@ def main():
     d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
     fr = bench_air_fraction(p)
     p2 = level_two_params(p, d, air_fraction=fr)
-    from epvajax.level_two import level_two_cycle
-
     cyc = jax.jit(level_two_cycle)(p2, d.lag, d.on_time)
     fig38["true_return_ms"] = float(cyc.return_time) * 1e3
     crow = closed["cycles"]
@@ -106,22 +103,24 @@ def main():
                wall_s=time.time() - t0)
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "ch3_intake.json")
-    atomic_write_text(path, json.dumps(out, indent=2))
-    _plot(ident, closed, os.path.join(OUT, "ch3_fig3_8_to_3_10.png"))
+    ej.atomic_write_text(path, json.dumps(out, indent=2))
+    ej.save_figure(_plot(ident, closed), os.path.join(OUT, "ch3_fig3_8_to_3_10.png"))
     print(json.dumps({k: v for k, v in out.items() if k != "feedforward"}, indent=1))
     for r in ff:
         print({k: round(v, 3) for k, v in r.items()})
 
 
-def _plot(ident, closed, path):
-    import matplotlib
+def _column(res, key):
+    """One per-cycle column of a run's rows (None as NaN)."""
+    return np.array([np.nan if r[key] is None else r[key] for r in res["cycles"]])
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    g = lambda res, key: np.array([np.nan if r[key] is None else r[key] for r in res["cycles"]])  # noqa: E731
+def _plot(ident, closed):
+    """Figs 3.8-3.10 from the identification run and the 5 mm run; returns the Figure."""
+    g = _column
     k = np.arange(1, len(ident["cycles"]) + 1)
-    fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+    fig = Figure(figsize=(10, 6))
+    ax = fig.subplots(2, 2)
     ax[0, 0].plot(k, g(ident, "c_f1"), label="C_f1 (plant 80)")
     ax[0, 0].plot(k, g(ident, "c_f2"), label="C_f2 (plant 85)")
     ax[0, 0].set_title("Fig 3.8: identification, 5 ms lag, open loop")
@@ -140,7 +139,7 @@ def _plot(ident, closed, path):
         a.grid(alpha=0.3)
         a.set_xlabel("cycle")
     fig.tight_layout()
-    save_atomic(fig, path)
+    return fig
 
 
 if __name__ == "__main__":

@@ -28,19 +28,21 @@ import os
 import time
 
 import numpy as np
+from matplotlib.figure import Figure
 
 import epvajax as ej
-from epvajax._io import atomic_write_text
-from epvajax.intake import intake_run
-from epvajax.intake._plots import save_atomic
-from epvajax.intake._variation import (
-    LOOP_GAIN,
+from epvajax.intake import (
+    IntakeSettings,
     calibrate_variation,
+    intake_run,
     level_one_model,
     level_one_settings,
 )
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
+#: The lift integrator's loop gain (the default ``ki_lift``, the gain the variation model's
+#: mix is derived for).
+LOOP_GAIN = IntakeSettings.ki_lift
 THESIS = {
     1200: dict(open_three_sigma_mm=(0.44, 0.86), open_integral_pct=(4.64, 10.87),
                closed_three_sigma_mm=(0.35, 0.45), closed_integral_pct=(2.92, 5.45),
@@ -154,18 +156,16 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
         )
     out["wall_s"] = time.time() - t0
     h = hists[0]
-    _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm,
-          os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
+    fig = _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm)
+    ej.save_figure(fig, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
     return out
 
 
-def _hist(pk_o, pk_c, li_o, li_c, rpm, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 2, figsize=(10, 6))
+def _hist(pk_o, pk_c, li_o, li_c, rpm):
+    """Figs 5.7-5.10: histograms of the peak lift and the lift integral, open against closed
+    loop (m and fraction of the mean; closed None: open loop only). Returns the Figure."""
+    fig = Figure(figsize=(10, 6))
+    ax = fig.subplots(2, 2)
     if pk_c is None:  # open loop only
         pk_c, li_c = np.full(2, np.nan), np.full(2, np.nan)
     lo = np.nanmin(np.r_[pk_o, pk_c]) * 1e3
@@ -181,7 +181,7 @@ def _hist(pk_o, pk_c, li_o, li_c, rpm, path):
     ax[1, 1].hist(li_c, bins=bi, color="0.3")
     ax[1, 1].set_title("closed loop, lift integral / mean")
     fig.tight_layout()
-    save_atomic(fig, path)
+    return fig
 
 
 def main():
@@ -206,7 +206,7 @@ def main():
         results[key] = r
         skip = ("calibration", "model_reduction", "thesis")
         print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))
-        atomic_write_text(path, json.dumps(results, indent=2))
+        ej.atomic_write_text(path, json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

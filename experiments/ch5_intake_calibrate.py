@@ -5,7 +5,7 @@ which the level-one model peaks at 9 mm, the peak's sensitivities to supply pres
 solenoid delays; the slow supply drift and the solenoid jitter from the 1200 rpm point
 (3 sigma 0.65 mm over 200 cycles, the correlated share that gives the thesis's 45 %
 reduction), the plenum fluctuation that gives 29 % at 5000 rpm, and the open-loop 3 sigma
-that the mix then predicts (epvajax.intake._variation.calibrate_variation).
+that the mix then predicts (epvajax.intake.calibrate_variation).
 
 Also the open-loop response at 5000 rpm (one cycle from rest, the thesis's 6 ms on-time
 and longer ones): peak lift against the lag and the on-time, with the times the inlet port
@@ -28,10 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ej
-from epvajax._io import atomic_write_text
-from epvajax._operating import Drive, OperatingPoint
+from epvajax import Drive, OperatingPoint
+from epvajax.intake import calibrate_variation
 from epvajax.units import BENCH_DT, MS, PSI
-from epvajax.intake._variation import calibrate_variation
 
 OUT = os.path.join(os.path.dirname(__file__), "out", "ch5_calibration.json")
 
@@ -97,7 +96,7 @@ def main():
         result["open_loop_5000"] = sweep_5000(p)
     result["wall_s"] = time.time() - t0
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    atomic_write_text(OUT, json.dumps(result, indent=2))
+    ej.atomic_write_text(OUT, json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ and .png (tracking), mit_vs_gradient_tracking_level_one.json.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
@@ -42,22 +43,25 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
 
 import epvajax as ej
-from epvajax._io import atomic_write_text
 from epvajax.intake import (
     Command,
     CurrentShape,
     CycleData,
     IntakeSettings,
+    LevelOnePlant,
     LevelTwoPlant,
     Variation,
     bench_air_fraction,
+    calibrate_variation,
     identify_gradient,
     identify_mit,
     intake_run,
+    level_one_model,
+    level_one_settings,
 )
-from epvajax.intake._plots import save_atomic
 from epvajax.level_two import level_two_params
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
@@ -122,21 +126,14 @@ def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
     out["wall_s"] = time.time() - t00
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "mit_vs_gradient_tracking.json")
-    atomic_write_text(path, json.dumps(out, indent=2))
-    _plot_tracking(traces, os.path.join(OUT, "mit_vs_gradient_tracking.png"))
+    ej.atomic_write_text(path, json.dumps(out, indent=2))
+    ej.save_figure(_plot_tracking(traces), os.path.join(OUT, "mit_vs_gradient_tracking.png"))
     return out
 
 
 def tracking_level_one(n_open=20, per_step=20, seed=1):
     """The same comparison on the level-one plant (model mismatch), 1200 rpm, with the
     bench-calibrated variation; the estimator's model from the model reduction."""
-    from epvajax.intake import LevelOnePlant
-    from epvajax.intake._variation import (
-        calibrate_variation,
-        level_one_model,
-        level_one_settings,
-    )
-
     t00 = time.time()
     p = ej.default_params("bench")
     var, vinfo = calibrate_variation(p, 1200.0)
@@ -179,12 +176,14 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
         print(name, json.dumps(out["methods"][name]), flush=True)
     out["wall_s"] = time.time() - t00
     path = os.path.join(OUT, "mit_vs_gradient_tracking_level_one.json")
-    atomic_write_text(path, json.dumps(out, indent=2))
+    ej.atomic_write_text(path, json.dumps(out, indent=2))
     return out
 
 
 def _f(x):
+    """A length in m as mm, rounded to 0.1 um."""
     return round(float(x) * 1e3, 4)
+
 
 def _tracking_summary(res, rec):
     """The per-method row of a tracking comparison: estimates, RMS error, per-step figures."""
@@ -203,14 +202,10 @@ def _tracking_summary(res, rec):
     )
 
 
-
-def _plot_tracking(traces, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+def _plot_tracking(traces):
+    """Peak lift, tracking error and estimates per cycle of both methods; returns the Figure."""
+    fig = Figure(figsize=(9, 8))
+    ax = fig.subplots(3, 1, sharex=True)
     for name, ls in (("mit", "-"), ("gradient", "--")):
         r = traces[name]
         k = np.arange(1, r["peak"].size + 1)
@@ -234,12 +229,10 @@ def _plot_tracking(traces, path):
         a.legend(fontsize=7)
         a.grid(alpha=0.3)
     fig.tight_layout()
-    save_atomic(fig, path)
+    return fig
 
 
 def main():
-    import argparse
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--tracking", action="store_true", help="only the tracking comparison")
     ap.add_argument("--tracking-level-one", action="store_true",
@@ -289,19 +282,16 @@ def main():
     out = dict(rows=rows, wall_s=time.time() - t00)
     os.makedirs(OUT, exist_ok=True)
     path = os.path.join(OUT, "mit_vs_gradient.json")
-    atomic_write_text(path, json.dumps(out, indent=2))
-    _plot(rows, os.path.join(OUT, "mit_vs_gradient.png"))
+    ej.atomic_write_text(path, json.dumps(out, indent=2))
+    ej.save_figure(_plot(rows), os.path.join(OUT, "mit_vs_gradient.png"))
     for r in rows:
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
 
 
-def _plot(rows, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+def _plot(rows):
+    """Estimate errors against the cycles of data, MIT and gradient; returns the Figure."""
+    fig = Figure(figsize=(10, 4))
+    ax = fig.subplots(1, 2)
     for j, key in enumerate(("err_c_f1", "err_c_f2")):
         for noise, mk in ((0.0, "o"), (15.0, "s"), (50.0, "^")):
             for gain, ls in ((0.2, ":"), (0.6, "-")):
@@ -318,7 +308,7 @@ def _plot(rows, path):
         ax[j].grid(alpha=0.3)
     ax[0].legend(fontsize=6)
     fig.tight_layout()
-    save_atomic(fig, path)
+    return fig
 
 
 if __name__ == "__main__":

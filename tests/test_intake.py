@@ -6,7 +6,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import epvajax as ej
 from epvajax.intake import (
     CurrentShape,
     IntakeSettings,
@@ -20,19 +19,24 @@ from epvajax.intake import (
     detect_points,
     free_return_exact,
     mit_window,
+    plot_run,
     return_time_exact,
     run_loop,
     solenoid_current,
     solenoid_delay,
+    summarize,
 )
+from epvajax.intake._detect import free_return_start
+from epvajax.intake._feedforward import MAX_PULSE, rise_time
+from epvajax.intake._plant import _draws, initial_noise_state
+from epvajax.intake._variation import correlated_share, predicted_reduction, window_factors
 from epvajax.level_two import (
-    air_fraction_for_lift,
     dominant_rate,
     level_two_cycle,
-    level_two_params,
     peak_after_pulse,
     simulate_level_two,
 )
+from tests.helpers.intake import bench_level_two
 
 DT = 40e-6
 N = 2500
@@ -41,10 +45,7 @@ T = jnp.arange(N) * DT
 
 @pytest.fixture(scope="module")
 def setup():
-    p = ej.default_params("bench")
-    d = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90).drive()
-    fr = air_fraction_for_lift(p, d, 9e-3)
-    return p, d, fr, level_two_params(p, d, air_fraction=fr)
+    return bench_level_two()
 
 
 _delay = jax.jit(solenoid_delay)
@@ -139,8 +140,6 @@ def test_feedforward_exact_stays_on_the_rising_branch(setup):
     """An under-damped model's peak after a pulse falls again for pulses past the rise time;
     the inverse must come from the rising branch, and an unreachable lift gives the rise
     time (the largest peak), not the search's upper end."""
-    from epvajax.intake._feedforward import MAX_PULSE, rise_time
-
     _, _, _, p2 = setup
     c = 30.0  # N s/m: damping ratio ~0.3 on the bench preset's mass and spring
     q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(c))
@@ -200,8 +199,6 @@ def test_loop_identifies_switches_and_tracks(loop):
 
 
 def test_integrator_variance_factors_match_the_closed_forms():
-    from epvajax.intake._variation import window_factors
-
     a = 0.5
     # a window far longer than the correlation: the stationary forms of the module doc
     wo, wc = window_factors(0.0, a, n=20000)
@@ -218,8 +215,6 @@ def test_integrator_variance_factors_match_the_closed_forms():
 
 def test_correlated_share_gives_the_reduction_of_an_ideal_integrator():
     """The share derived for a 45 % reduction, simulated through the ideal integrator."""
-    from epvajax.intake._variation import correlated_share, predicted_reduction, window_factors
-
     rho, a, n = 0.95, 0.5, 200
     share = correlated_share(0.45, rho, a, n)
     co, _ = window_factors(rho, a, n)
@@ -245,8 +240,6 @@ def test_correlated_share_gives_the_reduction_of_an_ideal_integrator():
 
 
 def test_plenum_fluctuation_is_new_every_cycle():
-    from epvajax.intake._plant import _draws, initial_noise_state
-
     var = Variation(supply_sigma=jnp.float64(0.0), plenum_sigma=jnp.float64(100.0))
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
 
@@ -261,8 +254,6 @@ def test_plenum_fluctuation_is_new_every_cycle():
 
 
 def test_free_return_start_skips_a_stall():
-    from epvajax.intake._detect import free_return_start
-
     t = np.arange(2500) * DT
     # top at 9 mm until 28 ms, a 1.5 mm drop, a stall at 7.5 mm until 33 ms, the fall
     y = np.full_like(t, 9e-3)
@@ -277,3 +268,31 @@ def test_free_return_start_skips_a_stall():
     y2 = np.where(t > 28e-3, 9e-3 * (1 - np.clip((t - 28e-3) / 4e-3, 0, 1) ** 2), 9e-3)
     ts2, _ = free_return_start(jnp.asarray(t), jnp.asarray(y2), 27e-3, 28e-3 + 4e-3 * 0.7)
     assert 27e-3 <= float(ts2) < 29e-3
+
+
+def _toy_records(n=6, switch=3):
+    """Per-cycle records of a made-up run (the keys of run_loop's record, SI)."""
+    keys = ("lag", "t_on1", "t_off1", "reference", "opening_reference", "closing_reference",
+            "peak", "measured_peak", "opening", "closing", "lift_integral", "c_f1", "c_f2",
+            "rms_open", "rms_close", "dt1_detected", "dt2_detected", "delta1o_next",
+            "delta1o_measured", "delta1o_first_order", "delta2o_next", "delta2o_measured",
+            "delta2o_first_order", "delta2_measured")
+    rec = {k: np.linspace(1e-3, 2e-3, n) for k in keys}
+    rec["opening_reference"] = np.full(n, np.nan)
+    rec["closing_reference"] = np.full(n, np.nan)
+    rec["reference"] = np.full(n, 9e-3)
+    rec["closed"] = np.arange(n) >= switch - 1
+    rec["ok"] = np.ones(n, bool)
+    return rec
+
+
+def test_plot_run_returns_the_figure_and_draws_into_a_given_one():
+    from matplotlib.figure import Figure
+
+    meta = dict(plant="level_two", rpm=1200.0, operating_point=dict(supply_psi=80.0))
+    res = summarize(_toy_records(), meta)
+    assert res["switch_cycle"] == 3
+    fig = plot_run(res)
+    assert isinstance(fig, Figure) and len(fig.axes) == 3
+    mine = Figure()
+    assert plot_run(res, fig=mine) is mine and len(mine.axes) == 3

@@ -7,20 +7,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import epvajax as ej
 from epvajax.bench._csv import Recording, split_cycles, write_bench_csv
 from epvajax.cli import main
-from epvajax.intake import bench_air_fraction, solenoid_current
-from epvajax.level_two import cycle_trace, level_two_cycle, level_two_params
+from epvajax.intake import solenoid_current
+from epvajax.level_two import cycle_trace, level_two_cycle
+from tests.helpers.intake import BENCH_OP, bench_level_two
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     """Ten cycles of the noise-free level-two plant (C_f1 = 80, C_f2 = 85) as a bench CSV."""
-    p = ej.default_params("bench")
-    op = ej.OperatingPoint(80, 100, 0.25, 5.0, oil_psi=90)
-    d = op.drive()
-    p2 = level_two_params(p, d, air_fraction=bench_air_fraction(p))
+    _, d, _, p2 = bench_level_two()
+    op = BENCH_OP
     n, k = 2500, 10
     t = np.arange(n) * 40e-6
     cyc = jax.jit(level_two_cycle)(p2, d.lag, d.on_time)

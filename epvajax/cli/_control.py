@@ -10,7 +10,16 @@ from __future__ import annotations
 
 import math
 
-from epvajax import EpvaError
+from epvajax import EpvaError, save_figure
+from epvajax.intake import (
+    IntakeSettings,
+    calibrate_variation,
+    intake_run,
+    level_one_model,
+    level_one_settings,
+    plot_run,
+)
+
 from ._common import add_param_args, check_output_path, print_json, resolve_params
 
 
@@ -71,14 +80,6 @@ def add_parser(sub):
 
 
 def run_intake(args):
-    from epvajax.intake import (
-        IntakeSettings,
-        calibrate_variation,
-        intake_run,
-        level_one_model,
-        level_one_settings,
-    )
-
     refs = _floats(args.reference, "reference")
     if args.plot:
         check_output_path(args.plot, "--plot")
@@ -120,14 +121,20 @@ def run_intake(args):
     if variation is not None:
         result["meta"]["variation_calibration"] = var_info
     if args.plot:
-        from epvajax.intake import plot_run
-
-        plot_run(result, args.plot)
+        _plot(result, args.plot)
     if args.json:
         print_json(result)
     else:
         _print(result)
     return 0
+
+
+def _plot(result, path):
+    """Write the run's figure (:func:`epvajax.intake.plot_run`) to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    save_figure(plot_run(result), path)
 
 
 def _print(result):

@@ -1,4 +1,11 @@
-"""Adaptive lift and timing control of the intake valve (thesis Secs. 3.3-3.5, 5.3)."""
+"""Adaptive lift and timing control of the intake valve (thesis Secs. 3.3-3.5, 5.3).
+
+Layers inside the package, lowest first: the coil current, detection, feedforward and MIT
+window (``_current``, ``_detect``, ``_feedforward``, ``_mit``); the plants (``_plant``); the
+loop (``_loop``); offline identification (``_identify``), the bench variation model
+(``_variation``) and the level-two reduction of the level-one plant (``_reduction``); the
+whole run (``_run``) and its figure (``_plots``).
+"""
 
 from ._current import CurrentShape as CurrentShape
 from ._current import solenoid_current as solenoid_current
@@ -28,11 +35,11 @@ from ._plant import LevelOnePlant as LevelOnePlant
 from ._plant import LevelTwoPlant as LevelTwoPlant
 from ._plant import Measurement as Measurement
 from ._plant import Variation as Variation
+from ._plots import plot_run as plot_run
+from ._reduction import level_one_model as level_one_model
+from ._reduction import level_one_settings as level_one_settings
+from ._reduction import reduction_start as reduction_start
 from ._run import bench_air_fraction as bench_air_fraction
 from ._run import intake_run as intake_run
 from ._run import summarize as summarize
-from ._plots import plot_run as plot_run
 from ._variation import calibrate_variation as calibrate_variation
-from ._variation import level_one_model as level_one_model
-from ._variation import level_one_settings as level_one_settings
-from ._variation import reduction_start as reduction_start

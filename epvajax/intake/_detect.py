@@ -28,7 +28,7 @@ cycle's samples (jit- and vmap-safe, no Python branch on data):
   to ``max(f * y_return, p_1 + margin)``: before the level-one chamber's residual air and the
   damper act (the thesis leaves the detection of point 4 unstated; this is our choice).
 - **Opening and closing times**: the first up- and last down-crossing of
-  ``threshold`` (0.1 mm, as :mod:`epvajax.metrics`).
+  ``threshold`` (0.1 mm, ``epvajax.level_one.OPEN_THRESHOLD`` as :func:`epvajax.metrics`).
 """
 
 from __future__ import annotations

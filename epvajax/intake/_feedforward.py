@@ -59,11 +59,10 @@ def delta1_exact(p2: LevelTwoParams, c_f1, y_des):
 
     Bisection on (0, MAX_PULSE] of the peak after a pulse of width ``min(w, rise_time)``:
     up to the rise time the peak rises monotonically with the width; a longer pulse of an
-    under-damped model ends with the valve already falling and its coast "peak" is lower
-    (measured: with C_f1 = 38.6 N s/m at 5000 rpm the bisection's first midpoint, 10 ms,
-    gave 8.1 mm for a model that reaches 11.1 mm, and the search ended at 20 ms for 9 mm).
-    Held at the rise time, the search returns the rise time for a lift the model cannot
-    reach (its largest peak) and is unchanged for any pulse within it.
+    under-damped model ends with the valve already falling and its coast "peak" is lower, so
+    a bisection over the whole range can run to its upper end. Held at the rise time, the
+    search returns the rise time for a lift the model cannot reach (its largest peak) and
+    is unchanged for any pulse within it.
     """
     q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.asarray(c_f1, dtype=jnp.float64))
     t_rise = rise_time(q, q.c_f1)

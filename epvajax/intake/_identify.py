@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from .._errors import EpvaError
 from ..level_two import LevelTwoParams
 from ._detect import detect_points, free_return_start, solenoid_delay, state_at_drop
 from ._feedforward import delta1_exact, delta1_hat, return_time_exact
@@ -47,9 +48,10 @@ def _edge(cmd, up=True):
 
 
 def cycles_from_recording(rec) -> CycleData:
-    """Split a :class:`epvajax._bench_csv.Recording` into cycles of equal length."""
-    from .._errors import EpvaError
-
+    """Split a bench :class:`~epvajax.bench.Recording` into cycles of equal length (the
+    shortest cycle's; commands from the solenoid command edges). **Returns** the
+    :class:`CycleData` (SI); raises :class:`~epvajax.EpvaError` with fewer than two cycles
+    or a cycle without all three command edges."""
     sl = rec.cycle_slices()
     if len(sl) < 2:
         raise EpvaError(f"{rec.source}: at least two cycles are needed, found {len(sl)}")

@@ -6,8 +6,9 @@ Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable)
    window points from the measured lift (:mod:`._detect`).
 2. **Identify**: the MIT rule over the opening window updates ``C_f1``, over the closing
    window ``C_f2`` (:mod:`._mit`): high gains in the open-loop period, low in closed loop.
-3. **Convergence detector**: when both windows' RMS model error stay under ``conv_tol`` for
-   ``conv_cycles`` cycles in a row, the loop switches to closed loop (once).
+3. **Convergence detector**: when both windows' RMS model error stay under ``conv_tol`` (or
+   both estimates settle, ``conv_rate``) for ``conv_cycles`` cycles in a row, the loop
+   switches to closed loop (once).
 4. **Command the next cycle.** Open loop: the fixed lag ``lag_init`` and the default
    release. Closed loop:
 
@@ -21,7 +22,8 @@ Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable)
 
    Step transfer (``slope_memory`` > 0, off by default): the lift integrator moves at a
    reference step by the fitted slope of the feedforward's error against the lift times
-   the step (see IntakeSettings; the level-one plant at 1200 rpm, intake._variation).
+   the step (see IntakeSettings; on for the level-one plant with holding,
+   :func:`~epvajax.intake.level_one_settings`).
 
    Anti-windup: each integrator is clamped to ``+- windup`` of its output and stops
    integrating while the command it feeds is at a limit (conditional integration).
@@ -29,12 +31,20 @@ Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable)
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ..level_two import LevelTwoParams, peak_after_pulse
-from ._detect import detect_points, free_return_start, solenoid_delay, state_at_drop
+from ._detect import (
+    CyclePoints,
+    detect_points,
+    free_return_start,
+    solenoid_delay,
+    state_at_drop,
+)
 from ._feedforward import (
     delta1_exact,
     delta1_first_order,
@@ -42,7 +52,7 @@ from ._feedforward import (
     delta2_first_order,
     return_time_exact,
 )
-from ._mit import mit_window
+from ._mit import WindowResult, mit_window
 from ._plant import Command
 
 
@@ -115,7 +125,10 @@ class IntakeSettings(eqx.Module):
 
 
 class ControllerState(eqx.Module):
-    c1: jnp.ndarray
+    """The loop's state between cycles (SI): estimates, detector, integrators, smoothed
+    delays and the next cycle's commands."""
+
+    c1: jnp.ndarray  # estimates of C_f1, C_f2, N s/m
     c2: jnp.ndarray
     closed: jnp.ndarray  # bool
     good: jnp.ndarray  # consecutive converged cycles
@@ -164,6 +177,9 @@ class Schedule(eqx.Module):
 
 
 def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) -> ControllerState:
+    """The state before the first cycle: the estimates at ``c1_init``, ``c2_init``, the
+    delays at the model's ``dt1``, ``dt2``, ``dt_off``, the open-loop commands (lag
+    ``lag_init``, solenoid 1 on at 0 for ``on_time`` s)."""
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
     return ControllerState(
         c1=f(settings.c1_init),
@@ -188,34 +204,35 @@ def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) ->
 
 
 def _pi(integ, err, kp, ki, windup, frozen):
+    """A PI step with anti-windup: the integrator moves by ``ki err``, clamped to ``+-
+    windup`` and held while ``frozen``. **Returns** ``(integrator, output)``."""
     new = jnp.clip(integ + ki * err, -windup, windup)
     new = jnp.where(frozen, integ, new)
     return new, kp * err + new
 
 
-def controller_update(
-    settings: IntakeSettings,
-    model: LevelTwoParams,
-    state: ControllerState,
-    t,
-    meas,
-    schedule: Schedule,
-    on_time_default,
-    n_total=0,
-):
-    """One cycle of the controller: detect, identify, decide, command the next cycle.
+class _Detection(NamedTuple):
+    """Step 1's result: this cycle's detected delays and points, the smoothed delays and the
+    identification windows' start points (SI)."""
 
-    **Arguments:** `model` the estimator's level-two model (its ``c_f1``, ``c_f2`` are
-    replaced by the estimates), `t` the cycle's sample times, `meas` a
-    :class:`~epvajax.intake._plant.Measurement`, the reference :class:`Schedule`, the
-    default solenoid-1 off time and the run's total cycles (for an even spread).
+    d1: jnp.ndarray  # solenoid delays detected this cycle, s (d2 with pulse_end_extra)
+    d2: jnp.ndarray
+    pts: CyclePoints
+    dt1: jnp.ndarray  # smoothed over cycles, s
+    dt2: jnp.ndarray
+    dt1_lift: jnp.ndarray
+    dt_off: jnp.ndarray
+    t_start: jnp.ndarray  # opening window's start, s
+    t_return: jnp.ndarray  # return point for the closing window, s
 
-    **Returns:** ``(state, record)``, the record a dict of per-cycle scalars (SI).
-    """
-    s = settings
+
+def detect_cycle(s: IntakeSettings, model: LevelTwoParams, state: ControllerState, t, meas):
+    """Step 1, detection: the solenoid delays from the coil currents, the start, peak, return
+    and window points from the measured lift, and the delays smoothed over cycles (EMA of
+    weight ``delay_weight``; the first cycle replaces the prior). **Returns** a
+    :class:`_Detection`."""
     w = s.delay_weight
     t_on1, lag, t_off1 = state.cmd_on1, state.cmd_lag, state.cmd_off1
-    # 1. detection
     d1, _ = solenoid_delay(t, meas.i1, t_on1)
     d2, _ = solenoid_delay(t, meas.i2, t_on1 + lag)
     d2 = d2 + s.pulse_end_extra
@@ -223,7 +240,6 @@ def controller_update(
         t, meas.lift, t_off1, model.damper_p1, step=s.step,
         window_fraction=s.window_fraction, damper_margin=s.damper_margin,
     )
-    # smoothed delays (the first cycle replaces the prior)
     first = state.n_cycles == 0
     ema = lambda old, new: jnp.where(first, new, (1.0 - w) * old + w * new)  # noqa: E731
     dt1 = ema(state.dt1, d1)
@@ -235,63 +251,126 @@ def controller_update(
     # 15 um of sensor noise) would otherwise dominate the windows' error
     t_s = jnp.where(s.smooth_windows, t_on1 + dt1_lift, pts.t_start)
     t_r = jnp.where(s.smooth_windows, t_off1 + dt_off, pts.t_return)
-    # 2. identification (windows located by the detection only)
-    g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
-    g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
-    dt = t[1] - t[0]
-    open_w = dict(
-        t0=t_s, t_end=pts.t_peak, t_pulse_end=t_on1 + lag + dt2, y0=jnp.float64(0.0),
-        c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free, n_window=s.n_open_window,
-        mass=model.mass, k_p=model.k_p,
+    return _Detection(d1=d1, d2=d2, pts=pts, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift,
+                      dt_off=dt_off, t_start=t_s, t_return=t_r)
+
+
+def _opening_window(s: IntakeSettings, model: LevelTwoParams, state: ControllerState,
+                    det: _Detection) -> dict:
+    """The opening window's arguments of :func:`mit_window`: from the start point to the
+    peak, the pulse ending ``dt2`` after the solenoid-2 command, from rest (the opening
+    stage's model, Eq. 3.9)."""
+    return dict(
+        t0=det.t_start, t_end=det.pts.t_peak, t_pulse_end=state.cmd_on1 + state.cmd_lag + det.dt2,
+        y0=jnp.float64(0.0), c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free,
+        n_window=s.n_open_window, mass=model.mass, k_p=model.k_p,
     )
-    # (a late start: from the measured state, close_start_drop below where the final free
-    # return starts, after any stall part way down)
+
+
+def _closing_window(s: IntakeSettings, model: LevelTwoParams, state: ControllerState, t, meas,
+                    det: _Detection) -> dict:
+    """The closing window's arguments of :func:`mit_window`: the free return to point 4,
+    from the return point at rest or (``close_start_drop`` > 0) from the measured state
+    ``close_start_drop`` below where the final free return starts, after any stall part
+    way down (the closing stage's free return, Sec. 3.3.2)."""
+    pts = det.pts
     t_fr, y_fr = free_return_start(t, meas.lift, pts.t_return, pts.t_point4)
     tc0, yc0, vc0 = state_at_drop(t, meas.lift, y_fr, t_fr, s.close_start_drop)
     late = s.close_start_drop > 0
-    tc0 = jnp.where(late, tc0, t_r)
+    tc0 = jnp.where(late, tc0, det.t_return)
     yc0 = jnp.where(late, yc0, pts.y_return)
     vc0 = jnp.where(late, vc0, 0.0)
-    close_w = dict(
+    return dict(
         t0=tc0, t_end=pts.t_point4, t_pulse_end=tc0, y0=yc0, v0=vc0,
         c0=state.c2, f_pulse=model.f_free, f_free=model.f_free, n_window=s.n_close_window,
         mass=model.mass, k_p=model.k_p,
     )
 
-    def energy(w):
-        return jnp.maximum(jnp.nansum(w.sensitivity**2) * dt, 1e-30)
 
-    e1 = energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **open_w))
-    e2 = energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **close_w))
+def _window_energy(w, dt):
+    """The window's sensitivity energy ``integral of p^2 dt`` (the MIT gain's normaliser)."""
+    return jnp.maximum(jnp.nansum(w.sensitivity**2) * dt, 1e-30)
+
+
+class _Identification(NamedTuple):
+    """Step 2's result: both windows' MIT results, whether the cycle counts, and the new
+    estimates (N s/m)."""
+
+    opening: WindowResult
+    closing: WindowResult
+    ok: jnp.ndarray  # bool
+    c1: jnp.ndarray
+    c2: jnp.ndarray
+
+
+def identify_cycle(s: IntakeSettings, model: LevelTwoParams, state: ControllerState, t, meas,
+                   det: _Detection) -> _Identification:
+    """Step 2, identification: the MIT rule over the opening window updates ``C_f1``, over
+    the closing window ``C_f2`` (Eq. 3.17 and the closing stage's law, Sec. 3.3.2), at the
+    gains normalised by each window's sensitivity energy, high in open loop and low in
+    closed loop; the estimates are kept in ``[c_min, c_max]`` and held on a failed cycle.
+    **Returns** an :class:`_Identification`."""
+    g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
+    g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
+    dt = t[1] - t[0]
+    open_w = _opening_window(s, model, state, det)
+    close_w = _closing_window(s, model, state, t, meas, det)
+    e1 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **open_w), dt)
+    e2 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **close_w), dt)
     w1 = mit_window(t, meas.lift, gamma=g1 / e1, **open_w)
     w2 = mit_window(t, meas.lift, gamma=g2 / e2, **close_w)
     ok = meas.ok & jnp.isfinite(w1.c) & jnp.isfinite(w2.c)
     c1 = jnp.where(ok, jnp.clip(w1.c, s.c_min, s.c_max), state.c1)
     c2 = jnp.where(ok, jnp.clip(w2.c, s.c_min, s.c_max), state.c2)
-    # 3. convergence detector
-    # tolerance: conv_tol plus noise_factor times the sensor noise (estimated where the
-    # valve is seated): the noise enters the error directly and through the timing of the
-    # detected windows
+    return _Identification(opening=w1, closing=w2, ok=ok, c1=c1, c2=c2)
+
+
+def detect_convergence(s: IntakeSettings, state: ControllerState, meas, idf: _Identification):
+    """Step 3, the convergence detector: a cycle converges when both windows' RMS model
+    error are under ``conv_tol`` plus ``noise_factor`` times the sensor noise (estimated
+    where the valve is seated: the noise enters the error directly and through the timing
+    of the detected windows), or both estimates have settled (``conv_rate``); the loop
+    switches to closed loop (once) after ``conv_cycles`` such cycles in a row and at least
+    ``min_open_cycles`` cycles. **Returns** ``(good, n_cycles, closed)``."""
+    c1, c2 = idf.c1, idf.c2
     noise2 = jnp.var(meas.lift[-50:])
     tol = jnp.sqrt(s.conv_tol**2 + s.noise_factor**2 * noise2)
     steady = (jnp.abs(c1 - state.c1) < s.conv_rate * c1) & (
         jnp.abs(c2 - state.c2) < s.conv_rate * c2
     )
-    conv = ((w1.rms_error < tol) & (w2.rms_error < tol) | steady) & ok
+    conv = ((idf.opening.rms_error < tol) & (idf.closing.rms_error < tol) | steady) & idf.ok
     good = jnp.where(conv, state.good + 1, 0)
     n_cycles = state.n_cycles + 1
     closed = state.closed | ((good >= s.conv_cycles) & (n_cycles >= s.min_open_cycles))
-    # references: this cycle's, and the next cycle's (closed loop from the switch on)
+    return good, n_cycles, closed
+
+
+def _select(c, a, b):
+    """Elementwise ``where(c, a, b)`` over two pytrees of the same structure."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def select_references(schedule: Schedule, state: ControllerState, closed, n_cycles, n_total):
+    """This cycle's and the next cycle's references (closed loop from the switch on; the
+    open-loop cycles carry ``open_lift`` only); at the switch the closed-loop cycles per
+    step are fixed, ``per <= 0`` spreading the steps over the ``n_total - n_cycles`` cycles
+    left. **Returns** ``(ref_now, ref_next, n_closed, per)``."""
     ref_open = Reference(lift=schedule.open_lift, opening=jnp.nan, closing=jnp.nan)
-    sel = lambda c, a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)  # noqa: E731
-    ref_now = sel(state.closed, schedule.at(state.n_closed, state.per), ref_open)
+    ref_now = _select(state.closed, schedule.at(state.n_closed, state.per), ref_open)
     n_closed = state.n_closed + state.closed.astype(jnp.int32)
     switching = closed & ~state.closed
     n_steps = schedule.lift.shape[0]
     spread = jnp.maximum((n_total - n_cycles + n_steps - 1) // n_steps, 1)
     per = jnp.where(switching, jnp.where(schedule.per > 0, schedule.per, spread), state.per)
-    ref_next = sel(closed, schedule.at(n_closed, per), ref_open)
-    # feedforward at the next reference, and at the measured lift (the Fig. 3.9 quantity)
+    ref_next = _select(closed, schedule.at(n_closed, per), ref_open)
+    return ref_now, ref_next, n_closed, per
+
+
+def feedforward_laws(s: IntakeSettings, model: LevelTwoParams, c1, c2):
+    """The lift and return feedforwards at the estimates, exact (level-two solutions) or
+    first order (Eqs. 3.19-3.21). **Returns** ``(m1, ff1, ff2)``: the model with ``c_f1 =
+    c1``, the pulse width ``ff1(y)`` (s) for a peak ``y`` (m) and the return time ``ff2(y)``
+    (s) from a return point ``y``."""
     m1 = eqx.tree_at(lambda q: q.c_f1, model, c1)
     if s.feedforward == "exact":
         ff1 = lambda y: delta1_exact(m1, c1, y)  # noqa: E731
@@ -301,16 +380,45 @@ def controller_update(
         ff2 = lambda y: delta2_first_order(model, c2, y)  # noqa: E731
     else:
         raise ValueError(f"feedforward must be 'exact' or 'first_order', got {s.feedforward!r}")
-    d1o_next = delta1_hat(ff1(ref_next.lift), dt1_lift, dt2)
-    d1o_meas = delta1_hat(ff1(pts.y_peak), dt1_lift, dt2)
-    d2o_next = ff2(ref_next.lift)
-    d2o_meas = ff2(pts.y_return)
-    d1o_first = delta1_hat(delta1_first_order(m1, c1, ref_next.lift), dt1_lift, dt2)
-    d2o_first = delta2_first_order(model, c2, ref_next.lift)
-    # step transfer: the feedforward's error against the lift (see IntakeSettings)
+    return m1, ff1, ff2
+
+
+class _Feedforward(NamedTuple):
+    """The feedforward lag ``delta1o`` and return time ``delta2o`` (s) at the next reference,
+    at the measured lift (the Fig. 3.9 quantity) and, for comparison, in first order."""
+
+    d1o_next: jnp.ndarray
+    d1o_meas: jnp.ndarray
+    d2o_next: jnp.ndarray
+    d2o_meas: jnp.ndarray
+    d1o_first: jnp.ndarray
+    d2o_first: jnp.ndarray
+
+
+def feedforwards(model: LevelTwoParams, m1, ff1, ff2, c1, c2, ref_next: Reference,
+                 det: _Detection) -> _Feedforward:
+    """The feedforwards of :class:`_Feedforward`; the lag ``delta1_hat`` from the pulse width
+    and the smoothed ``dt1 - dt2`` (Eq. 3.18 corrected)."""
+    pts = det.pts
+    return _Feedforward(
+        d1o_next=delta1_hat(ff1(ref_next.lift), det.dt1_lift, det.dt2),
+        d1o_meas=delta1_hat(ff1(pts.y_peak), det.dt1_lift, det.dt2),
+        d2o_next=ff2(ref_next.lift),
+        d2o_meas=ff2(pts.y_return),
+        d1o_first=delta1_hat(delta1_first_order(m1, c1, ref_next.lift), det.dt1_lift, det.dt2),
+        d2o_first=delta2_first_order(model, c2, ref_next.lift),
+    )
+
+
+def feedforward_slope(s: IntakeSettings, state: ControllerState, lag, det: _Detection,
+                      d1o_meas, ok):
+    """Step transfer: the feedforward's error at the measured peak, ``lag - delta1o(y_peak)``,
+    fitted against the lift (forgotten least squares, memory ``slope_memory`` cycles, the
+    slope shrunk by a prior spread ``slope_prior`` of the lifts; see IntakeSettings).
+    **Returns** ``(fe, slope)``: the forgotten sums and the slope (s/m, 0 when off)."""
     use_slope = s.slope_memory > 0
     lam = jnp.where(use_slope, 1.0 - 1.0 / jnp.maximum(s.slope_memory, 1.0), 0.0)
-    yk, ek = pts.y_peak, lag - d1o_meas
+    yk, ek = det.pts.y_peak, lag - d1o_meas
     sample = jnp.stack([jnp.ones_like(yk), yk, yk * yk, ek, yk * ek])
     fe = jnp.where(ok & jnp.isfinite(sample).all(), lam * state.fe + sample, state.fe)
     n_w = jnp.maximum(fe[0], 1e-12)
@@ -318,10 +426,24 @@ def controller_update(
     s_yy = fe[2] - n_w * y_bar**2
     s_ye = fe[4] - n_w * y_bar * e_bar
     slope = jnp.where(use_slope, s_ye / (s_yy + n_w * s.slope_prior**2), 0.0)  # s/m
-    # 4. closed-loop commands (PI integrates only in closed loop)
-    e_lift = ref_now.lift - pts.y_peak
-    w_next = ff1(ref_next.lift)
-    g = jax.jvp(lambda wd: peak_after_pulse(m1, wd)[0], (w_next,), (jnp.ones_like(w_next),))[1]
+    return fe, slope
+
+
+def _lift_gain(m1, w_next):
+    """The model's lift sensitivity ``g = dy_max / d delta_1`` (m/s) at the pulse width
+    ``w_next`` (forward mode)."""
+    return jax.jvp(lambda wd: peak_after_pulse(m1, wd)[0], (w_next,), (jnp.ones_like(w_next),))[1]
+
+
+def lift_command(s: IntakeSettings, state: ControllerState, m1, ff1, ref_now: Reference,
+                 ref_next: Reference, det: _Detection, d1o_next, closed, slope):
+    """Step 4, the lift: ``delta1_hat = delta1o(y_ref) + K_p e + K_i sum(e)`` with ``e = y_ref -
+    y_measured`` normalised by the model's lift sensitivity, the integrator frozen in open
+    loop and while the lag is at a limit and the error would push it further (conditional
+    integration); at a reference step the integrator moves by ``slope`` times the step.
+    **Returns** ``(i_lift, lag_closed)`` (s)."""
+    e_lift = ref_now.lift - det.pts.y_peak
+    g = _lift_gain(m1, ff1(ref_next.lift))
     e_lift = e_lift / jnp.maximum(g, 0.1)  # m -> s of pulse width
     lag_ff = d1o_next
     at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
@@ -334,32 +456,50 @@ def controller_update(
     i_lift = jnp.clip(i_lift + shift, -s.windup_lift, s.windup_lift)
     u_lift = u_lift + shift
     lag_closed = jnp.clip(lag_ff + u_lift, s.lag_min, s.lag_max)
-    has_close = jnp.isfinite(ref_next.closing)
-    e_close = jnp.where(jnp.isfinite(ref_now.closing), pts.closing_time - ref_now.closing, 0.0)
+    return i_lift, lag_closed
+
+
+def closing_command(s: IntakeSettings, state: ControllerState, ref_now: Reference,
+                    det: _Detection, d2o_next):
+    """Step 4, the closing timing: ``delta_2 = delta_2o(C_f2, y_ref) + dt_off + PI(e_close)``
+    (s), solenoid 1 off at ``t_close_ref - delta_2``. **Returns** ``(i_close, delta2)``."""
+    e_close = jnp.where(jnp.isfinite(ref_now.closing), det.pts.closing_time - ref_now.closing,
+                        0.0)
     i_close, u_close = _pi(
         state.i_close, e_close, s.kp_close, s.ki_close, s.windup_close, ~state.closed
     )
-    delta2 = d2o_next + dt_off + u_close
+    return i_close, d2o_next + det.dt_off + u_close
+
+
+def opening_command(s: IntakeSettings, state: ControllerState, ref_now: Reference,
+                    ref_next: Reference, det: _Detection):
+    """Step 4, the opening timing: solenoid 1 on at ``t_open_ref - dt1 - PI(e_open)`` (s; 0
+    without an opening reference), compensating the detected ``dt1`` (Sec. 3.5).
+    **Returns** ``(i_open, t_on1)``."""
     has_open = jnp.isfinite(ref_next.opening)
-    e_open = jnp.where(jnp.isfinite(ref_now.opening), pts.opening_time - ref_now.opening, 0.0)
+    e_open = jnp.where(jnp.isfinite(ref_now.opening), det.pts.opening_time - ref_now.opening,
+                       0.0)
     i_open, u_open = _pi(state.i_open, e_open, s.kp_open, s.ki_open, s.windup_open, ~state.closed)
-    on_closed = jnp.where(has_open, jnp.maximum(ref_next.opening - dt1 - u_open, 0.0), 0.0)
-    # without a closing reference solenoid 1 stays on for the default on-time
+    on_closed = jnp.where(has_open, jnp.maximum(ref_next.opening - det.dt1 - u_open, 0.0), 0.0)
+    return i_open, on_closed
+
+
+def _off_command(s: IntakeSettings, ref_next: Reference, on_closed, lag_closed, delta2,
+                 on_time_default):
+    """Solenoid 1's off time (s): ``t_close_ref - delta_2``, or without a closing reference
+    the default on-time after the on command; never before the lag plus ``lag_min``."""
+    has_close = jnp.isfinite(ref_next.closing)
     off_closed = jnp.where(has_close, ref_next.closing - delta2, on_closed + on_time_default)
-    off_closed = jnp.maximum(off_closed, on_closed + lag_closed + s.lag_min)
-    # the switch: the first closed-loop cycle is the one after the detector fires
-    lag_next = jnp.where(closed, lag_closed, s.lag_init)
-    on_next = jnp.where(closed, on_closed, 0.0)
-    off_next = jnp.where(closed, off_closed, on_time_default)
-    new = ControllerState(
-        c1=c1, c2=c2, closed=closed, good=good, n_cycles=n_cycles, n_closed=n_closed, per=per,
-        i_lift=i_lift,
-        i_close=i_close, i_open=i_open, fe=fe, dt1=dt1, dt2=dt2, dt1_lift=dt1_lift, dt_off=dt_off,
-        cmd_lag=lag_next, cmd_on1=on_next, cmd_off1=off_next,
-    )
-    record = dict(
+    return jnp.maximum(off_closed, on_closed + lag_closed + s.lag_min)
+
+
+def _record(state: ControllerState, meas, det: _Detection, idf: _Identification,
+            ff: _Feedforward, ref_now: Reference, ref_next: Reference, i_lift, slope, delta2):
+    """The cycle's record: a dict of per-cycle scalars (SI)."""
+    t_on1, t_off1, pts = state.cmd_on1, state.cmd_off1, det.pts
+    return dict(
         closed=state.closed,
-        lag=lag,
+        lag=state.cmd_lag,
         t_on1=t_on1,
         t_off1=t_off1,
         reference=ref_now.lift,
@@ -372,27 +512,74 @@ def controller_update(
         measured_opening=pts.opening_time,
         measured_closing=pts.closing_time,
         lift_integral=meas.true_integral,
-        c_f1=c1,
-        c_f2=c2,
+        c_f1=idf.c1,
+        c_f2=idf.c2,
         lift_integral_s=i_lift,
         feedforward_slope=slope,
-        rms_open=w1.rms_error,
-        rms_close=w2.rms_error,
-        dt1_detected=d1,
-        dt2_detected=d2,
+        rms_open=idf.opening.rms_error,
+        rms_close=idf.closing.rms_error,
+        dt1_detected=det.d1,
+        dt2_detected=det.d2,
         dt1_lift=pts.t_start - t_on1,
         dt_off=pts.t_return - t_off1,
-        delta1o_next=d1o_next,
-        delta1o_measured=d1o_meas,
-        delta1o_first_order=d1o_first,
-        delta2o_next=d2o_next,
-        delta2o_measured=d2o_meas,
-        delta2o_first_order=d2o_first,
-        delta2_next=jnp.where(has_close, delta2, jnp.nan),
+        delta1o_next=ff.d1o_next,
+        delta1o_measured=ff.d1o_meas,
+        delta1o_first_order=ff.d1o_first,
+        delta2o_next=ff.d2o_next,
+        delta2o_measured=ff.d2o_meas,
+        delta2o_first_order=ff.d2o_first,
+        delta2_next=jnp.where(jnp.isfinite(ref_next.closing), delta2, jnp.nan),
         delta2_measured=meas.true_closing - t_off1,
         supply_dev=meas.supply_dev,
-        ok=ok,
+        ok=idf.ok,
     )
+
+
+def controller_update(
+    settings: IntakeSettings,
+    model: LevelTwoParams,
+    state: ControllerState,
+    t,
+    meas,
+    schedule: Schedule,
+    on_time_default,
+    n_total=0,
+):
+    """One cycle of the controller: detect, identify, decide, command the next cycle (the
+    steps of the module doc).
+
+    **Arguments:** `settings`; `model` the estimator's level-two model (its ``c_f1``,
+    ``c_f2`` are replaced by the estimates); `state` the :class:`ControllerState`; `t` the
+    cycle's sample times (s); `meas` a :class:`~epvajax.intake.Measurement`; the reference
+    :class:`Schedule`; the default solenoid-1 on-time (s) and the run's total cycles (for an
+    even spread).
+
+    **Returns:** ``(state, record)``, the record a dict of per-cycle scalars (SI).
+    """
+    s = settings
+    det = detect_cycle(s, model, state, t, meas)
+    idf = identify_cycle(s, model, state, t, meas, det)
+    good, n_cycles, closed = detect_convergence(s, state, meas, idf)
+    ref_now, ref_next, n_closed, per = select_references(schedule, state, closed, n_cycles,
+                                                         n_total)
+    m1, ff1, ff2 = feedforward_laws(s, model, idf.c1, idf.c2)
+    ff = feedforwards(model, m1, ff1, ff2, idf.c1, idf.c2, ref_next, det)
+    fe, slope = feedforward_slope(s, state, state.cmd_lag, det, ff.d1o_meas, idf.ok)
+    i_lift, lag_closed = lift_command(s, state, m1, ff1, ref_now, ref_next, det, ff.d1o_next,
+                                      closed, slope)
+    i_close, delta2 = closing_command(s, state, ref_now, det, ff.d2o_next)
+    i_open, on_closed = opening_command(s, state, ref_now, ref_next, det)
+    off_closed = _off_command(s, ref_next, on_closed, lag_closed, delta2, on_time_default)
+    # the switch: the first closed-loop cycle is the one after the detector fires
+    new = ControllerState(
+        c1=idf.c1, c2=idf.c2, closed=closed, good=good, n_cycles=n_cycles, n_closed=n_closed,
+        per=per, i_lift=i_lift, i_close=i_close, i_open=i_open, fe=fe, dt1=det.dt1,
+        dt2=det.dt2, dt1_lift=det.dt1_lift, dt_off=det.dt_off,
+        cmd_lag=jnp.where(closed, lag_closed, s.lag_init),
+        cmd_on1=jnp.where(closed, on_closed, 0.0),
+        cmd_off1=jnp.where(closed, off_closed, on_time_default),
+    )
+    record = _record(state, meas, det, idf, ff, ref_now, ref_next, i_lift, slope, delta2)
     return new, record
 
 

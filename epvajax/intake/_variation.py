@@ -1,5 +1,5 @@
-"""Cycle-to-cycle variation calibrated to the bench (Tables 5.1, 5.2), and the estimator
-model for the level-one plant.
+"""Cycle-to-cycle variation of the level-one plant, calibrated to the bench (Tables 5.1,
+5.2, 5.5, 5.7).
 
 **The mix, from the thesis's reductions.** The closed loop cut the worst 3 sigma of the peak
 lift by about 45 % at 1200 rpm and 29 % at 5000 rpm (Tables 5.1/5.5, 5.2/5.7). Behind a
@@ -41,15 +41,16 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._operating import OperatingPoint
+from .._operating import Drive, OperatingPoint
+from ..level_one import rest_state, simulate_cycle
 from ..units import BENCH_DT, MS, PSI, rpm_to_period_s
 from ._plant import Variation
 
-#: Sensor noise of the laser displacement sensor, m (1 sigma; issue: 10-20 um).
+#: Sensor noise of the laser displacement sensor, m (1 sigma; the bench's 10-20 um).
 SENSOR_NOISE = 15e-6
 #: Correlation time of the slow supply drift, s.
 SUPPLY_TAU = 2.0
@@ -59,17 +60,6 @@ WINDOW = 200
 THREE_SIGMA_1200 = 0.65e-3
 #: The thesis's reductions of the worst 3 sigma by the closed loop (Sec. 5.3.2).
 REDUCTIONS = {1200.0: 0.45, 5000.0: 0.29}
-#: Lags (times the open-loop lag) of the level-one cycles the estimator's model is reduced
-#: from (see level_one_model).
-REDUCTION_LAGS = (1.0,)
-#: Memory (cycles) of the lift integrator's step transfer on the level-one plant with
-#: holding (IntakeSettings.slope_memory): two reference steps of the bench's 30 cycles, so
-#: that the fit of the feedforward's error against the lift still holds the last
-#: reference's cycles at the next step. Measured (ch5_intake's 9 -> 6 -> 10 -> 7 -> 9 mm,
-#: 30 cycles a step, bench variation, seed 1): cycles to 0.5 mm 1/1/2/2/2 against
-#: 1/2/2/3/2 without; first cycle after each step 0.40/0.98/0.56/0.74 mm off against
-#: 0.81/1.31/1.33/1.17; steady errors unchanged (0.20-0.37 mm).
-SLOPE_MEMORY = 60.0
 #: Loop gain of the per-cycle lift integrator the mix is derived for (IntakeSettings.ki_lift).
 LOOP_GAIN = 0.5
 
@@ -127,11 +117,6 @@ def sensitivities(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.2
     """The lag at which the level-one model peaks at ``lift`` (bisection; the longest lag if
     it cannot), and the peak's sensitivities there (central differences): to the supply
     pressure (m/Pa) and to each solenoid's delay (m/s). **Returns** a dict (SI)."""
-    import jax
-
-    from .. import rest_state, simulate_cycle
-    from .._operating import Drive
-
     period_ms = rpm_to_period_s(rpm) / MS
     n = int(round(period_ms * MS / BENCH_DT))
     base = OperatingPoint(supply_psi, period_ms, duty, 0.1 * duty * period_ms,
@@ -186,14 +171,18 @@ def bench_sources(params, *, supply_psi=80.0, oil_psi=90.0, duty=0.25, lift=9e-3
 
 def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, duty=0.25,
                         lift=9e-3, target=None):
-    """Calibrate the level-one plant's variation at ``rpm`` to the bench (see module doc).
+    """Calibrate the level-one plant's variation at ``rpm`` to the bench (module doc).
 
     The slow supply drift and the solenoid jitter from the 1200 rpm point
     (:func:`bench_sources`); at ``rpm`` the drift's per-cycle correlation
     ``exp(-T/SUPPLY_TAU)`` and the plenum sigma that gives the thesis's reduction
     (interpolated in rpm between 45 % at 1200 and 29 % at 5000; zero when the drift and the
-    jitter alone already reduce no more). ``target = (three_sigma_1200_m, reduction)``
-    overrides the two bench figures.
+    jitter alone already reduce no more).
+
+    **Arguments:** `params` the level-one :class:`epvajax.Params`; `rpm`; `supply_psi`,
+    `oil_psi` (psi gauge); `duty` (fraction of the period); `lift` the open-loop peak the
+    sensitivities are taken at (m); `target` ``(three_sigma_1200, reduction)`` (m, fraction)
+    overrides the two bench figures (Table 5.1's 3 sigma, the reduction at ``rpm``).
 
     **Returns:** ``(Variation, info)``; ``info`` holds the lag (s), the sensitivities, the
     sigmas, the shares, the predicted open-loop 3 sigma over the window and the ideal
@@ -228,155 +217,3 @@ def calibrate_variation(params, rpm: float, *, supply_psi=80.0, oil_psi=90.0, du
         share_1200=binfo["share_1200"],
     )
     return var, info
-
-
-def reduction_start(params, t, lift, on_time):
-    """Starting delays for the model reduction from one trace's detected points (s from the
-    solenoid-1 command): the lift start for ``dt1`` and ``dt2``, the return after the
-    solenoid-1 off command for ``dt_off``. The bench preset's port cups delay the opening by
-    several ms, far from the solenoid's own ``dt1``: from that the fit can end in a wrong
-    minimum (measured at 5000 rpm: 4 mm RMS, C_f2 = 4e5)."""
-    from ._detect import detect_points
-
-    pts = detect_points(t, jnp.nan_to_num(lift), on_time, params.damper_p1)
-    dt1_0 = float(pts.t_start)
-    return dict(dt1=dt1_0, dt2=dt1_0, dt_off=max(float(pts.t_return - on_time), 0.3e-3))
-
-
-#: Lags (times the open-loop lag) of the level-one cycles the no-hold model is reduced from
-#: (6, 9 and 9.5 mm at 5000 rpm; see level_one_model).
-NO_HOLD_LAGS = (0.8, 1.0, 1.1)
-#: The no-hold model's opening fit ends this long after each trace's first peak, s.
-OPENING_FIT_END = 0.3e-3
-
-
-def _inlet_shut_delay(tr, lag):
-    """The inlet port valve's shut (half its travel, falling) after the solenoid-2 command, s:
-    where the level-one pulse of supply air ends."""
-    iv = jnp.where(jnp.isfinite(tr.inlet_valve), tr.inlet_valve, 0.0)
-    half = 0.5 * jnp.max(iv)
-    i_open = jnp.argmax(iv > half)
-    after = (jnp.arange(iv.shape[0]) > i_open) & (iv <= half)
-    return float(tr.t[jnp.argmax(after)] - lag)
-
-
-def level_one_model(params, rpm, supply_psi, oil_psi, duty, lag_ms, lag_factors=None):
-    """The estimator's level-two model for the level-one plant: model reduction of nominal
-    level-one cycles at the open-loop operating point.
-
-    Two cases, told apart on the nominal cycle (Sec. 3.3.1, Table 5.2's "without holding"):
-
-    - **with holding** (solenoid 1 released after the first peak: 1200 rpm): one cycle at
-      each lag ``lag_ms x lag_factors`` (default ``REDUCTION_LAGS``), the whole trace
-      reduced (:func:`epvajax.level_two.reduce_level_one`). The default is the one cycle at
-      the open-loop lag. It matches the plant at 9 mm only: the exact feedforward's lag
-      for 6 / 7 / 9 / 10 mm is 3.68 / 4.10 / 5.09 / 5.72 ms against the plant's 4.00 /
-      4.36 / 5.00 / 5.49 (the model's peak rises 1.95 mm per ms of lag, the plant's 2.7),
-      and that, not the integrator, is what makes the first cycle after a step miss (the
-      integrator held -0.06 ms at 9 mm before 9 -> 6, whose first cycle peaked at 4.6
-      mm; noise-free, measured). Reduced on three lags (0.8, 1, 1.1: 6, 9, 10 mm) the
-      model follows the plant's lift against the lag (4.06 / 4.38 / 5.10 / 5.54 ms; the
-      noise-free closed loop then hits every later step in its first cycle, with the MIT
-      bound ``c_min`` lowered) but its C_f1 is 0.06 N s/m, nearly undamped: its opening
-      fits one bench cycle at 0.4-0.7 mm RMS (the one-lag model's 0.13-0.5), the MIT rule
-      drives C_f1 to its lower bound and, with the bench variation, the convergence
-      detector never fired (ch5_intake's 1200 rpm group, seed 2, 200+ cycles; a 90-cycle
-      run, seed 3). With C_f1 held at the one-lag value the
-      three-lag fit is 2.4 mm RMS. (An older three-lag reduction, 0.75 / 1 / 1.1, drove
-      C_f1 to ~390 N s/m and the switch to cycle 118; docs/CONTROL.md.)
-    - **without holding** (solenoid 1 released before the peak: 5000 rpm, 6 ms on-time;
-      the bench preset's inlet valve opens 5.9 ms after the solenoid-1 command, its cup
-      blowing down first): the latch lets go before the peak while the chamber still holds
-      its air, and the return is held up by that air until the outlet port valve opens;
-      no level-two parameter set fits that return and the opening together (whole-trace
-      reduction, measured: dt2 6.7 ms, the pulse ending at the peak, the model's peak flat
-      at 9.5 mm beyond a 4.5 ms lag, so the exact feedforward asked 19 ms for 9 mm). So
-      the opening is reduced alone, on the cycles at ``lag_ms x NO_HOLD_LAGS`` up to
-      ``OPENING_FIT_END`` after each peak, ``dt2`` started at the inlet port valve's
-      measured shut (``dt_off`` held: it does not act on the opening); then ``c_f2`` and
-      ``dt_off`` on the whole traces with the opening part held.
-
-    **Returns:** ``(model, info)``: the reduced :class:`LevelTwoParams` and a dict with the
-    reduction (``rms`` m over the whole traces, fitted values, the traces' peaks, ``hold``)
-    and ``pulse_end_extra`` (s): the reduced ``dt2`` minus the delay the current detector
-    sees on the level-one coil (the port valve and the chamber's expansion lag the
-    solenoid-2 armature).
-    """
-    import jax
-
-    from .. import rest_state, simulate_cycle
-    from ..level_two import reduce_level_one
-    from ._detect import solenoid_delay
-
-    period_ms = rpm_to_period_s(rpm) / MS
-    d = OperatingPoint(supply_psi, period_ms, duty, lag_ms, oil_psi=oil_psi).drive()
-    n = int(round(period_ms * MS / BENCH_DT))
-    sim = jax.jit(simulate_cycle, static_argnums=3)
-
-    def trace(lag):
-        dk = eqx.tree_at(lambda q: q.lag, d, jnp.float64(lag))
-        return sim(params, dk, rest_state(params, dk), n)[0]
-
-    tr0 = trace(float(d.lag))
-    t = jnp.where(jnp.isfinite(tr0.lift), tr0.t, 0.0)
-    t_peak = float(t[jnp.nanargmax(tr0.lift)])
-    hold = float(d.on_time) > t_peak
-    if lag_factors is None:
-        lag_factors = REDUCTION_LAGS if hold else NO_HOLD_LAGS
-    lags = [float(d.lag) * f for f in lag_factors]
-    trs = [tr0 if abs(lag - float(d.lag)) < 1e-12 else trace(lag) for lag in lags]
-    lifts = jnp.stack([tr.lift for tr in trs])
-    peaks = [float(jnp.nanmax(tr.lift)) for tr in trs]
-    init = reduction_start(params, t, tr0.lift, d.on_time)
-    lags_a = jnp.asarray(lags)
-    if hold:
-        red = reduce_level_one(params, d, t, lifts, lags=lags_a, init=init)
-    else:
-        ends = jnp.asarray([float(t[jnp.nanargmax(tr.lift)]) for tr in trs]) + OPENING_FIT_END
-        opening = jnp.where(t[None, :] <= ends[:, None], lifts, jnp.nan)
-        init["dt2"] = _inlet_shut_delay(tr0, float(d.lag))
-        ro = reduce_level_one(params, d, t, opening, lags=lags_a, init=init,
-                              fixed=dict(dt_off=init["dt_off"]))
-        held = {k: getattr(ro, k) for k in ("c_f1", "air_fraction", "dt1", "dt2")}
-        red = reduce_level_one(params, d, t, lifts, lags=lags_a,
-                               init=dict(dt_off=init["dt_off"], c_f2=params.c_f2), fixed=held)
-    d2, _ = solenoid_delay(t, tr0.sol2_current, d.lag)
-    info = dict(
-        rms=float(red.rms), c_f1=float(red.c_f1), c_f2=float(red.c_f2),
-        air_fraction=float(red.air_fraction), dt1=float(red.dt1), dt2=float(red.dt2),
-        dt_off=float(red.dt_off), current_dt2=float(d2), pulse_end_extra=float(red.dt2 - d2),
-        peak=float(jnp.nanmax(tr0.lift)), lags=lags, peaks=peaks, hold=hold,
-    )
-    if not hold:
-        info["opening_rms"] = float(ro.rms)
-    return red.params(params, d), info
-
-
-def level_one_settings(info, **overrides):
-    """Loop settings for the level-one plant from its model reduction ``info``.
-
-    The MIT rule starts from the reduced ``c_f1``, ``c_f2`` (the level-two parameters that
-    belong to the level-one model) and refines them online; the model's pulse ends
-    ``pulse_end_extra`` after the solenoid-2 current's valley; the identification error of
-    a variable plant cannot fall below its cycle-to-cycle variation, so the detector also
-    accepts estimates that have settled (less than 0.5 % change per cycle for 3 cycles); the
-    open-loop period lasts at least 20 cycles; the closing window starts 1 mm into the
-    return, from the measured state (the level-one return is first held back by the
-    chamber's residual air until the outlet port valve opens); the windows start at each
-    cycle's own detected points (its solenoid jitter is real and larger than the detection
-    noise: averaging the delays over cycles, right for a noise-only plant, misaligned the
-    model here and, measured, broke the 7 mm and final 9 mm steps). With holding (the
-    one-lag model, whose lift against the lag is off in slope: level_one_model) the lift
-    integrator's step transfer is on, with a memory of ``SLOPE_MEMORY`` cycles; without
-    holding (5000 rpm) it is off (not measured there).
-    """
-    from ._loop import IntakeSettings
-
-    kw = dict(
-        c1_init=info["c_f1"], c2_init=info["c_f2"], pulse_end_extra=info["pulse_end_extra"],
-        conv_tol=max(IntakeSettings.conv_tol, 2.0 * info["rms"]), conv_rate=0.005,
-        min_open_cycles=20, close_start_drop=1.0e-3, smooth_windows=False,
-        slope_memory=SLOPE_MEMORY if info["hold"] else 0.0,
-    )
-    kw.update(overrides)
-    return IntakeSettings(**kw)
