@@ -56,22 +56,19 @@ import sys
 import tempfile
 import time
 
-# Run as a script, this file's folder comes first on sys.path and this module would shadow
-# the `fitting` package it benchmarks.
+import jax
+import numpy as np
+
+import epvajax as e
+from epvajax import fitting
+from epvajax.bench import read_bench_csv
+from epvajax.fitting import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles
+from epvajax.units import MM
+
 _HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-import epvajax as e  # noqa: E402
-import fitting  # noqa: E402
-from epvajax.bench._csv import read_bench_csv  # noqa: E402
-from epvajax.units import MM  # noqa: E402
-from epvajax.cli._fit import DEFAULT_DATA  # noqa: E402
-from epvajax.fitting._problem import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles  # noqa: E402
-
 DATA_DIR = os.path.join(_HERE, "..", "data")
+#: The shipped recordings (data/README.md), as ``epvajax fit`` fits them with no file.
+DEFAULT_DATA = ("bench_1200rpm_80psi.csv.gz", "bench_5000rpm_80psi.csv.gz")
 FREE = fitting.DEFAULT_FREE
 TOL = 1e-6  # the model's default rtol = atol (scaled state)
 FTOL = XTOL = 1e-8
@@ -137,7 +134,7 @@ def scipy_problem(selections, base):
             offset = x[nphys + r] * MM
             period = float(nominal.period)
             warm = drive_of(nominal, float(nominal.supply), float(nominal.lag))
-            # the end states of the warm-up periods (as our fit: fitting._problem): each
+            # the end states of the warm-up periods (as our fit: fitting.group_lift_raw): each
             # sampled 1e-12 of a period short of its end (solve_ivp_restarting appends the
             # end time itself and rejects a repeat)
             states = [None]
@@ -204,12 +201,10 @@ def ours_only(args):
     res = fitting.fit(recs, base, settings,
                       callback=lambda *a: cpu.append(time.process_time() - c0) if not cpu else None)
     t_total, cpu_total = time.perf_counter() - t0, time.process_time() - c0
-    from epvajax.fitting._fit import _FULL
-
     one = []
     for _ in range(2):
         t1 = time.perf_counter()
-        jax.block_until_ready(_FULL(res._model, res._u))
+        jax.block_until_ready(res.evaluate())
         one.append(time.perf_counter() - t1)
     doc = dict(
         wall_s=t_total, cpu_s=cpu_total, first_evaluation_s=res.compile_time_s,

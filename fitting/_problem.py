@@ -4,8 +4,8 @@ Every cycle of every recording is its own experiment: it runs one solenoid perio
 level-one model from its own initial state, at its own drive (the supply pressure of that
 cycle where the recording has a supply channel, else the stated one), and its samples are
 compared with the measured lift. Cycles of the same sample period form a *group* (of
-any periods), simulated as the lanes of one batched solve (``epvajax._rk``, as
-``epvajax.simulate_batch`` runs it; ``group_lift_raw``).
+any periods), simulated as the lanes of one batched solve (:func:`epvajax.level_one.solve_batch`, as
+:func:`epvajax.level_one.simulate_batch` runs it; ``group_lift_raw``).
 
 Initial state of a cycle (``warmup``): ``"recording"`` (default) starts cycle ``k`` of a
 recording (its index in the recording, from 0) from the state the nominal drive reaches
@@ -54,7 +54,7 @@ NUISANCE_KINDS = ("offset", "supply")
 #: solenoid's delay relative to the first). The ``shift`` columns of the Jacobian are
 #: forward-mode; the ``lag`` columns central differences (``LAG_FD_STEP``) by default,
 #: forward-mode through the batched solver's switching-time derivatives on request
-#: (``_Model(lag_fd=False)``; measured slower and, at the fit's tolerances, less accurate:
+#: (``FitModel(lag_fd=False)``; measured slower and, at the fit's tolerances, less accurate:
 #: docs/FITTING.md).
 CYCLE_NUISANCE_KINDS = ("shift", "lag")
 #: Bijectors of the per-cycle nuisances (optimiser space -> s): ``shift`` bounded to
@@ -73,18 +73,12 @@ LAG_FD_STEP = 0.04
 NUISANCE_SCALE = {"offset": MM, "supply": PSI}
 WARMUPS = ("recording", "cycle", "rest")
 #: Most warm-up periods from rest before a fitted cycle: after 3 the state is periodic to
-#: within the ODE solve's noise. Measured at the 24 ms bench point (true bench
-#: parameters, rtol 1e-6): the outlet-valve control-volume air mass ``m_l`` is off its
-#: periodic value by 8.1e-8, 3.4e-9, 1.5e-10 kg after 1, 2, 3 periods (a factor ~24 per
-#: period; the same at 100 ms), the lift of the next cycle by at most 3.8, 0.24, 0.09 um
-#: (0.72, 0.18, ~0.5 um at 100 ms, the last at the solve's noise). Starting every cycle
-#: after one period, as the fit did, put 1-4 um of systematic error into every cycle but
-#: a recording's first: on the shipped data three of the four truths fell outside their
-#: 95 % intervals (jointly p = 0.03; p = 0.34 with this warm-up), and noise-free data were
-#: fitted with cd_out 1e-3 high (1.4e-4 with it; docs/FITTING.md). A chained warm-up
-#: with every preceding cycle's own ripple and jitter (as the data were made) changes the
-#: residual at the truth by no more than the solve's noise (0.05-0.26 um rms per cycle
-#: against 0.05-0.26 um for 2-3 nominal periods), so the nominal drive is used.
+#: within the ODE solve's noise (the outlet-valve control-volume air mass ``m_l`` comes
+#: closer to its periodic value by a factor ~24 per period; the next cycle's lift is then
+#: within 0.1 um). One period alone leaves 1-4 um of systematic error in every cycle but a
+#: recording's first, enough to bias a fit (docs/FITTING.md, "Initial state"). The
+#: nominal drive is used: replaying each preceding cycle's own ripple and jitter changes
+#: the residual at the truth by no more than the solve's noise.
 WARMUP_PERIODS = 3
 
 
@@ -163,7 +157,8 @@ def build_groups(selections: list[Selection], lead_periods: int = 1) -> tuple[Gr
             mask = np.zeros(n, dtype=bool)
             meas[: seg.size] = seg
             mask[: seg.size] = True
-            supply = float(np.mean(rec.supply[s])) if rec.supply is not None else float(nominal.supply)
+            supply = (float(np.mean(rec.supply[s])) if rec.supply is not None
+                      else float(nominal.supply))
             oil = float(np.mean(rec.oil[s])) if rec.oil is not None else float(nominal.oil)
             drive = (supply, oil, float(nominal.period), float(nominal.on_time), float(nominal.lag))
             warm = tuple(float(getattr(nominal, f)) for f in Drive.__dataclass_fields__)
@@ -205,8 +200,8 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
     """Model lift of every cycle of a group, (C, n), m, with the nuisance corrections.
 
     ``shift`` (C,) s delays each cycle's response (linear interpolation on the sample
-    grid, as ``epvajax._synth`` does); ``dlag`` (C,) s is added to solenoid 2's lag
-    (as ``epvajax._synth`` realises the second solenoid's jitter).
+    grid, as :func:`epvajax.bench.synthesize` does); ``dlag`` (C,) s is added to solenoid 2's
+    lag (as :func:`epvajax.bench.synthesize` realises the second solenoid's jitter).
     """
     n, dt = group.n, group.dt
     c = group.meas.shape[0]
@@ -253,13 +248,13 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
     of the lag correction ``dlag`` (K, C) s at once: ``(lift (K, C, n) m, result (K, C))``
     (``result`` nonzero where a lane's solve, its warm-up included, ran out of steps).
 
-    One batched solve (``epvajax._rk``, lift saved only) whose lanes are the K x C cycle
-    variants, run over ``n_warm + 1`` periods in one ``lax.scan``: lane ``c`` starts from
-    rest at period ``n_warm - warm_periods[c]``, runs its warm-up periods at the warm-up
-    drive (the recording's nominal drive, or with ``warmup="cycle"`` the cycle's own
-    without the lag correction), then its own period. The compiled program thus holds a
-    single copy of the solve (and of its forward-mode derivative), where a separate
-    warm-up solve was a second one: measured, it halves the XLA compilation of the fit's
+    One batched solve (:func:`epvajax.level_one.solve_batch`, lift saved only) whose lanes
+    are the K x C cycle variants, run over ``n_warm + 1`` periods in one ``lax.scan``: lane
+    ``c`` starts from rest at period ``n_warm - warm_periods[c]``, runs its warm-up periods
+    at the warm-up drive (the recording's nominal drive, or with ``warmup="cycle"`` the
+    cycle's own without the lag correction), then its own period. The compiled program
+    thus holds a single copy of the solve (and of its forward-mode derivative); a separate
+    warm-up solve would be a second one and double the XLA compilation of the fit's
     programs (docs/FITTING.md, compile time). Lanes that have not started yet run from
     rest and are discarded (the solve's cost per step depends little on the lane count).
     """

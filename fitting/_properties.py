@@ -17,7 +17,7 @@ from epvajax import PARAM_NAMES, EpvaError, Params, replace_params
 
 from ._bijectors import Bijector, Interval, Log
 
-#: The parameters ``epvajax fit`` frees when ``--free`` is not given (issue 3 §3).
+#: The parameters ``epvajax fit`` frees when ``--free`` is not given.
 DEFAULT_FREE = ("c_f", "cd_in", "cd_out", "alpha_p")
 
 

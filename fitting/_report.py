@@ -3,22 +3,32 @@ the convergence history."""
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from epvajax.units import MM, MS
 
 
-def report_figure(result, path, max_cycles_shown: int = 3) -> None:
-    """Draw the report to ``path`` (PNG/PDF/SVG by extension), written atomically."""
-    import matplotlib
+def report_figure(result, fig=None, max_cycles_shown: int = 3):
+    """The report of a fit: per recording its measured and fitted lift (the first
+    ``max_cycles_shown`` cycles) and the residuals, then the convergence history (loss
+    ``0.5 sum r^2``, mm^2, per iteration) and a text summary of the estimates.
 
-    matplotlib.use("Agg")
+    **Arguments:** `result` a :class:`FitResult`; `fig` a matplotlib Figure to draw into
+    (cleared first; default a new one, 11 x 2.6 (recordings + 1) inches);
+    `max_cycles_shown` cycles drawn per recording.
+
+    **Returns:** the Figure (the caller saves it, e.g. with :func:`epvajax.save_figure`).
+    """
     import matplotlib.pyplot as plt
 
     sels = result.selections
     n_rec = len(sels)
-    fig, axes = plt.subplots(n_rec + 1, 2, figsize=(11, 2.6 * (n_rec + 1)), squeeze=False)
+    size = (11, 2.6 * (n_rec + 1))
+    if fig is None:
+        fig = plt.figure(figsize=size)
+    else:
+        fig.clear()
+    axes = fig.subplots(n_rec + 1, 2, squeeze=False)
     per_rec = {k: [] for k in range(n_rec)}
     for model_lift, meas, mask, rec, dt in result.predicted():
         for c in range(model_lift.shape[0]):
@@ -56,12 +66,12 @@ def report_figure(result, path, max_cycles_shown: int = 3) -> None:
     lines = [f"{'converged' if result.converged else 'NOT converged'} ({result.reason}), "
              f"{result.iterations} iterations"]
     for n, e in result.parameters.items():
-        lines.append(f"{n} = {e.value:.5g} +- {e.stderr:.2g}  (95%: {e.ci95[0]:.5g} .. {e.ci95[1]:.5g})")
-    lines.append(f"RMSE {result.rmse_mm * 1e3:.2f} um over {result.residual_stats['n_samples']} samples")
+        lines.append(f"{n} = {e.value:.5g} +- {e.stderr:.2g}  "
+                     f"(95%: {e.ci95[0]:.5g} .. {e.ci95[1]:.5g})")
+    lines.append(f"RMSE {result.rmse_mm * 1e3:.2f} um over "
+                 f"{result.residual_stats['n_samples']} samples")
     for w in result.warnings[:3]:
         lines.append("warning: " + (w if len(w) < 90 else w[:87] + "..."))
     axt.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=7.5)
     fig.tight_layout()
-    from epvajax import save_figure
-
-    save_figure(fig, path)
+    return fig

@@ -37,7 +37,7 @@ def _clean(x):
 
 @dataclasses.dataclass(eq=False)
 class FitResult:
-    """What :func:`fitting.fit` returns.
+    """What :func:`epvajax.fitting.fit` returns.
 
     ``parameters`` (physical, SI) and ``nuisance`` (per recording: ``offset`` m, ``supply``
     Pa) map names to :class:`ParamEstimate`; ``correlation`` is over ``names`` (physical
@@ -66,7 +66,7 @@ class FitResult:
     params: Any
     _model: Any = None
     _u: Any = None
-    _raw_fn: Any = None
+    _evaluate: Any = None  # (model, u) -> (r, J, residual blocks, solver results)
 
     @property
     def rmse_mm(self) -> float:
@@ -116,11 +116,18 @@ class FitResult:
         """Write :meth:`to_json` atomically."""
         atomic_write_text(str(path), json.dumps(self.to_json(), indent=2) + "\n")
 
+    def evaluate(self):
+        """One more evaluation of the fit's program at the fitted point: ``(residuals (N,)
+        mm, Jacobian (N, P) in optimiser units, per-group residual blocks (C, n) mm,
+        per-group solver results)``."""
+        return self._evaluate(self._model, self._u)
+
     def predicted(self):
         """Per group: (model lift (C, n) m, measured (C, n) m, mask, recording index, dt)."""
-        lifts, _ = self._raw_fn(self._model, self._u)
+        lifts = self.evaluate()[2]
         out = []
         for g, r in zip(self._model.groups, lifts):
             model_lift = np.asarray(r) * MM + np.asarray(g.meas)
-            out.append((model_lift, np.asarray(g.meas), np.asarray(g.mask), np.asarray(g.rec), g.dt))
+            out.append((model_lift, np.asarray(g.meas), np.asarray(g.mask), np.asarray(g.rec),
+                        g.dt))
         return out

@@ -1,4 +1,5 @@
-"""Fitting: building blocks, Jacobian vs finite differences, noise-free recovery, CLI."""
+"""Fitting: building blocks, noise-free recovery, CLI (the Jacobian against central differences
+at rtol 1e-11 is in benchmarks/fit_checks.py)."""
 
 import json
 import subprocess
@@ -11,14 +12,19 @@ import numpy as np
 import pytest
 
 import epvajax
-from epvajax import fitting
-from epvajax import EpvaError, OperatingPoint
-from epvajax.bench._csv import read_bench_csv
-from epvajax.bench._synth import synthesize
-from epvajax.fitting._fit import FitSettings, _Model
+from epvajax import EpvaError, OperatingPoint, fitting
+from epvajax.bench import read_bench_csv, synthesize
+from epvajax.fitting import (
+    FitModel,
+    FitSettings,
+    build_groups,
+    default_properties,
+    from_unconstrained,
+    select_cycles,
+    to_unconstrained,
+)
+from epvajax.fitting._problem import huber
 from epvajax.lsq import lm_init, lm_propose, lm_update
-from epvajax.fitting._problem import build_groups, huber, select_cycles
-from epvajax.fitting._properties import default_properties, from_unconstrained, to_unconstrained
 
 OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
 TRUE = epvajax.default_params("bench")
@@ -91,71 +97,6 @@ def test_lm_matches_closed_form_on_exponential_decay():
     np.testing.assert_allclose(np.asarray(st.u), ref.x, rtol=1e-8)
 
 
-#: ODE tolerance of the Jacobian check. Forward mode differentiates the solve with the
-#: step sizes the controller chose for the *state* (the sensitivities are not
-#: error-controlled), so at rtol 1e-9 the c_f column of this point is off central
-#: differences by 87 % in one cycle with diffrax's Tsit5 and by 67 % with the batched
-#: segment solver (whose AD lag column of the second cycle is off by 82 %); at 1e-11 the
-#: columns agree (docs/FITTING.md, "Known limits"). The check is of the Jacobian's
-#: assembly (nuisances, scattering, custom JVP, the lag route), so it runs where the
-#: sensitivities are resolved.
-JAC_RTOL = 1e-11
-
-
-@pytest.mark.slow
-def test_jacobian_matches_central_differences():
-    """The structured Jacobian with every nuisance nonzero (offset, supply, per-cycle shift
-    and lag) against central differences with a 1e-3 step at rtol 1e-11: global columns and
-    per-cycle shift columns by forward mode, lag columns by forward mode (``lag_fd=False``)
-    and by the default 10 us central difference; per-cycle columns zero outside their
-    cycle; the custom JVP of ``residuals_ad`` equal to J @ t."""
-    rec2, _ = synthesize(TRUE, OP, 2)
-    groups = build_groups([select_cycles(rec2, None, "r")])
-    props = default_properties(("c_f", "cd_in"))
-    kw = dict(base=TRUE, props=props, groups=groups, n_rec=1, n_phys=2,
-              nuis_index=(("offset", 0), ("supply", 0)), cycle_kinds=("shift", "lag"),
-              n_cycles=2, warmup="recording", loss="l2", robust_scale_mm=0.05, rtol=JAC_RTOL,
-              max_steps=32768)
-    m_fd, m_ad = _Model(**kw), _Model(**kw, lag_fd=False)
-    u = jnp.concatenate([to_unconstrained(TRUE, props),
-                         jnp.array([0.01, 0.2, 0.03, -0.02, 0.1, -0.15])])
-    jac_fn = eqx.filter_jit(lambda mm, v: mm.jacobian(v))
-    jac, jac_ad = np.asarray(jac_fn(m_fd, u)), np.asarray(jac_fn(m_ad, u))
-    res_j = eqx.filter_jit(lambda mm, v: mm.residuals(v))
-
-    assert jac.shape == (2 * 600, 8)
-    for col, other in ((4, slice(600, None)), (5, slice(0, 600)),
-                       (6, slice(600, None)), (7, slice(0, 600))):
-        assert np.all(jac[other, col] == 0.0) and np.all(jac_ad[other, col] == 0.0)
-    np.testing.assert_array_equal(jac[:, :6], jac_ad[:, :6])
-    for i in range(8):
-        h = 1e-3
-        e = jnp.zeros(8).at[i].set(h)
-        fd = (np.asarray(res_j(m_fd, u + e)) - np.asarray(res_j(m_fd, u - e))) / (2 * h)
-        assert np.linalg.norm(fd) > 0
-        err = np.linalg.norm(jac[:, i] - fd) / np.linalg.norm(fd)
-        # the default lag columns are themselves a 10 us central difference (truncation
-        # against this 0.25 us one measured at 1.3 %)
-        assert err < (2e-2 if i >= 6 else 5e-3), (i, err)
-        if i >= 6:
-            err_ad = np.linalg.norm(jac_ad[:, i] - fd) / np.linalg.norm(fd)
-            assert err_ad < 5e-3, (i, err_ad)
-    t = jnp.linspace(-1.0, 1.0, 8)
-    jvp = eqx.filter_jit(lambda mm, v, dv: jax.jvp(mm.residuals_ad, (v,), (dv,))[1])(m_fd, u, t)
-    np.testing.assert_allclose(np.asarray(jvp), jac @ np.asarray(t), rtol=1e-9, atol=1e-9)
-    # the LM driver's one program (residuals, Jacobian with the lag variants as lanes of
-    # the same solve, the solve's tangents only along the parameters that reach it) gives
-    # the same residuals and Jacobian; batches of other widths round differently, which
-    # the adaptive steps carry to about the solve's tolerance
-    full = eqx.filter_jit(lambda mm, v: mm.evaluate_jacobian(v))
-    for mm, want in ((m_fd, jac), (m_ad, jac_ad)):
-        r_f, jac_f, blocks, results = full(mm, u)
-        np.testing.assert_allclose(np.asarray(r_f), np.asarray(res_j(mm, u)), atol=1e-7)
-        np.testing.assert_allclose(np.asarray(jac_f), want, atol=1e-6 * np.max(np.abs(want)))
-        assert [np.asarray(b).shape for b in blocks] == [(2, 600)]
-        assert [np.asarray(x).tolist() for x in results] == [[0, 0]]
-
-
 @pytest.mark.slow
 def test_noise_free_recovery_within_half_percent(clean_rec):
     start = _off(TRUE, c_f=1.10, cd_in=0.93)
@@ -173,10 +114,8 @@ def test_noise_free_recovery_within_half_percent(clean_rec):
 def test_warm_up_periods_per_cycle(clean_rec):
     """Cycle k of a recording is warmed up over min(k + lead_periods, WARMUP_PERIODS)
     periods from rest; a lead that is not a whole number >= 0 is one EpvaError."""
-    from epvajax.fitting._problem import WARMUP_PERIODS
-
     sel = select_cycles(clean_rec, None, "r")
-    for lead, want in ((0, 0), (1, 1), (2, 2), (10, WARMUP_PERIODS)):
+    for lead, want in ((0, 0), (1, 1), (2, 2), (10, fitting.WARMUP_PERIODS)):
         (g,) = build_groups([sel], lead)
         assert np.asarray(g.warm_periods).tolist() == [want] and g.n_warm == want
     for bad in (-1, 1.5, True):
@@ -193,9 +132,8 @@ def test_recordings_of_different_periods_share_one_solve():
     those of the recording fitted alone to 0.5 um, with a nonzero shift so that the held
     end of the shorter cycle is exercised. The lanes are independent solves but not
     bit-identical: batches of other widths round differently and the adaptive steps carry
-    that to the solve's tolerance (measured 0.09 um here before commit 6036d2e; with the
-    warm-up and the cycle's period in one scan, 0.51 um at 3 samples of the 100 ms cycle,
-    t = 11.6 ms, <0.5 um elsewhere; the model's own error at rtol 1e-6 is 0.1-0.5 um). A
+    that to the solve's tolerance (0.51 um at 3 samples of the 100 ms cycle, t = 11.6 ms,
+    <0.5 um elsewhere; the model's own error at rtol 1e-6 is 0.1-0.5 um). A
     mishandled end of the shorter cycle would be off by the lift's slope times the shift
     (mm), far above the 1 um allowed."""
     op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
@@ -207,7 +145,7 @@ def test_recordings_of_different_periods_share_one_solve():
     def residuals(selections):
         groups = build_groups(selections)
         k = len(selections)
-        m = _Model(base=TRUE, props=props, groups=groups, n_rec=k, n_phys=1,
+        m = FitModel(base=TRUE, props=props, groups=groups, n_rec=k, n_phys=1,
                    nuis_index=tuple(("offset", r) for r in range(k)), cycle_kinds=("shift",),
                    n_cycles=k, warmup="recording", loss="l2", robust_scale_mm=0.05)
         u = jnp.concatenate([to_unconstrained(TRUE, props), jnp.full(k, 0.01),
@@ -297,17 +235,15 @@ def test_cli_fit_missing_and_directory(tmp_path):
 def test_gauss_newton_step_and_distance_on_a_linear_problem():
     """On a linear least-squares problem r(u) = A u - b the undamped Gauss-Newton step lands
     on the exact minimiser, and the Mahalanobis distance is sqrt(g^T (A^T A)^-1 g / s^2)."""
-    from epvajax.fitting._fit import gauss_newton_distance, gauss_newton_step
-
     rng = np.random.default_rng(3)
     a = rng.normal(size=(40, 3))
     b = rng.normal(size=40)
     u0 = np.array([0.5, -1.0, 2.0])
     r0 = a @ u0 - b
     u_star = np.linalg.lstsq(a, b, rcond=None)[0]
-    step = np.asarray(gauss_newton_step(a, r0))
+    step = np.asarray(fitting.gauss_newton_step(a, r0))
     np.testing.assert_allclose(u0 + step, u_star, rtol=1e-10, atol=1e-12)
-    d, se = gauss_newton_distance(a, r0, n_obs=40)
+    d, se = fitting.gauss_newton_distance(a, r0, n_obs=40)
     s2 = float(r0 @ r0) / 37
     cov = s2 * np.linalg.inv(a.T @ a)
     d_expect = np.sqrt((u_star - u0) @ np.linalg.inv(cov) @ (u_star - u0))

@@ -1,6 +1,7 @@
-"""Fitting on synthetic data with known truth: interval coverage over noise seeds, all bench
-imperfections with the nuisances fitted, a joint fit over operating points, and the optax
-and optimistix methods end to end. All ODE-heavy, so all ``slow``."""
+"""Fitting on synthetic data with known truth: all bench imperfections with the nuisances
+fitted, a joint fit over operating points, and the optax and optimistix methods end to end.
+All ODE-heavy, so all ``slow`` (the interval coverage over 30 noise seeds is in
+benchmarks/fit_checks.py)."""
 
 import dataclasses
 
@@ -10,7 +11,7 @@ import pytest
 import epvajax
 from epvajax import fitting
 from epvajax import OperatingPoint
-from epvajax.bench._synth import synthesize
+from epvajax.bench import synthesize
 from epvajax.units import MM, MS, PSI
 from epvajax.fitting import FitSettings
 
@@ -32,33 +33,6 @@ def _z(res, names):
 def clean_rec():
     rec, _ = synthesize(TRUE, OP, 1)
     return rec
-
-
-@pytest.mark.slow
-def test_95_intervals_cover_the_truth_about_95_percent(clean_rec):
-    """Sensor noise only (15 um), 30 seeds x 3 parameters: the Gauss-Newton 95 % intervals
-    hold the truth about 95 % of the time, and the standardised errors have unit spread.
-
-    With 90 intervals at a true coverage of 95 %, 81..90 hold it with probability 0.996;
-    intervals half as wide as they should be cover ~68 %, twice as wide ~99.99 %, which the
-    spread check (0.75..1.3; its sampling s.d. is ~0.08) catches."""
-    names = ("c_f", "cd_in", "alpha_p")
-    settings = FitSettings(free=names, nuisance=(), cycle_nuisance=(), max_cycles=1)
-    start = epvajax.replace_params(TRUE, **{n: float(getattr(TRUE, n)) * 1.02 for n in names})
-    z = []
-    for seed in range(30):
-        rng = np.random.default_rng(seed)
-        rec = dataclasses.replace(
-            clean_rec, lift=clean_rec.lift + 0.015 * MM * rng.standard_normal(clean_rec.lift.shape)
-        )
-        res = fitting.fit([rec], start, settings)
-        assert res.converged, (seed, res.reason)
-        z.extend(_z(res, names).values())
-    z = np.asarray(z)
-    covered = np.mean(np.abs(z) <= epvajax.fitting._fit.Z95)
-    assert 81 / 90 <= covered <= 1.0, covered
-    assert 0.75 < np.std(z) < 1.3, np.std(z)
-    assert abs(np.mean(z)) < 0.4, np.mean(z)  # no bias beyond sampling (s.e. of mean ~0.1)
 
 
 @pytest.fixture(scope="module")
@@ -90,13 +64,11 @@ def test_all_imperfections_shifts_follow_the_jitter(all_imperfections_fit):
     """The fitted shifts equal the synthetic solenoid-1 jitter (same generator, same draws)
     within 3 of their own standard errors.
 
-    Was a strict xfail (shifts 5.3-6.8 us late, 2.4-3.1 standard errors of 1.9-2.3 us)
-    while every cycle but a recording's first started from a single warm-up period; with
-    the warm-up to the periodic state (``fitting._problem.WARMUP_PERIODS``) they are
-    6.3-7.4 us late at 1.7-2.0 of their standard errors (3.7 us). They still lie on one
-    side: the shifts are strongly correlated with the physical parameters (cd_in here
-    +1.6 standard errors), so one noise draw moves them together; without noise they are
-    recovered to 0.03 us (the test below)."""
+    With the warm-up to the periodic state (``fitting.WARMUP_PERIODS``) they are 6.3-7.4 us
+    late at 1.7-2.0 of their standard errors (3.7 us). They lie on one side: the shifts are
+    strongly correlated with the physical parameters (cd_in here +1.6 standard errors), so
+    one noise draw moves them together; without noise they are recovered to 0.3 us (the
+    test below)."""
     res = all_imperfections_fit
     rng = np.random.default_rng(11)
     rng.standard_normal(3)  # ripple
@@ -114,13 +86,9 @@ def test_all_imperfections_noise_free_recovers_the_truth():
     generator's to the generator's own accuracy. The data are made by ``simulate_cycle``
     at rtol 1e-6, and that solve's error limits the recovery: fitted at rtol 1e-9 (an
     accurate model) cd_in comes out 5.0e-4 low and the shifts 0.19-0.25 us early; the fit
-    at its default tolerance gives 4.6e-4 and 0.16-0.21 us (measured after commit 6036d2e).
-    Before it the fit measured 1.4e-4 and 0.03 us, because its batched solve then repeated
-    the generator's rounding (the same step sequence, so the two solves' errors cancelled):
-    that code with only XLA's code generation changed (fusion emitters off) gave 6.4e-4 and
-    0.19-0.24 us. With every cycle started after a single warm-up period (the fit before
-    WARMUP_PERIODS) cd_out came out 1.0e-3 high, alpha_p 6e-4 and a shift 0.31 us off (on
-    top of the generator's error, measured with the old rounding)."""
+    at its default tolerance gives 4.6e-4 and 0.16-0.21 us. With every cycle started after
+    a single warm-up period instead of ``WARMUP_PERIODS`` cd_out comes out 1.0e-3 high,
+    alpha_p 6e-4 and a shift 0.31 us off."""
     rec, _ = synthesize(TRUE, OP, 3, offset=0.040 * MM, ripple=0.3 * PSI, jitter=0.05 * MS,
                         seed=11)
     res = fitting.fit([rec], START, FitSettings(max_cycles=3))
@@ -141,11 +109,11 @@ def test_joint_fit_over_operating_points():
     recording's residual at the noise level, and the joint intervals narrower than those
     of the 24 ms point alone.
 
-    The frozen parameters are at their true values (``alpha_p`` is not fitted here): an
-    earlier version started from ``START``, whose ``alpha_p`` is 3 % off the truth, and
-    the fit made up for the mis-specified frozen parameter with c_f 11.6 standard errors
-    low (loss 0.72 mm^2 at the truth against 0.35 at that optimum: the data did not come
-    from the model being fitted)."""
+    The frozen parameters are at their true values (``alpha_p`` is not fitted here): from
+    ``START``, whose ``alpha_p`` is 3 % off the truth, the fit makes up for the
+    mis-specified frozen parameter with c_f 11.6 standard errors low (loss 0.72 mm^2 at
+    the truth against 0.35 at that optimum: the data do not come from the model being
+    fitted)."""
     op2 = OperatingPoint(80.0, 100.0, 0.25, 5.0, oil_psi=90.0)
     r1, _ = synthesize(TRUE, OP, 1, noise=0.015 * MM, seed=21)
     r2, _ = synthesize(TRUE, op2, 1, noise=0.015 * MM, seed=22)

@@ -1,14 +1,12 @@
 """Shared set-up of the residual-at-truth diagnostics: noise-free synthetic 24 ms bench cycles
 with offset, supply ripple and solenoid jitter, from parameters 3-10 % off the bench preset."""
 
-import jax
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-import epvajax  # noqa: E402
-from epvajax import OperatingPoint  # noqa: E402
-from epvajax.bench._synth import synthesize  # noqa: E402
-from epvajax.units import MM, MS, PSI  # noqa: E402
+import epvajax  # enables float64
+from epvajax import OperatingPoint
+from epvajax.bench import synthesize
+from epvajax.units import MM, MS, PSI
 
 OP = OperatingPoint(80.0, 24.0, 0.25, 5.0, oil_psi=90.0)  # the 5000 rpm bench point
 B = epvajax.default_params("bench")

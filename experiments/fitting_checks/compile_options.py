@@ -1,19 +1,18 @@
-# ruff: noqa: E402, E501  (diagnostic script)
+# ruff: noqa: E501  (diagnostic script)
 """XLA compile CPU time and run time of the fit's programs under XLA compiler options:
-``python compile_options.py [full|eval|cols] [variant ...]`` (``full``: the LM driver's one
+``python -m experiments.fitting_checks.compile_options [full|eval|cols] [variant ...]`` (``full``: the LM driver's one
 program; ``eval``: residuals; ``cols``: the forward-mode columns alone), the variants of
 VARIANTS, each compiled from the same lowering (``default``: XLA's default, which the fit
 uses; ``no_fusion_emitters`` halves the compile but changes the results, docs/FITTING.md)."""
 
-import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import equinox as eqx
 import jax
 import numpy as np
-from _default_model import default_model
+
+from ._default_model import default_model
 
 VARIANTS = {
     "default": {},

@@ -1,28 +1,26 @@
-# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
+# ruff: noqa: E501  (diagnostic script)
 """Compile time of each program of the default fit (lower + compile), process and wall time:
-the LM driver's one program with the solve (``_FULL_JIT``: residuals, Jacobian, blocks)
-and the residual program (``_EVAL_JIT``: trial points after a rejected step, optimistix
-and optax). ``CACHE=dir`` to use a persistent cache; ``BENCH=1`` for the benchmark's
-problem (the 5000 rpm recording, 3 cycles)."""
+the LM driver's one program with the solve (``FitModel.evaluate_jacobian``: residuals,
+Jacobian, blocks) and the residual program (``FitModel.evaluate``: trial points after a
+rejected step, optimistix and optax), each jitted here as the fit jits them. ``CACHE=dir`` to use a persistent cache; ``BENCH=1`` for
+the benchmark's problem (the 5000 rpm recording, 3 cycles)."""
 
 import os
-import sys
 import time
 
+import equinox as eqx
 import jax
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _default_model import default_model  # enables x64
+from ._default_model import DEFAULT_DATA, default_model
 
 if os.environ.get("CACHE"):
     jax.config.update("jax_compilation_cache_dir", os.environ["CACHE"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-import epvajax.fitting._fit as F
-from epvajax.cli._fit import DEFAULT_DATA
 
+PROGRAMS = (("full", eqx.filter_jit(lambda m, u: m.evaluate_jacobian(u))),
+            ("eval", eqx.filter_jit(lambda m, u: m.evaluate(u))))
 m, u = default_model(DEFAULT_DATA[1:], 3) if os.environ.get("BENCH") else default_model()
-print(f"load average {os.getloadavg()[0]:.1f}")
-for name, fn in (("full", F._FULL_JIT), ("eval", F._EVAL_JIT)):
+for name, fn in PROGRAMS:
     c0, w0 = time.process_time(), time.perf_counter()
     low = fn.lower(m, u)
     c1, w1 = time.process_time(), time.perf_counter()

@@ -1,27 +1,19 @@
-# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
-"""Is the shipped file = the current model's noise-free synth + white noise? (5000 rpm)"""
+"""Is the shipped file = the current model's noise-free synth + white noise? (argv[1]: the
+index of the bench point in ``experiments/make_bench_data.py``, default 1: 5000 rpm)"""
 
 import os
 import sys
 
-import jax
 import numpy as np
 
-jax.config.update("jax_enable_x64", True)
-sys.path.insert(
-    0,
-    __import__("os").path.join(
-        __import__("os").path.dirname(__import__("os").path.abspath(__file__)), ".."
-    ),
-)
-from make_bench_data import BENCH_CYCLES, BENCH_POINTS, IMPERFECTIONS, true_params
+from epvajax.bench import read_bench_csv, synthesize
+from experiments.make_bench_data import BENCH_CYCLES, BENCH_POINTS, IMPERFECTIONS, true_params
 
-from epvajax.bench._csv import read_bench_csv
-from epvajax.bench._synth import synthesize
+from ._default_model import DATA_DIR
 
 k = int(sys.argv[1]) if len(sys.argv) > 1 else 1
 name, op = list(BENCH_POINTS.items())[k]
-rec, meta = read_bench_csv(os.path.join("/work/main/data", name))
+rec, meta = read_bench_csv(os.path.join(DATA_DIR, name))
 imp = dict(IMPERFECTIONS)
 imp.pop("noise")
 imp.pop("resolution")

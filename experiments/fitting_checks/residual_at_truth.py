@@ -1,21 +1,26 @@
-# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
 """Residual at the exact truth (noise-free synth data), fit model as built by fit()."""
 
 import jax.numpy as jnp
 import numpy as np
-from _truth import TRUE, report, synthetic
 
 from epvajax import fitting
-from epvajax.fitting._fit import _Model
-from epvajax.fitting._problem import CYCLE_NUISANCE_BIJECTOR, build_groups, select_cycles
-from epvajax.fitting._properties import default_properties, to_unconstrained
+from epvajax.fitting import (
+    CYCLE_NUISANCE_BIJECTOR,
+    FitModel,
+    build_groups,
+    default_properties,
+    select_cycles,
+    to_unconstrained,
+)
+
+from ._truth import TRUE, report, synthetic
 
 NC = 6
 rec, rip, j1, j2 = synthetic(NC)
 props = default_properties(fitting.DEFAULT_FREE)
 for warmup, lead in (("recording", 1), ("recording", 3), ("cycle", 1)):
     groups = build_groups([select_cycles(rec, None, "x")], lead)
-    m = _Model(
+    m = FitModel(
         base=TRUE,
         props=props,
         groups=groups,

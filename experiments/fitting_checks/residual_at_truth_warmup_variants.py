@@ -1,4 +1,3 @@
-# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
 """Residual at the exact truth on noise-free synthetic data, under model variants."""
 
 import sys
@@ -6,13 +5,13 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _truth import MM, OP, TRUE, report, synthetic
 
 from epvajax import Drive
-from epvajax.level_one._model import STATE_SCALE, rest_state
-from epvajax.level_one._simulate import simulate_batch, simulate_cycle
-from epvajax.units import BENCH_DT, PSI
-from epvajax.fitting._problem import build_groups, select_cycles
+from epvajax.fitting import build_groups, select_cycles
+from epvajax.level_one import STATE_SCALE, rest_state, simulate_batch, simulate_cycle
+from epvajax.units import BENCH_DT, MM, PSI
+
+from ._truth import OP, TRUE, report, synthetic
 
 NC = int(sys.argv[1]) if len(sys.argv) > 1 else 3
 rec, rip_unit, j1, j2 = synthetic(NC)

@@ -1,20 +1,16 @@
-# ruff: noqa: E402, E501  (diagnostic script: x64 is enabled before the imports)
+# ruff: noqa: E501  (diagnostic script)
 """Refit the default problem at rtol 1e-9 from a result JSON (argv[1], e.g. r.json of `epvajax fit --out r.json`)."""
 
 import json
-import os
 import sys
 import time
 
-import jax
-
-jax.config.update("jax_enable_x64", True)
 import epvajax
 from epvajax import fitting
-from epvajax.bench._csv import read_bench_csv
-from epvajax.cli._fit import DEFAULT_DATA, data_dir
 
-recs = [read_bench_csv(os.path.join(data_dir(), f))[0] for f in DEFAULT_DATA]
+from ._default_model import read_shipped
+
+recs = read_shipped()
 d = json.load(open(sys.argv[1]))
 start = epvajax.replace_params(
     epvajax.default_params("bench"), **{k: v["value"] for k, v in d["parameters"].items()}
