@@ -9,10 +9,10 @@ Run: ``.venv/bin/python experiments/ch2_operating_matrix.py [--out docs/ch2_matr
 
 import argparse
 
+import matplotlib
+
 import epvajax as e
-from epvajax.level_one._plots import plot_matrix
-from epvajax.level_one._thesis import CH2_REPORTED
-from epvajax.cli._matrix import matrix_rows, print_table
+from epvajax.level_one import CH2_REPORTED, format_matrix_table, matrix_table, plot_matrix
 
 
 def main():
@@ -20,9 +20,13 @@ def main():
     ap.add_argument("--out", default="docs/ch2_matrix.png")
     ap.add_argument("--preset", default="chapter2")
     args = ap.parse_args()
-    ops, trace, rows = matrix_rows(e.default_params(args.preset))
-    print_table(rows)
-    plot_matrix(ops, trace, args.out, {k: v[0] for k, v in CH2_REPORTED.items()})
+    matplotlib.use("Agg")
+    ops = e.thesis_matrix()
+    trace = e.check_trace(e.simulate_matrix(e.default_params(args.preset), ops),
+                          label="the thesis matrix")
+    print(format_matrix_table(matrix_table(ops, trace)))
+    fig = plot_matrix(ops, trace, thesis={k: v[0] for k, v in CH2_REPORTED.items()})
+    e.save_figure(fig, args.out)
     print(f"figure: {args.out}")
 
 

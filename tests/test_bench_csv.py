@@ -1,4 +1,4 @@
-"""The bench CSV format: round trip, cycle splitting, and every bad input of issue 3 §4."""
+"""The bench CSV format: round trip, cycle splitting, and every kind of bad input."""
 
 import gzip
 import hashlib
@@ -9,8 +9,13 @@ import numpy as np
 import pytest
 
 from epvajax import EpvaError, OperatingPoint, default_params, get_param
-from epvajax.bench._csv import Recording, read_bench_csv, split_cycles, write_bench_csv
-from epvajax.bench._paramfile import load_params_file
+from epvajax.bench import (
+    Recording,
+    load_params_file,
+    read_bench_csv,
+    split_cycles,
+    write_bench_csv,
+)
 from epvajax.units import P_ATM, PSI
 
 DT = 40e-6
@@ -128,7 +133,7 @@ def test_sidecar_metadata(tmp_path):
         read_bench_csv(p)
 
 
-# ---------------------------------------------------------------- bad input (issue 3 §4)
+# ---------------------------------------------------------------- bad input
 
 
 def _good_text(tmp_path):

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from epvajax.bench._csv import read_bench_csv
+from epvajax.bench import read_bench_csv
 from epvajax.cli import main
 
 

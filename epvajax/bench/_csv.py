@@ -50,7 +50,7 @@ import zlib
 import numpy as np
 
 from .._errors import EpvaError
-from .._io import atomic_write_bytes, atomic_write_text  # noqa: F401 (re-exported)
+from .._io import atomic_write_bytes
 from .._operating import OperatingPoint
 from ..units import MM, MS, P_ATM, PSI
 
@@ -65,7 +65,10 @@ _OPTIONAL_CHANNELS = {
 }
 _REQUIRED = ("time_s", "sol1_cmd", "sol2_cmd")
 _LIFT_COLUMNS = {"lift_m": 1.0, "lift_mm": MM}
-KNOWN_COLUMNS = ("time_s", "lift_m", "lift_mm", "sol1_cmd", "sol2_cmd", *_OPTIONAL_CHANNELS, "cycle")
+#: Every column name the format knows, in the order :func:`write_bench_csv` writes them.
+KNOWN_COLUMNS = (
+    "time_s", "lift_m", "lift_mm", "sol1_cmd", "sol2_cmd", *_OPTIONAL_CHANNELS, "cycle"
+)
 
 #: Largest |lift| a poppet valve can show, m (intake lifts are ~10 mm; offsets a few mm).
 MAX_LIFT = 30e-3
@@ -108,10 +111,12 @@ class Recording:
 
     @property
     def n_samples(self) -> int:
+        """The number of samples."""
         return int(self.t.shape[0])
 
     @property
     def n_cycles(self) -> int:
+        """The number of cycles (0 when no sample is in a cycle)."""
         return int(self.cycle.max()) + 1 if self.cycle.size and self.cycle.max() >= 0 else 0
 
     @property
@@ -267,34 +272,21 @@ def _infer_timing(path, t, s1, s2):
     return period, on_time, lag
 
 
-def read_bench_csv(path) -> tuple[Recording, dict]:
-    """Read a bench recording (``.csv`` or ``.csv.gz``) and its metadata.
-
-    **Arguments:**
-
-    - `path`: the file. A JSON sidecar (same name, ``.json``) is read too when present.
-
-    **Returns:** ``(recording, metadata)``: a :class:`Recording` in SI units (absolute
-    pressures) and the metadata dict, completed with the operating point inferred from the
-    commands (``supply_psi``, ``oil_psi``, ``period_ms``, ``duty``, ``lag_ms``) and
-    ``cycles``, ``sample_rate_hz``, ``lift_column``.
-
-    Raises :class:`epvajax.EpvaError` (one line naming the file and row or column) on any
-    bad input; never modifies the file.
-    """
-    path = os.fspath(path)
-    text = _read_text(path)
-    lines = text.splitlines()
+def _split_preamble(lines: list[str]) -> tuple[list[tuple[int, str]], int]:
+    """The leading comment lines as ``(1-based line number, stripped text)`` (blank lines
+    skipped) and the index of the first line that is neither blank nor a comment."""
     comment_lines, i = [], 0
     while i < len(lines) and (not lines[i].strip() or lines[i].lstrip().startswith("#")):
         if lines[i].strip():
             comment_lines.append((i + 1, lines[i].strip()))
         i += 1
-    meta = _read_metadata(path, comment_lines)
-    if i >= len(lines):
-        _fail(path, "no header row (only comments)")
-    header_line = i + 1
-    header = [h.strip() for h in next(csv.reader([lines[i]]))]
+    return comment_lines, i
+
+
+def _read_header(path: str, line: str, header_line: int) -> tuple[list[str], str]:
+    """The header's column names, checked (known, unique, the required ones present), and
+    the name of its one lift column (``lift_m`` or ``lift_mm``)."""
+    header = [h.strip() for h in next(csv.reader([line]))]
     if any(not h for h in header):
         _fail(path, f"line {header_line}: empty column name in the header")
     for j, h in enumerate(header):
@@ -310,11 +302,20 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
             _fail(path, f"missing required column {req!r}; header has: {', '.join(header)}")
     lift_cols = [h for h in header if h in _LIFT_COLUMNS]
     if not lift_cols:
-        _fail(path, f"missing required column 'lift_m' or 'lift_mm'; header has: {', '.join(header)}")
+        _fail(
+            path,
+            f"missing required column 'lift_m' or 'lift_mm'; header has: {', '.join(header)}",
+        )
     if len(lift_cols) > 1:
         _fail(path, "give one lift column, 'lift_m' or 'lift_mm', not both")
-    body = lines[i + 1 :]
-    first_line = header_line + 1
+    return header, lift_cols[0]
+
+
+def _read_columns(
+    path: str, header: list[str], body: list[str], first_line: int
+) -> tuple[dict[str, list[str]], dict[str, np.ndarray]]:
+    """The data rows as columns: ``(cells, values)``, each keyed by column name (the cells as
+    stripped text, for messages; the values as float64 arrays, all finite)."""
     rows = list(csv.reader(body))
     # drop blank lines at the end only; a blank line inside is a wrong-length row
     while rows and not rows[-1]:
@@ -327,66 +328,87 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
             _fail(path, f"line {first_line + k} has {len(r)} fields, the header has {ncol}")
     cols = {h: [r[j].strip() for r in rows] for j, h in enumerate(header)}
     data = {h: _column(path, h, cells, first_line) for h, cells in cols.items()}
+    return cols, data
 
-    t = data["time_s"]
+
+def _check_time(path: str, t: np.ndarray, cells: list[str], first_line: int) -> np.ndarray:
+    """Check that ``time_s`` strictly increases; returns its differences, s."""
     dtv = np.diff(t)
     if np.any(dtv <= 0):
         k = int(np.flatnonzero(dtv <= 0)[0]) + 1
         what = "repeats" if dtv[k - 1] == 0 else "goes backwards"
-        _fail(path, f"line {first_line + k}, column 'time_s': time {cols['time_s'][k]} {what}")
+        _fail(path, f"line {first_line + k}, column 'time_s': time {cells[k]} {what}")
+    return dtv
+
+
+def _check_commands(path: str, cols: dict, data: dict, first_line: int) -> None:
+    """Check that ``sol1_cmd`` and ``sol2_cmd`` hold only 0 and 1."""
     for c in ("sol1_cmd", "sol2_cmd"):
         bad = (data[c] != 0.0) & (data[c] != 1.0)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             _fail(path, f"line {first_line + k}, column {c!r}: {cols[c][k]!r} is not 0 or 1")
-    lc = lift_cols[0]
-    lift = data[lc] * _LIFT_COLUMNS[lc]
+
+
+def _read_lift(path: str, lc: str, cells: list[str], x: np.ndarray, n_samples: int,
+               first_line: int) -> np.ndarray:
+    """The lift column ``lc`` (values ``x`` in its unit) in m, checked against
+    :data:`MAX_LIFT` and, for ``lift_mm``, against values that are really metres."""
+    lift = x * _LIFT_COLUMNS[lc]
     big = np.abs(lift) > MAX_LIFT
     if big.any():
         k = int(np.flatnonzero(big)[0])
         hint = " (is it in mm? name the column 'lift_mm')" if lc == "lift_m" else ""
         _fail(
             path,
-            f"line {first_line + k}, column {lc!r}: {cols[lc][k]} cannot be a valve lift "
+            f"line {first_line + k}, column {lc!r}: {cells[k]} cannot be a valve lift "
             f"(|lift| > {MAX_LIFT / MM:g} mm){hint}",
         )
-    if lc == "lift_mm" and np.max(np.abs(data[lc])) < MIN_LIFT_SWING_MM and t.size > 1:
+    if lc == "lift_mm" and np.max(np.abs(x)) < MIN_LIFT_SWING_MM and n_samples > 1:
         _fail(
             path,
-            f"column 'lift_mm': largest |lift| is {np.max(np.abs(data[lc])):.3g} mm; "
+            f"column 'lift_mm': largest |lift| is {np.max(np.abs(x)):.3g} mm; "
             "the values look like metres (name the column 'lift_m')",
         )
+    return lift
 
-    cyc = split_cycles(data["sol1_cmd"])
-    if "cycle" in data:
-        given = data["cycle"]
-        if np.any(given != np.round(given)):
-            k = int(np.flatnonzero(given != np.round(given))[0])
-            _fail(path, f"line {first_line + k}, column 'cycle': {cols['cycle'][k]!r} is not an integer")
-        valid = cyc >= 0
-        shift = given[valid] - cyc[valid]
-        if shift.size and np.any(shift != shift[0]):
-            k = int(np.flatnonzero(valid)[np.flatnonzero(shift != shift[0])[0]])
-            _fail(
-                path,
-                f"line {first_line + k}, column 'cycle': cycle {cols['cycle'][k]} does not start "
-                "at a rising edge of sol1_cmd",
-            )
 
-    period, on_time, lag = _infer_timing(path, t, data["sol1_cmd"], data["sol2_cmd"])
-    dt = float(np.median(dtv)) if dtv.size else float("nan")
-    tol = 1.5 * dt + 1e-9
+def _check_cycle_column(path: str, cyc: np.ndarray, given: np.ndarray, cells: list[str],
+                        first_line: int) -> None:
+    """Check a ``cycle`` column (values ``given``) against the split ``cyc`` by sol1_cmd:
+    whole numbers, differing from ``cyc`` by one constant over the cycles."""
+    if np.any(given != np.round(given)):
+        k = int(np.flatnonzero(given != np.round(given))[0])
+        _fail(path, f"line {first_line + k}, column 'cycle': {cells[k]!r} is not an integer")
+    valid = cyc >= 0
+    shift = given[valid] - cyc[valid]
+    if shift.size and np.any(shift != shift[0]):
+        k = int(np.flatnonzero(valid)[np.flatnonzero(shift != shift[0])[0]])
+        _fail(
+            path,
+            f"line {first_line + k}, column 'cycle': cycle {cells[k]} does not start "
+            "at a rising edge of sol1_cmd",
+        )
 
-    def check(key, inferred_s, given_ms, what):
-        if inferred_s is not None and abs(inferred_s - given_ms * MS) > tol:
-            _fail(
-                path,
-                f"metadata {key} = {given_ms:g} ms contradicts the {what} in the data "
-                f"({inferred_s / MS:.4g} ms)",
-            )
 
+def _check_stated_ms(path: str, key: str, inferred_s, given_ms, what: str, tol: float) -> None:
+    """Fail if the metadata's ``key`` (``given_ms``, ms) differs from the value inferred from
+    the data (``inferred_s``, s; ``None`` = not inferable) by more than ``tol`` s."""
+    if inferred_s is not None and abs(inferred_s - given_ms * MS) > tol:
+        _fail(
+            path,
+            f"metadata {key} = {given_ms:g} ms contradicts the {what} in the data "
+            f"({inferred_s / MS:.4g} ms)",
+        )
+
+
+def _resolve_timing(path: str, meta: dict, inferred: tuple, tol: float):
+    """Period (s), duty (fraction) and lag (s): the metadata's where given (checked against
+    the data within ``tol`` s), else ``inferred`` = ``(period, on_time, lag)`` from
+    :func:`_infer_timing`."""
+    period, on_time, lag = inferred
     if "period_ms" in meta:
-        check("period_ms", period, meta["period_ms"], "sol1_cmd period")
+        _check_stated_ms(path, "period_ms", period, meta["period_ms"], "sol1_cmd period", tol)
         period_s = meta["period_ms"] * MS
     elif period is not None:
         period_s = period
@@ -405,12 +427,17 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
     else:
         _fail(path, "sol1_cmd never switches off and no 'duty' metadata: cannot tell the duty")
     if "lag_ms" in meta:
-        check("lag_ms", lag, meta["lag_ms"], "sol1-to-sol2 lag")
+        _check_stated_ms(path, "lag_ms", lag, meta["lag_ms"], "sol1-to-sol2 lag", tol)
         lag_s = meta["lag_ms"] * MS
     elif lag is not None:
         lag_s = lag
     else:
         _fail(path, "sol2_cmd never follows sol1_cmd and no 'lag_ms' metadata: cannot tell the lag")
+    return period_s, duty, lag_s
+
+
+def _check_sample_rate(path: str, meta: dict, dtv: np.ndarray, dt: float) -> None:
+    """Check the metadata's ``sample_rate_hz`` against ``1 / dt`` (within 1 %)."""
     if "sample_rate_hz" in meta and dtv.size:
         rate = 1.0 / dt
         if abs(rate - meta["sample_rate_hz"]) > 0.01 * meta["sample_rate_hz"]:
@@ -419,6 +446,12 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
                 f"metadata sample_rate_hz = {meta['sample_rate_hz']:g} contradicts time_s "
                 f"({rate:.6g} Hz)",
             )
+
+
+def _resolve_pressures(path: str, meta: dict, data: dict):
+    """Supply and oil pressure, psi gauge (oil ``None`` where not known): the metadata's
+    ``supply_psi``/``oil_psi`` where given (supply checked against a ``supply_pa`` column),
+    else the mean of the ``supply_pa``/``oil_pa`` column."""
     supply_col = data.get("supply_pa")
     if "supply_psi" in meta:
         supply_psi = float(meta["supply_psi"])
@@ -437,6 +470,21 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
     oil_psi = meta.get("oil_psi")
     if oil_psi is None and "oil_pa" in data:
         oil_psi = float(np.mean(data["oil_pa"])) / PSI
+    return supply_psi, oil_psi
+
+
+def _operating_point(
+    path: str, meta: dict, data: dict, dtv: np.ndarray
+) -> tuple[OperatingPoint, float]:
+    """The recording's :class:`OperatingPoint` from its metadata and commands (timing to
+    within 1.5 sample periods), and the median sample period ``dt``, s."""
+    t = data["time_s"]
+    inferred = _infer_timing(path, t, data["sol1_cmd"], data["sol2_cmd"])
+    dt = float(np.median(dtv)) if dtv.size else float("nan")
+    tol = 1.5 * dt + 1e-9
+    period_s, duty, lag_s = _resolve_timing(path, meta, inferred, tol)
+    _check_sample_rate(path, meta, dtv, dt)
+    supply_psi, oil_psi = _resolve_pressures(path, meta, data)
     try:
         op = OperatingPoint(
             supply_psi=supply_psi,
@@ -447,9 +495,50 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
         )
     except ValueError as e:
         _fail(path, f"operating point: {e}")
+    return op, dt
+
+
+def read_bench_csv(path) -> tuple[Recording, dict]:
+    """Read a bench recording (``.csv`` or ``.csv.gz``) and its metadata.
+
+    **Arguments:**
+
+    - `path`: the file. A JSON sidecar (same name, ``.json``) is read too when present.
+
+    **Returns:** ``(recording, metadata)``: a :class:`Recording` in SI units (absolute
+    pressures) and the metadata dict, completed with the operating point inferred from the
+    commands (``supply_psi``, ``oil_psi``, ``period_ms``, ``duty``, ``lag_ms``) and
+    ``cycles``, ``sample_rate_hz``, ``lift_column``.
+
+    Raises :class:`epvajax.EpvaError` (one line naming the file and row or column) on any
+    bad input; never modifies the file.
+    """
+    path = os.fspath(path)
+    lines = _read_text(path).splitlines()
+    comment_lines, i = _split_preamble(lines)
+    meta = _read_metadata(path, comment_lines)
+    if i >= len(lines):
+        _fail(path, "no header row (only comments)")
+    header_line = i + 1
+    header, lc = _read_header(path, lines[i], header_line)
+    first_line = header_line + 1
+    cols, data = _read_columns(path, header, lines[i + 1 :], first_line)
+
+    t = data["time_s"]
+    dtv = _check_time(path, t, cols["time_s"], first_line)
+    _check_commands(path, cols, data, first_line)
+    lift = _read_lift(path, lc, cols[lc], data[lc], t.size, first_line)
+    cyc = split_cycles(data["sol1_cmd"])
+    if "cycle" in data:
+        _check_cycle_column(path, cyc, data["cycle"], cols["cycle"], first_line)
+    op, dt = _operating_point(path, meta, data, dtv)
     n_cyc = int(cyc.max()) + 1
     if "cycles" in meta and meta["cycles"] != n_cyc:
-        _fail(path, f"metadata cycles = {meta['cycles']!r} contradicts the data ({n_cyc} cycles by sol1_cmd)")
+        _fail(
+            path,
+            f"metadata cycles = {meta['cycles']!r} contradicts the data "
+            f"({n_cyc} cycles by sol1_cmd)",
+        )
 
     channels = {}
     for col, (field, scale, offset) in _OPTIONAL_CHANNELS.items():
@@ -469,7 +558,6 @@ def read_bench_csv(path) -> tuple[Recording, dict]:
     meta.update(op.as_dict())
     meta.update(cycles=n_cyc, sample_rate_hz=meta.get("sample_rate_hz", 1.0 / dt), lift_column=lc)
     return rec, meta
-
 
 # ----------------------------------------------------------------------------- writing
 

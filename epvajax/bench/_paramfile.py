@@ -35,7 +35,9 @@ def read_params_values(path) -> dict[str, float]:
     except UnicodeDecodeError:
         raise EpvaError(f"{path}: binary file, not a JSON parameter file") from None
     except json.JSONDecodeError as e:
-        raise EpvaError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        raise EpvaError(
+            f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})"
+        ) from None
     if not isinstance(doc, dict):
         raise EpvaError(f"{path}: expected a JSON object of parameters")
     if "parameters" in doc:

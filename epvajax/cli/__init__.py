@@ -9,32 +9,36 @@ and exit with status 2; nothing prints a traceback.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 
+from . import _control, _demo, _fit, _identify, _matrix, _simulate, _sweep, _synth
+
 # Subcommand modules, in the order they appear in --help.
-_COMMANDS = ("_demo", "_simulate", "_matrix", "_synth", "_fit", "_control", "_identify", "_sweep")
+_COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _control, _identify, _sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``epvajax`` argument parser, one subparser per subcommand module."""
     parser = argparse.ArgumentParser(
         prog="epvajax",
         description="Differentiable simulator of electro-pneumatic valve actuators (EPVA).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in _COMMANDS:
-        try:
-            mod = importlib.import_module(f"epvajax.cli.{name}")
-        except ModuleNotFoundError as e:  # a subcommand not built yet
-            if e.name == f"epvajax.cli.{name}":
-                continue
-            raise
+    for mod in _COMMANDS:
         mod.add_parser(sub)
     return parser
 
 
 def main(argv=None) -> int:
+    """Run the ``epvajax`` command line.
+
+    **Arguments:** `argv` the arguments after the program name (default ``sys.argv[1:]``).
+
+    **Returns:** the exit status: 0 on success; 2 with no subcommand (after the help) or on
+    an error of the user's making (printed as one line on stderr); 130 when interrupted.
+    Invalid options exit through argparse (``SystemExit`` with status 2).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -1,8 +1,10 @@
 """Options shared by several subcommands: parameters (--preset, --params, --set), output.
 
 Every subcommand that simulates takes ``--preset NAME``, ``--params result.json`` (start
-from a fit result, see :func:`epvajax.bench.load_params_file`) and ``--set NAME=VALUE`` (SI units,
-repeatable; an unknown name is an error that lists the valid ones).
+from a fit result, see :func:`epvajax.bench.load_params_file`) and ``--set NAME=VALUE`` (SI
+units, repeatable; an unknown name is an error that lists the valid ones). Figures: the
+CLI selects matplotlib's file-only Agg backend (:func:`use_agg`) before it plots, and saves
+with :func:`epvajax.save_figure`.
 """
 
 from __future__ import annotations
@@ -12,10 +14,20 @@ import math
 import os
 import sys
 
-from epvajax import PARAM_INFO, PARAM_NAMES, PRESETS, EpvaError, default_params, replace_params
+from epvajax import (
+    PARAM_INFO,
+    PARAM_NAMES,
+    PRESETS,
+    EpvaError,
+    atomic_write_text,
+    default_params,
+    replace_params,
+)
+from epvajax.bench import load_params_file
 
 
 def add_param_args(p, default_preset="chapter2"):
+    """Add ``--preset``, ``--params FILE`` and ``--set NAME=VALUE`` to the parser ``p``."""
     p.add_argument("--preset", default=default_preset, choices=sorted(PRESETS),
                    help=f"parameter preset (default {default_preset})")
     p.add_argument("--params", metavar="FILE",
@@ -25,6 +37,7 @@ def add_param_args(p, default_preset="chapter2"):
 
 
 def parse_set(items):
+    """The ``--set NAME=VALUE`` items as ``{NAME: float}`` (SI), each name and value checked."""
     out = {}
     for item in items:
         if "=" not in item:
@@ -49,20 +62,18 @@ def resolve_params(args):
     """The parameters an invocation asks for: preset, then --params file, then --set."""
     params = default_params(args.preset)
     if getattr(args, "params", None):
-        from epvajax.bench import load_params_file
-
         params = load_params_file(args.params, params)
     values = parse_set(getattr(args, "set_values", []) or [])
     return replace_params(params, **values) if values else params
 
 
 def write_json_atomic(path, obj):
-    from epvajax import atomic_write_text
-
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
     atomic_write_text(os.fspath(path), json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
 def print_json(obj):
+    """Print ``obj`` as indented JSON on stdout."""
     json.dump(obj, sys.stdout, indent=2)
     sys.stdout.write("\n")
 
@@ -77,5 +88,14 @@ def check_output_path(path, what="--out"):
 
 
 def finite_or_none(x, scale=1.0, ndigits=6):
+    """``x * scale`` rounded to ``ndigits`` decimals, or ``None`` where ``x`` is not finite."""
     x = float(x)
     return round(x * scale, ndigits) if math.isfinite(x) else None
+
+
+def use_agg():
+    """Select matplotlib's non-interactive Agg backend: the CLI only writes figures to files.
+    Called by each subcommand before it draws its first figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")

@@ -1,13 +1,19 @@
 """``epvajax demo``: the main job on the data shipped in ``data/`` (the README's Quickstart).
 
-It simulates the chapter-2 operating matrix beside the thesis (table, JSON and figure) and,
-where the fitting subcommand and the shipped bench data are present, fits the model's
-unknown parameters to the shipped recordings with uncertainty (``epvajax fit``).
+It simulates the chapter-2 operating matrix beside the thesis (table, JSON and figure) and
+fits the model's unknown parameters to the shipped recordings with uncertainty
+(``epvajax fit``).
 """
 
 from __future__ import annotations
 
 import os
+
+from epvajax import default_params, level_one
+
+from . import _fit
+from ._common import write_json_atomic
+from ._matrix import matrix_rows, save_matrix_plot
 
 
 def add_parser(sub):
@@ -18,28 +24,13 @@ def add_parser(sub):
 
 
 def run(args):
-    import epvajax as e
-
-    from ._common import write_json_atomic
-    from ._matrix import matrix_rows, print_table
-
     os.makedirs(args.out, exist_ok=True)
     print("== chapter-2 operating matrix (level-one model, chapter2 preset)")
-    ops, trace, rows = matrix_rows(e.default_params("chapter2"))
-    print_table(rows)
-    from epvajax.level_one import CH2_REPORTED, plot_matrix
-
+    ops, trace, rows = matrix_rows(default_params("chapter2"))
+    print(level_one.format_matrix_table(rows))
     fig = os.path.join(args.out, "ch2_matrix.png")
-    plot_matrix(ops, trace, fig, {k: v[0] for k, v in CH2_REPORTED.items()})
+    save_matrix_plot(ops, trace, fig)
     write_json_atomic(os.path.join(args.out, "ch2_matrix.json"), rows)
     print(f"wrote {fig} and {os.path.join(args.out, 'ch2_matrix.json')}")
-    import importlib.util
-
-    if importlib.util.find_spec("epvajax.cli._fit") is None:
-        return 0
-    from . import _fit
-
-    if hasattr(_fit, "demo"):
-        print("\n== fitting the shipped bench data (epvajax fit)")
-        return _fit.demo(args.out, quiet=args.quiet)
-    return 0
+    print("\n== fitting the shipped bench data (epvajax fit)")
+    return _fit.demo(args.out, quiet=args.quiet)

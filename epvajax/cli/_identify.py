@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from epvajax import EpvaError
+
 from ._common import add_param_args, check_output_path, print_json, resolve_params
 
 

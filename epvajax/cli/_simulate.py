@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from epvajax import EpvaError, OperatingPoint, check_trace, save_figure, simulate
+from epvajax.bench import Recording, split_cycles, write_bench_csv
+from epvajax.level_one import per_cycle_metrics, plot_trace, trace_metrics
+
 from ._common import (
     add_param_args,
     check_output_path,
     finite_or_none,
     print_json,
     resolve_params,
+    use_agg,
 )
 
 
@@ -30,6 +35,8 @@ def add_parser(sub):
 
 
 def metrics_dict(m, k=None):
+    """The lift metrics ``m`` (:class:`epvajax.Metrics`; entry ``k`` of batched ones) as a
+    JSON-ready dict in mm, ms, m/s and mg (``None`` where undefined)."""
     g = (lambda f: getattr(m, f)) if k is None else (lambda f: getattr(m, f)[k])
     return {
         "peak_lift_mm": finite_or_none(g("peak_lift"), 1e3),
@@ -44,19 +51,9 @@ def metrics_dict(m, k=None):
     }
 
 
-def run(args):
-    import epvajax as e
-    from epvajax.bench import Recording, split_cycles, write_bench_csv
-    from epvajax.level_one import per_cycle_metrics, trace_metrics
-
-    op = e.OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
-    if args.cycles < 1:
-        raise e.EpvaError(f"--cycles must be >= 1, got {args.cycles}")
-    for path, what in ((args.out, "--out"), (args.plot, "--plot")):
-        if path:
-            check_output_path(path, what)
-    params = resolve_params(args)
-    trace = e.check_trace(e.simulate(params, op, cycles=args.cycles), label=_label(op))
+def _summary(trace, op, args) -> dict:
+    """The JSON result: operating point, cycles, preset and the first cycle's metrics (and
+    every cycle's under ``per_cycle`` when there are several)."""
     out = {"operating_point": op.as_dict(), "cycles": args.cycles, "preset": args.preset}
     if args.cycles > 1:  # top level: the first cycle; every cycle under "per_cycle"
         per = per_cycle_metrics(trace, op.period_ms * 1e-3)
@@ -64,34 +61,56 @@ def run(args):
         out["per_cycle"] = [dict(cycle=k + 1, **metrics_dict(per, k)) for k in range(args.cycles)]
     else:
         out.update(metrics_dict(trace_metrics(trace)))
-    if args.out:
-        cmd1 = np.asarray(trace.sol1_cmd)
-        rec = Recording(
-            t=np.asarray(trace.t), lift=np.asarray(trace.lift), sol1_cmd=cmd1,
-            sol2_cmd=np.asarray(trace.sol2_cmd), cycle=split_cycles(cmd1), op=op,
-            sol1_current=np.asarray(trace.sol1_current),
-            sol2_current=np.asarray(trace.sol2_current),
-            chamber=np.asarray(trace.chamber_pressure),
-        )
-        write_bench_csv(args.out, rec, {"synthetic": True, "source": "epvajax simulate",
-                                        "preset": args.preset})
-    if args.plot:
-        from epvajax.level_one import plot_trace
+    return out
 
-        plot_trace(trace, args.plot, title=_label(op))
+
+def _write_trace_csv(path, trace, op, preset) -> None:
+    """Write the trace as a bench CSV (marked synthetic)."""
+    cmd1 = np.asarray(trace.sol1_cmd)
+    rec = Recording(
+        t=np.asarray(trace.t), lift=np.asarray(trace.lift), sol1_cmd=cmd1,
+        sol2_cmd=np.asarray(trace.sol2_cmd), cycle=split_cycles(cmd1), op=op,
+        sol1_current=np.asarray(trace.sol1_current),
+        sol2_current=np.asarray(trace.sol2_current),
+        chamber=np.asarray(trace.chamber_pressure),
+    )
+    write_bench_csv(path, rec, {"synthetic": True, "source": "epvajax simulate",
+                                "preset": preset})
+
+
+def _print(out, op) -> None:
+    print(_label(op))
+    for k, v in out.items():
+        if k not in ("operating_point", "per_cycle"):
+            print(f"  {k:24s} {v}")
+    for row in out.get("per_cycle", []):
+        print(f"  cycle {row['cycle']}: peak {row['peak_lift_mm']} mm, "
+              f"rise {row['rise_time_ms']} ms")
+
+
+def run(args):
+    op = OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
+    if args.cycles < 1:
+        raise EpvaError(f"--cycles must be >= 1, got {args.cycles}")
+    for path, what in ((args.out, "--out"), (args.plot, "--plot")):
+        if path:
+            check_output_path(path, what)
+    params = resolve_params(args)
+    trace = check_trace(simulate(params, op, cycles=args.cycles), label=_label(op))
+    out = _summary(trace, op, args)
+    if args.out:
+        _write_trace_csv(args.out, trace, op, args.preset)
+    if args.plot:
+        use_agg()
+        save_figure(plot_trace(trace, title=_label(op)), args.plot)
     if args.json:
         print_json(out)
     else:
-        print(_label(op))
-        for k, v in out.items():
-            if k not in ("operating_point", "per_cycle"):
-                print(f"  {k:24s} {v}")
-        for row in out.get("per_cycle", []):
-            print(f"  cycle {row['cycle']}: peak {row['peak_lift_mm']} mm, "
-                  f"rise {row['rise_time_ms']} ms")
+        _print(out, op)
     return 0
 
 
 def _label(op):
+    """The operating point in words, for titles and messages."""
     return (f"{op.supply_psi:g} psi, {op.period_ms:g} ms period, {op.duty * 100:g} % duty, "
             f"lag {op.lag_ms:g} ms")

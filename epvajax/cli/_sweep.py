@@ -6,6 +6,13 @@ import json
 import os
 import sys
 
+import jax
+
+from epvajax import EpvaError, save_figure
+from epvajax.sweeps import load_grid, plot_sweep, sweep
+
+from ._common import use_agg
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -69,8 +76,8 @@ sys.exit(main(sys.argv[4:]))
 
 
 def _reexec_distributed(args) -> None:
-    from epvajax import EpvaError
-
+    """Re-run this command in a fresh interpreter that initialises ``jax.distributed``
+    first (see ``_BOOT``); does not return."""
     if ":" not in args.coordinator:
         raise EpvaError(f"--coordinator must be HOST:PORT, got {args.coordinator!r}")
     if args.num_processes < 1:
@@ -99,16 +106,12 @@ def _reexec_distributed(args) -> None:
 
 
 def run(args) -> int:
-    from epvajax import EpvaError
-
     dist = (args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in dist):
         if any(v is None for v in dist):
             raise EpvaError("--coordinator, --num-processes and --process-id go together")
         if os.environ.get(_DIST_ENV) != "1":
             _reexec_distributed(args)  # does not return
-
-    from epvajax.sweeps import load_grid, plot_sweep, sweep
 
     grid = load_grid(args.grid)
     out = args.out or os.path.splitext(os.path.basename(args.grid))[0] + ".csv"
@@ -123,13 +126,12 @@ def run(args) -> int:
         progress=False if args.no_progress else None,
         restart=args.restart,
     )
-    import jax
-
     if jax.process_index() != 0:
         return 0
     plot = None
     if args.plot:
-        plot = plot_sweep(res, args.plot)
+        use_agg()
+        plot = save_figure(plot_sweep(res), args.plot)
     summary = res.summary()
     summary["plot"] = plot
     if args.json:

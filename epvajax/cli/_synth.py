@@ -7,6 +7,7 @@ import math
 from epvajax import OperatingPoint
 from epvajax.bench import synthesize, write_bench_csv
 from epvajax.units import MM, MS, PSI
+
 from ._common import add_param_args, resolve_params
 
 
@@ -21,13 +22,15 @@ def add_parser(sub):
     p.add_argument("--period-ms", type=float, required=True, help="solenoid period, ms")
     p.add_argument("--duty", type=float, required=True, help="solenoid duty, fraction (0, 1)")
     p.add_argument("--lag-ms", type=float, required=True, help="solenoid 1 to 2 lag, ms")
-    p.add_argument("--oil-psi", type=float, default=None, help="oil supply, psi gauge (default: = air)")
+    p.add_argument("--oil-psi", type=float, default=None,
+                   help="oil supply, psi gauge (default: = air)")
     p.add_argument("--cycles", type=int, default=1)
     add_param_args(p, default_preset="bench")  # --preset, --params, --set (true values, SI)
     p.add_argument("--noise-mm", type=float, default=None, help="lift sensor noise (std), mm")
     p.add_argument("--resolution-mm", type=float, default=None, help="lift quantisation step, mm")
     p.add_argument("--offset-mm", type=float, default=None, help="lift sensor offset, mm")
-    p.add_argument("--ripple-psi", type=float, default=None, help="cycle-to-cycle supply ripple (std), psi")
+    p.add_argument("--ripple-psi", type=float, default=None,
+                   help="cycle-to-cycle supply ripple (std), psi")
     p.add_argument("--jitter-ms", type=float, default=None, help="solenoid delay jitter (std), ms")
     p.add_argument("--supply-error-psi", type=float, default=None,
                    help="true mean supply minus the stated one, psi")
@@ -39,6 +42,7 @@ def add_parser(sub):
 
 
 def _opt(v, scale):
+    """``v * scale`` (an option to SI), or ``None`` where the option is not given."""
     return None if v is None else v * scale
 
 
