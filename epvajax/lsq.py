@@ -24,6 +24,10 @@ import jax.numpy as jnp
 
 
 class LMState(NamedTuple):
+    """The iterate of Levenberg-Marquardt: the accepted point, its residuals and Jacobian,
+    and the damping state (``lam``, Marquardt's factor; ``nu``, its growth after a
+    rejection, Nielsen 1999)."""
+
     u: jnp.ndarray  # current (accepted) point
     r: jnp.ndarray  # residuals at u
     jac: jnp.ndarray  # Jacobian at u, (N, P)
@@ -32,6 +36,8 @@ class LMState(NamedTuple):
 
 
 def lm_init(u, r, jac, lam0=1e-3) -> LMState:
+    """The state at the start point ``u`` (P,) with its residuals ``r`` (N,) and Jacobian
+    ``jac`` (N, P); ``lam0`` is the initial damping factor (relative to diag(J^T J))."""
     return LMState(u, r, jac, jnp.asarray(lam0), jnp.asarray(2.0))
 
 

@@ -42,18 +42,22 @@ def pa_abs_to_psig(pa):
 
 
 def mm_to_m(mm):
+    """mm -> m."""
     return mm * MM
 
 
 def m_to_mm(m):
+    """m -> mm."""
     return m / MM
 
 
 def ms_to_s(ms):
+    """ms -> s."""
     return ms * MS
 
 
 def s_to_ms(s):
+    """s -> ms."""
     return s / MS
 
 
@@ -67,4 +71,5 @@ def rpm_to_period_s(rpm):
 
 
 def period_s_to_rpm(period_s):
+    """Valve event period, s -> engine speed, rpm (inverse of :func:`rpm_to_period_s`)."""
     return 120.0 / period_s
