@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench venv clean
+.PHONY: demo test test-fast bench checks docs venv clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "make: $(PY) not found (set PY=python3.x, 3.11 or newer)"; exit 2; }
@@ -35,6 +35,18 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/level_one.py
+
+# Nightly-style checks too long for `make test` (the fit's Jacobian against central
+# differences at rtol 1e-11, the 95 % interval coverage over 30 seeds); each exits non-zero
+# when its assertion fails. Figures in docs/RESULTS.md.
+checks: $(STAMP)
+	$(BIN)/python benchmarks/fit_checks.py jacobian coverage
+
+# The documentation and API reference (mkdocs + mkdocstrings) into site/; warnings fail it.
+docs: $(STAMP)
+	@$(BIN)/python -c "import mkdocs, mkdocstrings_handlers.python" 2>/dev/null || \
+	  $(BIN)/python -m pip install -q -e ".[docs]"
+	$(BIN)/python -m mkdocs build --strict --site-dir site
 
 clean:
 	rm -rf $(VENV) out
