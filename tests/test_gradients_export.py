@@ -25,6 +25,24 @@ def _loss_fn(adjoint):
     return loss
 
 
+def test_level_one_reverse_mode_agrees_with_forward_mode():
+    """The level-one wiring of the stored-step adjoint (scaled state, segment commands):
+    d loss / d c_f by jax.grad (adjoint="reverse") against jax.jacfwd through the batched
+    solver (adjoint="forward"), one period at the default tolerance. The adjoint's own logic
+    is checked on a stand-in in tests/test_adjoint_standin.py."""
+    ref = e.simulate(e.replace_params(P, c_f=70.0), OP).lift
+
+    def loss(c_f, adjoint):
+        tr = e.simulate(e.replace_params(P, c_f=c_f), OP, adjoint=adjoint)
+        return jnp.nanmean((tr.lift - ref) ** 2) * 1e6
+
+    g_rev = float(jax.jit(jax.grad(lambda c: loss(c, "reverse")))(jnp.asarray(80.0)))
+    g_fwd = float(jax.jit(jax.jacfwd(lambda c: loss(c, "forward")))(jnp.asarray(80.0)))
+    assert abs(g_rev) > 1e-4
+    # two solvers, two step sequences: their discrete sensitivities agree to the tolerance
+    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-2)
+
+
 @pytest.mark.slow
 def test_gradients_match_central_differences_in_both_modes():
     x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
@@ -122,6 +140,7 @@ def test_reverse_mode_switching_time_derivative():
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_reverse_mode_over_two_periods_matches_central_differences():
     """Over two periods (jumps at the period boundary as well): the stored-step adjoint
     against central differences."""
