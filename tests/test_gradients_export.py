@@ -25,22 +25,25 @@ def _loss_fn(adjoint):
     return loss
 
 
-def test_level_one_reverse_mode_agrees_with_forward_mode():
+def test_level_one_reverse_mode_matches_central_differences():
     """The level-one wiring of the stored-step adjoint (scaled state, segment commands):
-    d loss / d c_f by jax.grad (adjoint="reverse") against jax.jacfwd through the batched
-    solver (adjoint="forward"), one period at the default tolerance. The adjoint's own logic
-    is checked on a stand-in in tests/test_adjoint_standin.py."""
+    d loss / d c_f by jax.grad (adjoint="reverse", default tolerance) against central
+    differences of tight solves, one period. The adjoint's own logic is checked on a
+    stand-in in tests/test_adjoint_standin.py, both modes on the level-one model in the
+    slow tests below."""
     ref = e.simulate(e.replace_params(P, c_f=70.0), OP).lift
 
-    def loss(c_f, adjoint):
-        tr = e.simulate(e.replace_params(P, c_f=c_f), OP, adjoint=adjoint)
+    def loss(c_f, adjoint=None, tol=1e-6):
+        tr = e.simulate(e.replace_params(P, c_f=c_f), OP, adjoint=adjoint, rtol=tol, atol=tol)
         return jnp.nanmean((tr.lift - ref) ** 2) * 1e6
 
-    g_rev = float(jax.jit(jax.grad(lambda c: loss(c, "reverse")))(jnp.asarray(80.0)))
-    g_fwd = float(jax.jit(jax.jacfwd(lambda c: loss(c, "forward")))(jnp.asarray(80.0)))
-    assert abs(g_rev) > 1e-4
-    # two solvers, two step sequences: their discrete sensitivities agree to the tolerance
-    np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-2)
+    g = float(jax.jit(jax.grad(lambda c: loss(c, "reverse")))(jnp.asarray(80.0)))
+    tight = jax.jit(lambda c: loss(c, None, TOL))
+    h = 0.05  # N s/m
+    fd = (float(tight(jnp.asarray(80.0 + h))) - float(tight(jnp.asarray(80.0 - h)))) / (2 * h)
+    assert abs(fd) > 1e-4
+    # the discrete derivative of the rtol-1e-6 solve: 1.2e-3 from the tight differences
+    np.testing.assert_allclose(g, fd, rtol=1e-2)
 
 
 @pytest.mark.slow
