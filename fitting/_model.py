@@ -324,10 +324,6 @@ def _RES_JIT(m, u):  # noqa: N802 (a jitted function, named as the others)
     return _EVAL_JIT(m, u)[0]
 
 
-def _RAW_JIT(m, u):  # noqa: N802
-    return _EVAL_JIT(m, u)[1:]
-
-
 def _JAC_JIT(m, u):  # noqa: N802
     """``m.jacobian(u)`` from two compiled programs with the solve (the lag columns by two
     primal evaluations with the residuals' own program): the route of the diffrax solver,

@@ -54,10 +54,6 @@ def default_properties(free=DEFAULT_FREE, bijectors: dict | None = None) -> Para
     })
 
 
-def _is_prop(x):
-    return isinstance(x, ParameterProperties)
-
-
 def trainable_names(props: Params) -> tuple[str, ...]:
     return tuple(n for n in PARAM_NAMES if getattr(props, n).trainable)
 
@@ -81,8 +77,3 @@ def from_unconstrained(u, params: Params, props: Params) -> Params:
     frozen = jax.tree.map(jax.lax.stop_gradient, params)
     values = {n: getattr(props, n).bijector.forward(u[i]) for i, n in enumerate(names)}
     return replace_params(frozen, **values) if values else frozen
-
-
-def forward_values(u, props: Params) -> jnp.ndarray:
-    names = trainable_names(props)
-    return jnp.stack([getattr(props, n).bijector.forward(u[i]) for i, n in enumerate(names)])
