@@ -402,18 +402,26 @@ def _check_stated_ms(path: str, key: str, inferred_s, given_ms, what: str, tol: 
         )
 
 
+def _stated_or_inferred(path, meta, key, inferred_s, what, tol, missing):
+    """A time (s): the metadata's ``key`` (ms; checked against ``inferred_s`` within ``tol``
+    s where that is known), else ``inferred_s``; neither is an error (``missing``)."""
+    if key in meta:
+        _check_stated_ms(path, key, inferred_s, meta[key], what, tol)
+        return meta[key] * MS
+    if inferred_s is not None:
+        return inferred_s
+    _fail(path, missing)
+
+
 def _resolve_timing(path: str, meta: dict, inferred: tuple, tol: float):
     """Period (s), duty (fraction) and lag (s): the metadata's where given (checked against
     the data within ``tol`` s), else ``inferred`` = ``(period, on_time, lag)`` from
     :func:`_infer_timing`."""
     period, on_time, lag = inferred
-    if "period_ms" in meta:
-        _check_stated_ms(path, "period_ms", period, meta["period_ms"], "sol1_cmd period", tol)
-        period_s = meta["period_ms"] * MS
-    elif period is not None:
-        period_s = period
-    else:
-        _fail(path, "only one cycle and no 'period_ms' metadata: cannot tell the period")
+    period_s = _stated_or_inferred(
+        path, meta, "period_ms", period, "sol1_cmd period", tol,
+        "only one cycle and no 'period_ms' metadata: cannot tell the period",
+    )
     if "duty" in meta:
         if on_time is not None and abs(on_time - meta["duty"] * period_s) > tol:
             _fail(
@@ -426,13 +434,10 @@ def _resolve_timing(path: str, meta: dict, inferred: tuple, tol: float):
         duty = on_time / period_s
     else:
         _fail(path, "sol1_cmd never switches off and no 'duty' metadata: cannot tell the duty")
-    if "lag_ms" in meta:
-        _check_stated_ms(path, "lag_ms", lag, meta["lag_ms"], "sol1-to-sol2 lag", tol)
-        lag_s = meta["lag_ms"] * MS
-    elif lag is not None:
-        lag_s = lag
-    else:
-        _fail(path, "sol2_cmd never follows sol1_cmd and no 'lag_ms' metadata: cannot tell the lag")
+    lag_s = _stated_or_inferred(
+        path, meta, "lag_ms", lag, "sol1-to-sol2 lag", tol,
+        "sol2_cmd never follows sol1_cmd and no 'lag_ms' metadata: cannot tell the lag",
+    )
     return period_s, duty, lag_s
 
 

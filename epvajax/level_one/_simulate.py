@@ -408,8 +408,9 @@ def simulate_cycle(
     static; samples at or past the drive's period are NaN. Returns ``(trace, y_end)``
     with ``y_end`` the state at the end of the period (feed it to the next cycle).
     """
-    trace, yend, _ = _simulate_drive(
-        params, drive, jnp.asarray(y0), 1, int(n_samples), dt, adjoint, rtol, atol, max_steps
+    trace, yend, _ = simulate_with_steps(
+        params, drive, y0, 1, n_samples, dt, adjoint=adjoint, rtol=rtol, atol=atol,
+        max_steps=max_steps,
     )
     return trace, yend
 
