@@ -129,8 +129,10 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
                groups=grp, thesis=THESIS[int(rpm)], per_step=per_step, stats_cycles=n_stats)
     so = [g["open_loop"]["peak_three_sigma_mm"] for g in grp]
     sio = [g["open_loop"]["integral_three_sigma_pct"] for g in grp]
-    out["open_loop_worst"] = dict(peak_three_sigma_mm=max(so), integral_three_sigma_pct=max(sio))
-    if all("closed_loop_9mm" in g for g in grp):
+    if grp:
+        out["open_loop_worst"] = dict(peak_three_sigma_mm=max(so),
+                                      integral_three_sigma_pct=max(sio))
+    if grp and all("closed_loop_9mm" in g for g in grp):
         sc = [g["closed_loop_9mm"]["peak_three_sigma_mm"] for g in grp]
         sic = [g["closed_loop_9mm"]["integral_three_sigma_pct"] for g in grp]
         out["closed_loop_worst"] = dict(peak_three_sigma_mm=max(sc),
@@ -149,15 +151,17 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
         out.update(
             switch_cycle_steps=res_steps["switch_cycle"],
             steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
+                        first_cycle_error_mm=s["first_cycle_error_mm"],
                         max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
                         peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],
             c_f1_c_f2_at_switch=(res_steps["summary"].get("c_f1"),
                                  res_steps["summary"].get("c_f2")),
         )
     out["wall_s"] = time.time() - t0
-    h = hists[0]
-    fig = _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm)
-    ej.save_figure(fig, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
+    if hists:
+        h = hists[0]
+        fig = _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm)
+        ej.save_figure(fig, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
     return out
 
 
@@ -190,7 +194,8 @@ def main():
     ap.add_argument("--stats", type=int, default=200)
     ap.add_argument("--rpm", type=float, nargs="+", default=[1200.0, 5000.0])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--groups", type=int, default=1, help="data groups (thesis: 5)")
+    ap.add_argument("--groups", type=int, default=1,
+                    help="data groups (thesis: 5; 0: the reference steps only)")
     ap.add_argument("--open-only", action="store_true", help="open-loop statistics only")
     a = ap.parse_args()
     p = ej.default_params("bench")
@@ -202,7 +207,7 @@ def main():
             results = json.load(f)
     for rpm in a.rpm:
         r = run_speed(p, rpm, a.per_step, a.stats, a.seed, a.groups, a.open_only)
-        key = str(int(rpm)) + ("_open" if a.open_only else "")
+        key = str(int(rpm)) + ("_open" if a.open_only else "") + ("_steps" if not a.groups else "")
         results[key] = r
         skip = ("calibration", "model_reduction", "thesis")
         print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))

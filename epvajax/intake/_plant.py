@@ -8,8 +8,8 @@ Cycle-to-cycle variation (:class:`Variation`), the same mechanism for both plant
 - a **slow, correlated** part: the supply pressure's drift over many cycles (the
   regulator and compressor), an AR(1) process per cycle
   ``s_{k+1} = rho s_k + sqrt(1 - rho^2) sigma w_k``;
-- an **independent** part: the supply plenum's cycle-to-cycle fluctuation (``plenum_sigma``,
-  new every cycle: the plenum refills within a cycle), each solenoid's delay jitter (per
+- an **independent** part: a white cycle-to-cycle supply fluctuation (``plenum_sigma``, a
+  modelling choice at 5000 rpm, see :mod:`._variation`), each solenoid's delay jitter (per
   cycle, Gaussian) and the sensor noise (per sample).
 
 A per-cycle integrator can only remove the first (the second is new every cycle); the

@@ -246,7 +246,7 @@ def _cycle_row(rec, k, closed, d1o, d1o_fo, d2o, d2o_fo):
 
 def _step_summary(rec, a, b):
     """The closed-loop cycles ``a:b`` at one reference: cycles to within 0.5 mm, the
-    steady (second-half) maximum error, mean and 3 sigma of the peak (mm) and the 3 sigma
+    error of the first cycle (reference minus peak), the steady (second-half) maximum error, mean and 3 sigma of the peak (mm) and the 3 sigma
     of the lift integral (% of its mean)."""
     ref = rec["reference"]
     err = ref[a:b] - rec["peak"][a:b]
@@ -261,6 +261,7 @@ def _step_summary(rec, a, b):
         cycles=int(b - a),
         cycles_to_0p5mm=int(within[0]) + 1 if within.size else None,
         in_one_cycle=bool(within.size and within[0] <= 1),
+        first_cycle_error_mm=_f(err[0], 1e3) if err.size else None,
         max_abs_steady_error_mm=_f(np.max(np.abs(ss)), 1e3) if ss.size else None,
         peak_mean_mm=_f(mp if mp is not None else np.nan, 1e3),
         peak_three_sigma_mm=_f(s3p if s3p is not None else np.nan, 1e3),

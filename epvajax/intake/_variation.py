@@ -17,9 +17,11 @@ The bench we model, one set of physical sources for both speeds:
   ``SUPPLY_TAU`` = 2 s, ``rho = exp(-T/tau)`` per cycle (0.951 at 1200 rpm, 0.988 at 5000);
 - **solenoid delay jitter** (driver and armature), equal on both solenoids, the same in us at
   both speeds;
-- **supply plenum fluctuation**: new every cycle (the plenum refills within a cycle); the
-  thesis names it at 5000 rpm (Sec. 5.3.2: the supply pressure near the actuator falls with
-  the air demand, which is four times the 1200 rpm demand per second); zero at 1200 rpm;
+- **supply fluctuation** (``plenum_sigma``): new every cycle, zero at 1200 rpm. A modelling
+  choice that stands for the part of the 5000 rpm variation a per-cycle integrator cannot
+  remove: the thesis itself blames its smaller reduction at 5000 rpm on the fixed control
+  sample rate (Sec. 5.3.3), and its supply remark there is about a supply that sags with
+  the lift and recovers slowly (the cause it gives for the 10 -> 7 mm undershoot);
 - **sensor noise** 15 um (per sample).
 
 The 1200 rpm point fixes the first two: 3 sigma over 200 cycles ``THREE_SIGMA_1200`` = 0.65
