@@ -107,3 +107,33 @@ def test_known_state_pdc_holds_the_peak_against_back_pressure():
     pk = np.asarray(out.peak) / MM
     assert np.max(np.abs(pk - 11.0)) < 0.4
     assert np.ptp(np.asarray(out.back_pressure)) > 0
+
+
+def test_table_lag_interpolates_and_holds_at_the_ends():
+    from types import SimpleNamespace
+
+    from epvajax.exhaust import table_lag
+
+    cfg = SimpleNamespace(table_lift=jnp.array([6e-3, 8e-3, 10e-3]),
+                          table_lag=jnp.array([3.6e-3, 4.2e-3, 4.9e-3]))
+    got = table_lag(cfg, jnp.array([7e-3, 9.5e-3, 4e-3, 12e-3]))
+    np.testing.assert_allclose(got, [3.9e-3, 4.725e-3, 3.6e-3, 4.9e-3], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_table_feedforward_tracks_a_repeatable_back_pressure_and_not_a_varying_one():
+    """The bench's real-time scheme (offline lag table + PI, Secs. 4.5, 5.4): with the
+    chamber at the same pressure every cycle it tracks like the predictive loop; with the
+    chamber's 0-14.5 psi drops it cannot follow them within the cycle."""
+    quiet = ep.exhaust.replace_settings(default_settings(), chamber_var=0.0)
+    kw = dict(rpm=600, supply_psi=120, reference_mm=[8, 6, 10], cycles_per_step=6,
+              back_pressure="chamber", seed=0, feedforward="table")
+    r, out = control_exhaust(settings=quiet, **kw)
+    steps = r["summary"]["steps"]
+    assert all(s["first_cycle_error_mm"] < 0.3 for s in steps)
+    assert r["summary"]["steady_state_max_abs_error_mm"] < 0.3
+    assert not np.any(np.asarray(out.fired_by_prediction))  # no prediction in the cycle
+    lags = np.asarray(out.lag) / 40e-6
+    np.testing.assert_allclose(lags, np.round(lags), atol=1e-6)  # on the sample grid
+    r2, _ = control_exhaust(**kw)
+    assert r2["summary"]["steady_state_max_abs_error_mm"] > 1.0

@@ -11,8 +11,8 @@ import numpy as np
 from .._errors import EpvaError
 from .._params import default_params
 from ..units import MM, MS, PSI
-from ._config import PLANTS
-from ._lags import lag_table
+from ._config import FEEDFORWARDS, PLANTS
+from ._lags import lag_table, with_table
 from ._loop import run
 from ._make import make_config
 from ._settings import default_settings, replace_settings
@@ -52,8 +52,14 @@ def control_exhaust(
     source="kalman",
     use_icp=True,
     predictor="sampled",
+    feedforward="predictive",
 ):
     """Run the closed-loop exhaust lift control (Secs. 4.3-4.4, 5.4).
+
+    ``feedforward``: ``"predictive"`` (the model-based predictive feedforward, PDC + ICP on
+    the Kalman estimate, fired within the cycle) or ``"table"`` (the bench's real-time
+    scheme: the offline lag table of :func:`realtime_table` for the trimmed reference,
+    Secs. 4.5 and 5.4); both with the per-cycle PI of ``settings``.
 
     **Returns:** ``(result, out)``: a JSON-ready dict in mm/ms/psi (``cycles``, ``kalman``,
     ``prediction``, ``summary``) and the raw :class:`CycleOut` (SI, with traces).
@@ -64,6 +70,8 @@ def control_exhaust(
         raise EpvaError(f"noise_mm must be >= 0, got {noise_mm}")
     if not (isinstance(rpm, (int, float)) and 100.0 <= rpm <= 3000.0):
         raise EpvaError(f"rpm must be in [100, 3000] (the 16 ms controlled window), got {rpm}")
+    if feedforward not in FEEDFORWARDS:
+        raise EpvaError(f"feedforward {feedforward!r} unknown; valid: {', '.join(FEEDFORWARDS)}")
     refs, steps = references_for(reference_mm, cycles_per_step)
     params = default_params("exhaust") if params is None else params
     s = default_settings() if settings is None else settings
@@ -71,6 +79,8 @@ def control_exhaust(
     cfg = make_config(params, s, rpm=rpm, supply_psi=supply_psi, kind=back_pressure,
                       source=source, use_icp=use_icp, plant=plant,
                       predictor=predictor)  # fmt: skip
+    if feedforward == "table":
+        cfg = with_table(cfg)
     out = run(cfg, refs, jax.random.PRNGKey(int(seed)))
     return summarize(out, steps), out
 

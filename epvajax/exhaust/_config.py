@@ -28,6 +28,7 @@ EPS_T = 1e-9  # s: tolerance of the comparisons of sample times with switching t
 N_SUB = 2  # plant RK4 substeps per 40 us sample (20 us)
 PLANTS = ("level_two", "level_one")
 PREDICTORS = ("sampled", "closed_form")
+FEEDFORWARDS = ("predictive", "table")
 SOURCES = ("kalman", "true")
 PDC_HORIZON = 10e-3  # s: a valve still rising this long after the pulse "never stops"
 # level-one plant: its identified model is overdamped and peaks up to ~12 ms after the
@@ -62,6 +63,14 @@ class ExhaustConfig(eqx.Module):
     n_dt1: int = eqx.field(static=True)  # samples to the first sample at or after dt1
     n_dt2: int = eqx.field(static=True)  # dt2 in samples
     n_pdc: int = eqx.field(static=True)  # PDC horizon in samples (sampled predictor)
+    #: the offline lag table of the ``"table"`` feedforward (Sec. 4.5): lifts (m, rising)
+    #: and the solenoid-2 lags (s) that give them; unused by the predictive feedforward
+    table_lift: jnp.ndarray | None = None
+    table_lag: jnp.ndarray | None = None
+    #: ``"predictive"``: solenoid 2 fired when the PDC of the ICP reaches the reference
+    #: (Secs. 4.3-4.4); ``"table"``: at the table's lag for the trimmed reference, no
+    #: prediction in the cycle (the bench's real-time scheme, Secs. 4.5 and 5.4)
+    feedforward: str = eqx.field(static=True, default="predictive")
 
 
 def with_fields(cfg: ExhaustConfig, **fields) -> ExhaustConfig:

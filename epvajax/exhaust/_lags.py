@@ -18,14 +18,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
-from ..units import MS, PSI
+from ..units import MM, MS, PSI
 from ._identify import fit_model
-from ._loop import run_single_cycles
+from ._config import ExhaustConfig, with_fields
+from ._loop import nominal_chamber_mass, run_single_cycles
 from ._make import make_config
 from ._settings import ExhaustSettings, replace_settings
 
 #: The open-loop lags (ms) of the sweep the open-loop lag is interpolated on.
 LAG_SWEEP_MS = np.arange(2.6, 8.0 + 1e-9, 0.05)
+#: The lifts (m) of the real-time scheme's offline table (:func:`realtime_table`).
+TABLE_LIFTS = np.arange(4.0, 13.0 + 1e-9, 0.25) * MM
 
 
 def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, back_psi=60.0,
@@ -68,3 +71,38 @@ def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, bac
     lag_max = jnp.full(lifts.shape, float(s.lag_max))
     pk, lag = run_single_cycles(cl, jnp.asarray(lifts), lag_max, m0)
     return dict(lift=lifts, lag=np.asarray(lag), open_loop_lag=ol_lag, peak=np.asarray(pk))
+
+
+def realtime_table(cfg: ExhaustConfig, lifts=TABLE_LIFTS):
+    """The offline feedforward table of the bench's real-time scheme (Secs. 4.5, 5.4).
+
+    The thesis ran no prediction in real time: "the developed strategy was used to
+    calculate the lag between the activation of the first and the second solenoid for
+    different lift set points in simulation" (Sec. 4.5). So here: for each lift, one cycle
+    of the predictive controller (PDC + ICP on the noise-free state, no PI) on ``cfg``'s
+    plant at its nominal back pressure (blowdown: ``p_evo``; chamber: the recovered
+    pressure, no drop), and the lag at which it commands solenoid 2.
+
+    **Returns:** ``(lifts, lags)`` (m, s) over the lifts the predictor reached before
+    ``lag_max`` (lifts rising), for :func:`epvajax.exhaust.with_table`.
+    """
+    lifts = jnp.asarray(lifts, dtype=jnp.float64)
+    s = cfg.settings
+    nominal = with_fields(cfg, closed=True, feedforward="predictive", source="true")
+    n = lifts.shape[0]
+    draws = jnp.full((n,), s.p_evo) if cfg.kind == "blowdown" else jnp.zeros((n,))
+    _, lags = run_single_cycles(nominal, lifts, jnp.full((n,), s.lag_max),
+                                nominal_chamber_mass(cfg), draws)  # fmt: skip
+    lags = np.asarray(lags)
+    ok = np.isfinite(lags) & (lags < float(s.lag_max) - 1e-9)
+    if ok.sum() < 2:
+        raise EpvaError("the predictive controller reached fewer than two of the table's lifts")
+    return np.asarray(lifts)[ok], lags[ok]
+
+
+def with_table(cfg: ExhaustConfig, lifts=TABLE_LIFTS) -> ExhaustConfig:
+    """``cfg`` with the real-time scheme's feedforward: the lag of :func:`realtime_table`
+    for the trimmed reference, looked up before each cycle, and the per-cycle PI."""
+    table_lift, table_lag = realtime_table(cfg, lifts)
+    return with_fields(cfg, closed=True, feedforward="table",
+                       table_lift=jnp.asarray(table_lift), table_lag=jnp.asarray(table_lag))

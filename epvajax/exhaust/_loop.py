@@ -13,6 +13,10 @@ Each cycle, from the solenoid-1 command (t = 0), at every 40 us sample:
 5. solenoid 2 is commanded at the first sample where that peak reaches the reference
    plus the PI trim (or at ``lag_max``), so the pulse ends ``dt2`` later.
 
+With the ``"table"`` feedforward (the bench's real-time scheme, Secs. 4.5 and 5.4) steps
+3-5 are replaced by a lag looked up before the cycle: solenoid 2 is commanded at the
+offline table's lag for the reference plus the PI trim (:func:`table_lag`).
+
 With the level-one plant the PDC takes a valve still creeping at its horizon to end where
 it is then (:func:`._piecewise.pdc_creep`).
 
@@ -226,7 +230,7 @@ def _sample(cfg: ExhaustConfig, cc: _CycleConsts, c, k):
     active = t >= dt1 - EPS_T
     xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (x_true, v_true)
     xq, vq = predict_pulse_end(cfg, cc.model, xs, vs, cc.tr)
-    if cfg.closed:
+    if cfg.closed and cfg.feedforward == "predictive":
         hit = predict_peak(cfg, cc.model, xq, vq, cc.tr) >= cc.r_eff
     else:
         hit = jnp.asarray(False)
@@ -337,6 +341,12 @@ def _pi_trim(cfg: ExhaustConfig, ref, measured, integ, trim):
     return integ_new, trim_new
 
 
+def table_lag(cfg: ExhaustConfig, lift):
+    """The solenoid-2 lag (s) of the offline table for the lift ``lift`` (m): linear
+    interpolation in ``cfg.table_lift``/``cfg.table_lag``, held at the table's ends."""
+    return jnp.interp(lift, cfg.table_lift, cfg.table_lag)
+
+
 def _cycle(cfg: ExhaustConfig, carry, inputs):
     """One engine cycle. carry = (m_chamber, integ, trim, y_act); inputs = (ref, draw,
     lag_cmd, noise). ``y_act`` is the level-one actuator's states at the cycle start
@@ -348,6 +358,9 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     model, observers = _cycle_model(cfg, p_before)
     release = cfg.on_time + cfg.settings.dt_off
     tr = transitions(model, cfg.settings.dt) if cfg.predictor == "sampled" else None
+    if cfg.closed and cfg.feedforward == "table":  # commanded on the sample grid
+        dt = cfg.settings.dt
+        lag_cmd = jnp.round(table_lag(cfg, ref + trim) / dt) * dt
     cc = _CycleConsts(model=model, observers=observers, tr=tr, gas=gas, noise=noise,
                       r_eff=ref + trim, lag_cmd=lag_cmd, release=release)  # fmt: skip
     c0 = (st0, jnp.zeros(2), jnp.asarray(False), jnp.asarray(jnp.inf))
@@ -391,6 +404,14 @@ def run_with_draws(cfg: ExhaustConfig, references, draws, noise, lags, m_ch0) ->
     return out
 
 
+def nominal_chamber_mass(cfg: ExhaustConfig):
+    """The chamber's gas mass (kg) at its recovered pressure, 5 psi below its supply (the
+    state a run starts from; unused by the blowdown)."""
+    s = cfg.settings
+    p = cfg.params.p_atm + s.chamber_supply - 5.0 * PSI
+    return p * s.chamber_volume / (cfg.params.gas_r * s.chamber_temp)
+
+
 @eqx.filter_jit
 def run(cfg: ExhaustConfig, references, key, lags=None) -> CycleOut:
     """Run len(references) cycles of the loop (jitted; the configuration's static fields
@@ -415,9 +436,7 @@ def run(cfg: ExhaustConfig, references, key, lags=None) -> CycleOut:
     noise = s.noise * jax.random.normal(k2, (n, cfg.n_window), dtype=jnp.float64)
     if lags is None or cfg.closed:
         lags = jnp.full((n,), 1.0) * s.lag_max
-    m_ch0 = (cfg.params.p_atm + s.chamber_supply - 5.0 * PSI) * s.chamber_volume / (
-        cfg.params.gas_r * s.chamber_temp
-    )
+    m_ch0 = nominal_chamber_mass(cfg)
     carry0 = (m_ch0, jnp.zeros(()), jnp.zeros(()), _actuator_rest(cfg))
     _, out = jax.lax.scan(lambda c, i: _cycle(cfg, c, i), carry0, (references, draws, lags, noise))
     return out
