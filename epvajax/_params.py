@@ -2,8 +2,10 @@
 
 All values are SI. The thesis gives no numbers for the hardware, so every value below was
 chosen as a physically plausible figure and then calibrated to the responses the thesis
-describes (Sec. 2.4.2 for ``chapter2``, Tables 5.1-5.3 for ``bench``). The unit and the
-source or reasoning of each value is in :data:`PARAM_INFO` (and in ``docs/MODEL.md``).
+describes (Sec. 2.4.2 for ``chapter2``, Tables 5.1-5.3 for ``bench``). The unit, the
+source or reasoning and the valid range of each value are in :data:`PARAM_INFO` (and in
+``docs/MODEL.md``); :data:`PARAM_RELATIONS` are the relations between parameters, and
+:func:`check_params` refuses concrete values that break either.
 
 Public names of the parameters users fit (stable): ``c_f``, ``cd_in``, ``cd_out``,
 ``alpha_p``, ``cd_in_l``, ``cd_out_l``, ``alpha_l``, ``cd_oil_in``, ``cd_oil_out``; the
@@ -14,12 +16,82 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
+from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
+
+from ._errors import EpvaError
+
+_INF = math.inf
+
+
+class ParamRange(NamedTuple):
+    """The interval a parameter's value must lie in (SI units).
+
+    ``low`` and ``high`` are the ends (``math.inf`` for an open end); ``low_closed`` and
+    ``high_closed`` whether the end itself is allowed: ``(0, inf)`` is
+    ``ParamRange(0.0, inf)``, ``(0, 1]`` is ``ParamRange(0.0, 1.0, high_closed=True)``.
+    """
+
+    low: float
+    high: float
+    low_closed: bool = False
+    high_closed: bool = False
+
+    def contains(self, value) -> bool:
+        """Whether the value (a float, or every element of an array) lies in the range;
+        NaN never does."""
+        v = np.asarray(value, dtype=np.float64)
+        above = v >= self.low if self.low_closed else v > self.low
+        below = v <= self.high if self.high_closed else v < self.high
+        return bool(np.all(above & below))
+
+    def describe(self) -> str:
+        """The range as text, e.g. ``(0, inf)``, ``[0, inf)`` or ``(0, 1]``."""
+        lo = "[" if self.low_closed else "("
+        hi = "]" if self.high_closed else ")"
+        return f"{lo}{self.low:.6g}, {self.high:.6g}{hi}"
+
+
+class ParamInfo(NamedTuple):
+    """What :data:`PARAM_INFO` holds per parameter: its SI unit, a description, the source
+    or reasoning of its preset values, and its valid :class:`ParamRange`."""
+
+    unit: str
+    description: str
+    source: str
+    range: ParamRange
+
+
+# Ranges: what the physics of each quantity allows (docs/MODEL.md, "Parameters").
+_POS = ParamRange(0.0, _INF)  # masses, stiffnesses, lengths, areas, volumes, dampings, ...
+_NONNEG = ParamRange(0.0, _INF, low_closed=True)  # preloads, extra volumes, delays: 0 is physical
+#: discharge coefficients: no orifice passes more than the ideal flow
+_CD = ParamRange(0.0, 1.0, high_closed=True)
+#: heat-loss factors: 1 adiabatic; the isothermal lower limit 1/gas_k is a relation (Eq. 2.20)
+_ALPHA = ParamRange(0.0, 1.0, high_closed=True)
+#: ratio of specific heats: cp = cv + R > cv, and cv >= 3/2 R for any ideal gas (monatomic)
+_GAS_K = ParamRange(1.0, 5.0 / 3.0, high_closed=True)
+_RANGES = {
+    "gas_k": _GAS_K,
+    "sol_r_off": _NONNEG,  # 0: a plain freewheel diode, no clamp resistance
+    "spool_delta": _NONNEG,
+    "delta_cl": _NONNEG,
+    "delta_p": _NONNEG,
+    "cup_volume": _NONNEG,  # 0: the instantaneous cups of Sec. 2.2
+    "p_vapour": _NONNEG,  # absolute pressure; 0 = cavitation at vacuum
+    "dt1": _NONNEG,
+    "dt2": _NONNEG,
+    "alpha_p": _ALPHA,
+    "alpha_l": _ALPHA,
+}
 
 # name: (unit, description, source or reasoning). Values live in the presets below.
-PARAM_INFO: dict[str, tuple[str, str, str]] = {
+_INFO: dict[str, tuple[str, str, str]] = {
     # --- ambient and gas
     "p_atm": ("Pa", "ambient pressure", "ISO 2533 standard atmosphere"),
     "t_atm": ("K", "ambient and supply temperature", "thesis Sec. 2.3.1: T_in = T_atm = 295 K"),
@@ -89,6 +161,12 @@ PARAM_INFO: dict[str, tuple[str, str, str]] = {
     "dt2": ("s", "solenoid 2 total delay Delta t_2", "thesis: Delta t_1 > Delta t_2"),
     # --- exhaust valve (Ch. 4)
     "r_valve": ("m", "poppet valve head radius", "intake 34 mm, exhaust 37.5 mm head (Ford 5.4 L 3V)"),
+}
+
+#: Per parameter: unit, description, source or reasoning, valid range (a :class:`ParamInfo`).
+PARAM_INFO: dict[str, ParamInfo] = {
+    name: ParamInfo(*info, _CD if name.startswith("cd_") else _RANGES.get(name, _POS))
+    for name, info in _INFO.items()
 }
 
 PUBLIC_FIT_NAMES = (
@@ -327,6 +405,203 @@ def _exhaust() -> dict[str, float]:
 PRESETS = {"chapter2": _chapter2, "bench": _bench, "exhaust": _exhaust}
 
 
+# --------------------------------------------------------------------------- valid values
+
+
+class ParamRelation(NamedTuple):
+    """A relation between parameters that every valid parameter set satisfies:
+    ``name`` (above or below) ``bound(values)``, e.g. ``r2 > r1``.
+
+    ``side`` is ``"low"`` (``bound`` is a lower limit of ``name``) or ``"high"``;
+    ``closed`` whether equality is allowed; ``text`` the relation as written in messages;
+    ``reason`` why it holds (with the thesis equation); ``needs`` the other parameters
+    ``bound`` reads.
+    """
+
+    name: str
+    side: str
+    closed: bool
+    needs: tuple[str, ...]
+    bound: object  # callable: {name: float array} -> float array
+    text: str
+    reason: str
+
+    def holds(self, values: dict) -> np.ndarray:
+        """Whether the relation holds for ``values`` (float arrays; elementwise)."""
+        x, b = values[self.name], self.bound(values)
+        if self.side == "low":
+            return x >= b if self.closed else x > b
+        return x <= b if self.closed else x < b
+
+
+#: The relations between parameters checked beside the ranges (docs/MODEL.md, "Parameters").
+PARAM_RELATIONS: tuple[ParamRelation, ...] = (
+    ParamRelation("r2", "low", False, ("r1",), lambda v: v["r1"], "r2 > r1",
+                  "the port valves' annulus pi (r2^2 - r1^2) of Eqs. (2.33)-(2.34)"),
+    ParamRelation("r_p", "low", False, ("r_cap", "damper_clearance"),
+                  lambda v: v["r_cap"] + v["damper_clearance"], "r_p > r_cap + damper_clearance",
+                  "a positive piston area A_p, Eq. (2.23)"),
+    ParamRelation("spool_travel", "high", True, ("sol_gap0",), lambda v: v["sol_gap0"],
+                  "spool_travel <= sol_gap0", "the armature cannot pass its pole face, Eq. (2.55)"),
+    ParamRelation("alpha_p", "low", True, ("gas_k",), lambda v: 1.0 / v["gas_k"],
+                  "alpha_p >= 1/gas_k", "the isothermal limit of Eq. (2.20)"),
+    ParamRelation("alpha_l", "low", True, ("gas_k",), lambda v: 1.0 / v["gas_k"],
+                  "alpha_l >= 1/gas_k", "the isothermal limit of Eq. (2.48)"),
+)
+
+# Parameter sets found valid (every leaf concrete, in range, every relation holding),
+# by id; a Params is immutable, and an entry goes when its Params is collected.
+_VALID: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
+def _concrete(x):
+    """``x`` as a float (a scalar) or a float64 NumPy array, or ``None`` where it is traced
+    (jit, grad, vmap)."""
+    if isinstance(x, float):
+        return x
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        v = np.asarray(x, dtype=np.float64)
+    except (TypeError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerArrayConversionError):
+        return None
+    return float(v) if v.ndim == 0 else v
+
+
+def _in_range(rng: ParamRange, f: float) -> bool:
+    """Whether the float ``f`` lies in ``rng`` (False for NaN)."""
+    above = f >= rng.low if rng.low_closed else f > rng.low
+    return above and (f <= rng.high if rng.high_closed else f < rng.high)
+
+
+def _show(name: str, v: np.ndarray) -> str:
+    """``name = value unit`` of a scalar, or of the first element of an array shown."""
+    unit = PARAM_INFO[name].unit
+    return f"{name} = {float(v):.6g}" + ("" if unit == "-" else f" {unit}")
+
+
+def _first_bad(ok: np.ndarray) -> tuple:
+    """The index of the first False of a bool array (``()`` for a scalar)."""
+    return () if ok.ndim == 0 else tuple(int(i[0]) for i in np.nonzero(~ok))
+
+
+def _range_error(name: str, v, where: str) -> str | None:
+    """The one-line message if the concrete value(s) ``v`` of ``name`` are out of range."""
+    rng = PARAM_INFO[name].range
+    if isinstance(v, float) and _in_range(rng, v):
+        return None
+    v = np.asarray(v)
+    finite = np.isfinite(v)
+    if not finite.all():
+        idx = _first_bad(finite)
+        label = name + (f"[{', '.join(map(str, idx))}]" if idx else "")
+        return f"{where}: {label} = {float(v[idx])!r} is not finite"
+    if rng.contains(v):
+        return None
+    lo = v >= rng.low if rng.low_closed else v > rng.low
+    hi = v <= rng.high if rng.high_closed else v < rng.high
+    idx = _first_bad(np.asarray(lo & hi))
+    shown = _show(name, v[idx])
+    if idx:
+        shown = shown.replace(f"{name} =", f"{name}[{', '.join(map(str, idx))}] =", 1)
+    return f"{where}: {shown} is outside its range {rng.describe()}"
+
+
+def _relation_error(rel: ParamRelation, values: dict, where: str) -> str | None:
+    """The one-line message if a relation fails for the concrete ``values``."""
+    ok = np.asarray(rel.holds(values))
+    if ok.all():
+        return None
+    idx = _first_bad(ok)
+    shown = ", ".join(_show(n, np.broadcast_to(values[n], ok.shape)[idx])
+                      for n in (rel.name, *rel.needs))
+    at = f" (point {', '.join(map(str, idx))})" if idx else ""
+    return f"{where}: {rel.text} does not hold: {shown}{at} ({rel.reason})"
+
+
+def check_param_value(name: str, value, where: str = "parameters") -> None:
+    """Raise :class:`epvajax.EpvaError` if the concrete ``value`` of ``name`` is outside its
+    range (:data:`PARAM_INFO`) or not finite; a traced value passes.
+
+    The message is one line: ``"<where>: c_f = -3 N s/m is outside its range (0, inf)"``.
+    """
+    _check_name(name)
+    v = _concrete(value)
+    if v is not None:
+        msg = _range_error(name, v, where)
+        if msg is not None:
+            raise EpvaError(msg)
+
+
+def check_params(params: Params, where: str = "parameters", names=None) -> Params:
+    """Check that a parameter set is physically valid; returns ``params`` unchanged.
+
+    Every concrete leaf (or the leaves ``names``) must be finite and inside its range
+    (:data:`PARAM_INFO`), and every relation of :data:`PARAM_RELATIONS` whose parameters
+    are all concrete (and, with ``names``, that involves one of them) must hold. Traced
+    leaves (under ``jax.jit``, ``jax.grad``, ``jax.vmap``) are skipped, so the check never
+    breaks a transformation; leaves with a batch axis are checked element by element.
+
+    **Raises:** :class:`epvajax.EpvaError`, one line naming ``where``, the parameter, its
+    value and its range, e.g. ``"simulate: c_f = -3 N s/m is outside its range (0, inf)"``.
+    """
+    if names is None and _VALID.get(id(params)) is params:
+        return params
+    todo = PARAM_NAMES if names is None else tuple(names)
+    leaves = vars(params)  # the fields, without equinox's attribute machinery (fast)
+    values = {}
+    for name in todo:
+        v = _concrete(leaves[name])
+        if v is not None:
+            msg = _range_error(name, v, where)
+            if msg is not None:
+                raise EpvaError(msg)
+            values[name] = v
+    all_concrete = len(values) == len(todo)
+    for rel in PARAM_RELATIONS:
+        involved = (rel.name, *rel.needs)
+        if names is not None and not any(n in values for n in involved):
+            continue
+        for n in involved:
+            if n not in values:
+                values[n] = _concrete(leaves[n])
+        if any(values[n] is None for n in involved):
+            all_concrete = False
+            continue
+        msg = _relation_error(rel, values, where)
+        if msg is not None:
+            raise EpvaError(msg)
+    if names is None and all_concrete:
+        _VALID[id(params)] = params
+    return params
+
+
+def param_range(name: str, params: Params | None = None) -> ParamRange:
+    """The valid range of ``name``: its :data:`PARAM_INFO` range, narrowed by the
+    :data:`PARAM_RELATIONS` bounding it where ``params`` gives the other parameters
+    (e.g. ``alpha_p`` in ``[1/gas_k, 1]``)."""
+    _check_name(name)
+    rng = PARAM_INFO[name].range
+    if params is None:
+        return rng
+    for rel in PARAM_RELATIONS:
+        if rel.name != name:
+            continue
+        vals = {n: _concrete(getattr(params, n)) for n in rel.needs}
+        if not all(isinstance(v, float) for v in vals.values()):  # traced or batched
+            continue
+        b = float(rel.bound(vals))
+        if rel.side == "low" and b >= rng.low:
+            rng = rng._replace(low=b, low_closed=rel.closed)
+        elif rel.side == "high" and b <= rng.high:
+            rng = rng._replace(high=b, high_closed=rel.closed)
+    return rng
+
+
+_VALID_PRESETS: set[str] = set()  # presets whose values passed check_params
+
+
 def _as_params(values: dict[str, float]) -> Params:
     return Params(**{k: jnp.asarray(float(v), dtype=jnp.float64) for k, v in values.items()})
 
@@ -339,11 +614,17 @@ def default_params(preset: str = "chapter2") -> Params:
     - `preset`: ``"chapter2"`` (the 4-valve head of chapter 2, the default), ``"bench"``
       (the 3-valve head of chapters 3-5) or ``"exhaust"`` (chapter 4).
 
-    **Returns:** a :class:`Params` pytree of float64 scalars.
+    **Returns:** a :class:`Params` pytree of float64 scalars (inside every range).
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
-    return _as_params(PRESETS[preset]())
+    params = _as_params(PRESETS[preset]())
+    if preset in _VALID_PRESETS:  # the same values as the first time: known valid
+        _VALID[id(params)] = params
+        return params
+    check_params(params, f"preset {preset!r}")
+    _VALID_PRESETS.add(preset)
+    return params
 
 
 def _check_name(name: str) -> None:
@@ -357,16 +638,23 @@ def replace_params(params: Params, **values) -> Params:
     """A copy of ``params`` with the named fields replaced (values in SI units).
 
     Values may be Python floats or JAX arrays (so this works under ``jax.grad``).
-    An unknown name raises ``ValueError`` listing the valid names.
+    An unknown name raises ``ValueError`` listing the valid names; a concrete value
+    outside its range, or one that breaks a relation (:func:`check_params`), raises
+    :class:`epvajax.EpvaError` (traced values are not checked).
     """
     for name in values:
         _check_name(name)
     names = list(values)
-    return eqx.tree_at(
+    new = eqx.tree_at(
         lambda p: [getattr(p, n) for n in names],
         params,
         [jnp.asarray(values[n], dtype=jnp.float64) for n in names],
     )
+    check_params(new, "replace_params", names)
+    if _VALID.get(id(params)) is params and all(_concrete(values[n]) is not None
+                                                 for n in names):
+        _VALID[id(new)] = new
+    return new
 
 
 def get_param(params: Params, name: str):
@@ -383,18 +671,23 @@ def params_to_dict(params: Params) -> dict[str, float]:
 def params_from_dict(values: dict, base: Params | None = None, where: str = "parameters") -> Params:
     """Parameters from a dict of name -> SI value, on top of ``base`` (default chapter2).
 
-    Unknown names or non-finite values raise ``ValueError`` naming them and ``where``.
+    Unknown names, values that are not numbers, non-finite values, values outside their
+    range and broken relations raise ``ValueError`` (:class:`epvajax.EpvaError`) naming
+    them and ``where``.
     """
     base = default_params() if base is None else base
     clean = {}
     for k, v in values.items():
         if k not in PARAM_INFO:
-            raise ValueError(f"{where}: unknown parameter {k!r}")
+            raise EpvaError(f"{where}: unknown parameter {k!r}")
         try:
             f = float(v)
         except (TypeError, ValueError):
-            raise ValueError(f"{where}: parameter {k!r} is not a number: {v!r}") from None
-        if not math.isfinite(f):
-            raise ValueError(f"{where}: parameter {k!r} is not finite: {v!r}")
+            raise EpvaError(f"{where}: parameter {k!r} is not a number: {v!r}") from None
+        check_param_value(k, f, where)
         clean[k] = f
-    return replace_params(base, **clean) if clean else base
+    if not clean:
+        return base
+    new = eqx.tree_at(lambda p: [getattr(p, n) for n in clean], base,
+                      [jnp.asarray(v, dtype=jnp.float64) for v in clean.values()])
+    return check_params(new, where)

@@ -95,10 +95,14 @@ def main():
     weights = None if args.preset == "chapter2" else BENCH_WEIGHTS
     ops = _ops(targets)
     x0 = np.log([float(getattr(base, n)) for n in free])
+    hi = x0 + BOUND
+    if "r1" in free:  # r2 > r1 (epvajax.PARAM_RELATIONS): the port inside the valve's face
+        k = list(free).index("r1")
+        hi[k] = min(hi[k], np.log(float(base.r2)) - 1e-3)
     t0 = time.time()
     sol = least_squares(
         residuals, x0, args=(base, ops, targets, free, weights), diff_step=1e-3,
-        max_nfev=args.max_nfev, bounds=(x0 - BOUND, x0 + BOUND),
+        max_nfev=args.max_nfev, bounds=(x0 - BOUND, hi),
     )
     print(f"least_squares: {sol.nfev} evaluations, cost {sol.cost:.4g}, {time.time() - t0:.0f} s")
     vals = dict(zip(free, np.exp(sol.x)))

@@ -1,5 +1,5 @@
-"""Print the parameter table (name, unit, chapter2 and bench values, source) as Markdown,
-and with ``--write`` put it into docs/MODEL.md between the PARAM-TABLE markers.
+"""Print the parameter table (name, unit, valid range, the presets' values, source) as
+Markdown, and with ``--write`` put it into docs/MODEL.md between the PARAM-TABLE markers.
 
 Run: ``.venv/bin/python experiments/param_table.py --write``
 """
@@ -11,15 +11,22 @@ import epvajax as e
 MARK = "<!-- PARAM-TABLE -->"
 
 
+def range_text(name: str) -> str:
+    """The range of ``name`` with the relations bounding it, e.g. ``(0, 1], >= 1/gas_k``."""
+    rels = [r.text.split(" ", 1)[1] for r in e.PARAM_RELATIONS if r.name == name]
+    return ", ".join([e.PARAM_INFO[name].range.describe(), *rels])
+
+
 def table() -> str:
     presets = list(e.PRESETS)
     vals = {p: e.params_to_dict(e.default_params(p)) for p in presets}
-    head = "| name | unit | " + " | ".join(presets) + " | meaning | source or reasoning |"
-    lines = [head, "|" + "---|" * (4 + len(presets))]
+    head = ("| name | unit | range | " + " | ".join(presets)
+            + " | meaning | source or reasoning |")
+    lines = [head, "|" + "---|" * (5 + len(presets))]
     for name in e.PARAM_NAMES:
-        unit, desc, src = e.PARAM_INFO[name]
+        unit, desc, src, _ = e.PARAM_INFO[name]
         cells = " | ".join(f"{vals[p][name]:.6g}" for p in presets)
-        lines.append(f"| `{name}` | {unit} | {cells} | {desc} | {src} |")
+        lines.append(f"| `{name}` | {unit} | {range_text(name)} | {cells} | {desc} | {src} |")
     return "\n".join(lines) + "\n"
 
 

@@ -50,17 +50,21 @@ class Affine(Bijector):
 
 
 class Log(Bijector):
-    """x = exp(u): positive values (x > 0)."""
+    """x = low + exp(u): values above ``low`` (default 0: positive values), for a range
+    open above, such as a fit bound ``(low, inf)``."""
+
+    low: float = eqx.field(static=True, default=0.0)
 
     def forward(self, u):
-        return jnp.exp(u)
+        return self.low + jnp.exp(u)
 
     def inverse(self, x):
-        safe = jnp.where(x > 0, x, 1.0)
-        return jnp.where(x > 0, jnp.log(safe), jnp.nan)
+        d = x - self.low
+        safe = jnp.where(d > 0, d, 1.0)
+        return jnp.where(d > 0, jnp.log(safe), jnp.nan)
 
     def describe(self):
-        return "(0, inf)"
+        return f"({self.low:g}, inf)"
 
 
 class Interval(Bijector):

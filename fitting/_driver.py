@@ -156,6 +156,13 @@ def _rejected(run: _LMRun, it, pred, loss_old):
     return stall_verdict(d_gn, run.last_se, near, tiny, settled, refuted, gn_rise)
 
 
+def _max_iter_reason(method: str, iterations: int) -> str:
+    """The stop reason of a run that ended at ``max_iter``, before any convergence test of
+    ``method`` held (so not converged)."""
+    return (f"max_iter: {method} stopped after {iterations} iterations before its "
+            "convergence test held")
+
+
 def lm_drive(full_fn, res_fn, u0, settings, n_obs: int, record) -> DriveResult:
     """Levenberg-Marquardt (:mod:`epvajax.lsq`: Marquardt scaling, Nielsen's damping) with
     the fit's stopping rules (:func:`accepted_step_verdict` after an accepted step;
@@ -183,7 +190,7 @@ def lm_drive(full_fn, res_fn, u0, settings, n_obs: int, record) -> DriveResult:
     state = lm_init(u0, r0, jac0)
     record(0, 0.5 * jnp.sum(r0**2), u0, dict(lam=float(state.lam)))
     run = _LMRun(full_fn, res_fn, settings, n_obs, record, state, _loss(r0))
-    converged, reason, it = False, "max_iter", 0
+    converged, reason, it = False, None, 0
     while it < settings.max_iter:
         it += 1
         step, pred = lm_propose(run.state)
@@ -200,6 +207,8 @@ def lm_drive(full_fn, res_fn, u0, settings, n_obs: int, record) -> DriveResult:
             if verdict is not None:
                 converged, reason = verdict
                 break
+    if reason is None:
+        reason = _max_iter_reason("Levenberg-Marquardt", it)
     return DriveResult(run.state.u, it, converged, reason, t_first)
 
 
@@ -218,15 +227,25 @@ def optimistix_drive(model, res_fn, u0, settings, record) -> DriveResult:
     u = sol.value
     iterations = int(sol.stats["num_steps"])
     converged = bool(sol.result == optx.RESULTS.successful)
-    reason = "optimistix: " + ("converged" if converged else "did not converge")
+    if converged:
+        reason = "optimistix: converged (its rtol = atol = 1e-8 met)"
+    elif bool(sol.result == optx.RESULTS.max_steps_reached):
+        reason = _max_iter_reason("optimistix", iterations)
+    else:
+        reason = f"optimistix: did not converge ({optx.RESULTS[sol.result]})"
     record(iterations, 0.5 * jnp.sum(res_fn(u) ** 2), u)
     return DriveResult(u, iterations, converged, reason, 0.0)
 
 
 def optax_drive(model, u0, settings, record) -> DriveResult:
     """optax's Adam (``settings.method == "adam"``) or SGD at ``settings.learning_rate`` on
-    the loss ``0.5 sum r^2`` of ``model.residuals_ad``; converged ("loss settled") once the
-    loss changed by at most 1e-6 of its best for 10 iterations in a row."""
+    the loss ``0.5 sum r^2`` of ``model.residuals_ad``, ``settings.max_iter`` iterations at
+    most; it stops early once the loss changed by at most 1e-6 of its best for 10
+    iterations in a row.
+
+    These optimisers have no convergence test of their own (a settled loss is not a tested
+    optimum: a small learning rate settles anywhere), so the result is never
+    ``converged``; the reason says why it stopped."""
     s = settings
     opt = optax.adam(s.learning_rate) if s.method == "adam" else optax.sgd(s.learning_rate)
     vg = eqx.filter_jit(
@@ -238,7 +257,7 @@ def optax_drive(model, u0, settings, record) -> DriveResult:
     loss, g = vg(model, u)
     t_first = time.perf_counter() - t0
     record(0, loss, u)
-    converged, reason, best = False, "max_iter", float(loss)
+    best = float(loss)
     calm = 0
     iterations = 0
     for it in range(1, s.max_iter + 1):
@@ -250,6 +269,12 @@ def optax_drive(model, u0, settings, record) -> DriveResult:
         calm = calm + 1 if abs(best - float(loss)) <= 1e-6 * best else 0
         best = min(best, float(loss))
         if calm >= 10:
-            converged, reason = True, "loss settled"
             break
-    return DriveResult(u, iterations, converged, reason, t_first)
+    if calm >= 10:
+        reason = (f"{s.method} has no convergence test: stopped after {iterations} "
+                  "iterations with the loss settled (within 1e-6 of its best for 10 "
+                  "iterations), not a tested optimum")
+    else:
+        reason = (f"max_iter: {s.method} stopped after {iterations} iterations; it has no "
+                  "convergence test of its own")
+    return DriveResult(u, iterations, False, reason, t_first)

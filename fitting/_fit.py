@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from epvajax import EpvaError, Params, default_params
+from epvajax import EpvaError, Params, check_params, default_params
 from epvajax.bench import Recording
 from epvajax.units import MM
 
@@ -25,7 +25,13 @@ from ._problem import (
     label_of,
     select_cycles,
 )
-from ._properties import DEFAULT_FREE, default_properties, to_unconstrained, trainable_names
+from ._properties import (
+    DEFAULT_FREE,
+    bounds_bijectors,
+    default_properties,
+    to_unconstrained,
+    trainable_names,
+)
 from ._result import FitResult
 from ._summary import summarize
 
@@ -37,6 +43,11 @@ class FitSettings:
     """How to fit (all fields have working defaults)."""
 
     free: tuple[str, ...] = DEFAULT_FREE
+    #: user bounds ``{name: (low, high)}`` (SI) of free parameters: each fitted inside the
+    #: open interval (``high`` may be ``inf``), which must lie in the parameter's range and
+    #: contain its start value; the others get their default bijector (docs/FITTING.md,
+    #: "Bounds")
+    bounds: dict[str, tuple[float, float]] | None = None
     nuisance: tuple[str, ...] = ("offset",)
     cycle_nuisance: tuple[str, ...] = ("shift", "lag")
     method: str = "lm"
@@ -87,6 +98,8 @@ def _validate(s: FitSettings):
         raise EpvaError(f"max_cycles must be >= 1, got {s.max_cycles}")
     if not s.free:
         raise EpvaError("nothing to fit: the free set is empty")
+    if s.bounds is not None and not isinstance(s.bounds, dict):
+        raise EpvaError(f"bounds must be a dict of name: (low, high), got {s.bounds!r}")
 
 
 
@@ -113,20 +126,22 @@ def build_problem(recordings: list[Recording], params: Params | None = None,
     **Returns:** a :class:`FitProblem`; ``u0`` holds the start values of the physical
     parameters through their bijectors and zeros for every nuisance.
 
-    **Raises:** :class:`epvajax.EpvaError` on invalid settings, no recordings, or a
-    Jacobian over 6e7 entries.
+    **Raises:** :class:`epvajax.EpvaError` on invalid settings, start values or frozen
+    values outside their ranges (:func:`epvajax.check_params`), bounds that do not fit
+    the ranges or the start values, no recordings, or a Jacobian over 6e7 entries.
     """
     s = settings or FitSettings()
     _validate(s)
+    params = default_params("bench") if params is None else params
+    check_params(params, "fit start values")
+    props = default_properties(s.free, bounds_bijectors(s.bounds, tuple(s.free), params), params)
     if not recordings:
         raise EpvaError("fit needs at least one recording")
-    params = default_params("bench") if params is None else params
     labels = labels or [label_of(r, k) for k, r in enumerate(recordings)]
     if len(set(labels)) != len(labels):
         labels = [f"{lab}#{k}" for k, lab in enumerate(labels)]
     sels = [select_cycles(r, s.max_cycles, lab) for r, lab in zip(recordings, labels)]
     groups = build_groups(sels, s.lead_periods)
-    props = default_properties(s.free)
     phys_names = trainable_names(props)
     nuis_index = tuple((kind, r) for r in range(len(sels)) for kind in s.nuisance)
     model = FitModel(
@@ -234,7 +249,12 @@ def fit(
       a dict of the current physical parameter values (for a progress display).
 
     **Returns:** a :class:`FitResult` (values, standard errors, 95% intervals,
-    correlations, warnings, residual statistics, history).
+    correlations, warnings, residual statistics, history). ``converged`` is true only where
+    a convergence test of the method held (never for ``adam`` and ``sgd``, nor at
+    ``max_iter``).
+
+    **Raises:** :class:`epvajax.EpvaError` as :func:`build_problem` (start values and
+    frozen values outside their ranges, bounds that do not fit, invalid settings).
     """
     s = settings or FitSettings()
     problem = build_problem(recordings, params, s, labels=labels)
@@ -243,5 +263,10 @@ def fit(
     history, record = _recorder(problem, t_start, callback)
     result = drive_problem(problem, s, full_fn, record)
     wall = time.perf_counter() - t_start
-    return summarize(problem, result, full_fn, s, history, wall, evaluate_full)
+    out = summarize(problem, result, full_fn, s, history, wall, evaluate_full)
+    try:  # the ranges hold by the bijectors; a relation with a frozen parameter may not
+        check_params(out.params, "the fitted model")
+    except EpvaError as e:
+        out.warnings.append(str(e))
+    return out
 

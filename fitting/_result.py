@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from epvajax import atomic_write_text
+from epvajax import PARAM_NAMES, atomic_write_text
 from epvajax.units import MM, PSI
 
 
@@ -75,8 +75,19 @@ class FitResult:
     def values(self) -> dict[str, float]:
         return {k: v.value for k, v in self.parameters.items()}
 
+    def model_parameters(self) -> dict[str, float]:
+        """Every parameter of the fitted model (all of :data:`epvajax.PARAM_NAMES`, the
+        fitted values in place, the frozen ones as given), SI."""
+        return {n: float(getattr(self.params, n)) for n in PARAM_NAMES}
+
     def to_json(self) -> dict:
-        """The JSON document of ``epvajax fit --json`` / ``--out`` (SI values)."""
+        """The JSON document of ``epvajax fit --json`` / ``--out`` (SI values).
+
+        ``"model_parameters"`` holds every parameter of the fitted model
+        (:meth:`model_parameters`; JSON numbers round-trip float64 exactly), so that
+        :func:`epvajax.bench.load_params_file` restores the fitted model bit for bit;
+        ``"settings"`` the :class:`FitSettings` used (free set, bounds, nuisances, ...).
+        """
         nuis = {}
         for k, v in self.nuisance.items():
             d = v.as_dict()
@@ -89,6 +100,7 @@ class FitResult:
             nuis[k] = d
         doc = {
             "parameters": {k: v.as_dict() for k, v in self.parameters.items()},
+            "model_parameters": self.model_parameters(),
             "nuisance": nuis,
             "cycle_nuisance": self.cycle_nuisance,
             "converged": self.converged,

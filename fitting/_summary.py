@@ -11,6 +11,7 @@ import numpy as np
 
 from epvajax import EpvaError
 
+from ._bijectors import Interval, Log
 from ._problem import CYCLE_NUISANCE_BIJECTOR, NUISANCE_SCALE
 from ._result import FitResult, ParamEstimate
 
@@ -123,6 +124,31 @@ def fit_warnings(cond, corr, names, phys_names, values, se, converged, reason,
     return warnings
 
 
+#: A fitted value within this fraction of its bijector's interval width (or, open above,
+#: of its lower end) of an end of the interval is at its bound.
+BOUND_TOL = 1e-6
+
+
+def bound_hits(props, phys_names, values) -> dict[int, float]:
+    """``{index: end}`` of the fitted physical parameters at an end of their bijector's
+    interval (an ``Interval``, or a ``Log`` above a nonzero ``low``; :data:`BOUND_TOL`):
+    there the data pull the value beyond its bound, the bijector saturates, and the
+    curvature of the loss says nothing about its uncertainty."""
+    hits = {}
+    for i, n in enumerate(phys_names):
+        b, v = getattr(props, n).bijector, float(values[i])
+        if isinstance(b, Interval):
+            tol = BOUND_TOL * (b.hi - b.lo)
+            end = b.lo if v - b.lo <= tol else b.hi if b.hi - v <= tol else None
+        elif isinstance(b, Log) and b.low != 0.0:
+            end = b.low if v - b.low <= BOUND_TOL * abs(b.low) else None
+        else:
+            end = None
+        if end is not None:
+            hits[i] = end
+    return hits
+
+
 def residual_stats(r, mask, groups, sels, s2, n_par, dof) -> dict:
     """Residual statistics (mm) over the observed samples: RMSE, mean, max, the noise
     estimate ``sigma_mm = sqrt(s^2)``, the lag-1 autocorrelation, and per recording its
@@ -168,17 +194,24 @@ def summarize(problem, drive, full_fn, settings, history, wall, evaluate) -> Fit
     dof = max(n_obs - n_par, 1)
     s2 = float(np.sum(r**2)) / dof
     phys_names, nuis_index = problem.phys_names, model.nuis_index
-    dxdu = value_derivatives(model, u, problem.props, phys_names, nuis_index, s.cycle_nuisance)
-    jac_x = jac_u / dxdu[None, :]
-    cov, cond = covariance(jac_x, r, s2, model.groups, s.covariance)
-    se_all = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    ng = model.n_global
-    se = se_all[:ng]
-    corr = cov[:ng, :ng] / np.maximum(np.outer(se, se), 1e-300)
     values = np.asarray(
         [float(getattr(model.split(u)[0], n)) for n in phys_names]
         + [float(u[len(phys_names) + j]) * NUISANCE_SCALE[k] for j, (k, _) in enumerate(nuis_index)]
     )
+    hits = bound_hits(problem.props, phys_names, values)
+    dxdu = value_derivatives(model, u, problem.props, phys_names, nuis_index, s.cycle_nuisance)
+    pinned = np.zeros(dxdu.shape, dtype=bool)
+    pinned[list(hits)] = True
+    # a parameter at its bound leaves the covariance (NaN): that of the others stands
+    keep = ~pinned
+    jac_x = jac_u[:, keep] / dxdu[keep][None, :]
+    cov = np.full((dxdu.size, dxdu.size), np.nan)
+    cov[np.ix_(keep, keep)], cond = covariance(jac_x, r, s2, model.groups, s.covariance)
+    se_all = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se_all[pinned] = np.nan
+    ng = model.n_global
+    se = se_all[:ng]
+    corr = cov[:ng, :ng] / np.maximum(np.outer(se, se), 1e-300)
     sels = problem.selections
     names = list(phys_names) + [f"nuisance.{sels[rr].label}.{k}" for k, rr in nuis_index]
     est = estimates(names, values, se)
@@ -194,7 +227,9 @@ def summarize(problem, drive, full_fn, settings, history, wall, evaluate) -> Fit
         history=history,
         residual_stats=residual_stats(r, mask, model.groups, sels, s2, n_par, dof),
         warnings=fit_warnings(cond, corr, names, phys_names, values, se, drive.converged,
-                              drive.reason, drive.iterations),
+                              drive.reason, drive.iterations)
+        + [f"{phys_names[i]} = {values[i]:.6g} is at its bound {end:g}: the data pull it "
+           "further; it has no standard error" for i, end in hits.items()],
         condition_number=cond,
         wall_time_s=wall,
         compile_time_s=drive.first_evaluation_s,

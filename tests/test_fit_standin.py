@@ -1,8 +1,10 @@
 """The fit's logic on a cheap stand-in model (tests/helpers/fit.py): nuisance scattering,
 Jacobian assembly against jax.jacfwd, the lag central difference, the LM driver's stopping
-rules, and a noise-free stand-in fit that recovers its truth."""
+rules, a noise-free stand-in fit that recovers its truth, fit bounds, result files that
+restore the fitted model, and the optax optimisers' convergence reports."""
 
 import dataclasses
+import json
 
 import equinox as eqx
 import jax
@@ -10,7 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from epvajax import fitting
+import epvajax
+from epvajax import EpvaError, OperatingPoint, fitting
+from epvajax.bench import Recording, load_params_file
 from epvajax.fitting import FitSettings
 from epvajax.units import MM, PSI
 from tests.helpers.fit import TRUE, standin_model, true_point, with_data_at
@@ -244,12 +248,15 @@ def test_noise_free_standin_fit_recovers_the_truth(fit_problem):
 
 
 def test_lm_drive_stops_at_max_iter(fit_problem):
-    """One iteration allowed: not converged, reason max_iter, one iteration."""
+    """One iteration allowed: not converged, the reason saying it stopped at max_iter
+    before a convergence test held, one iteration."""
     m, u_true = fit_problem
     u0 = jnp.zeros_like(u_true).at[:2].set(fitting.to_unconstrained(TRUE, m.props))
     out = fitting.lm_drive(lambda v: _full(m, v), lambda v: _res(m, v), u0,
                            FitSettings(max_iter=1), 500, lambda *a: None)
-    assert (out.converged, out.reason, out.iterations) == (False, "max_iter", 1)
+    assert (out.converged, out.iterations) == (False, 1)
+    assert out.reason == ("max_iter: Levenberg-Marquardt stopped after 1 iterations before "
+                          "its convergence test held")
 
 
 def _linear(jac_sign):
@@ -289,3 +296,194 @@ def test_lm_drive_with_a_wrong_jacobian_is_refuted_at_its_start():
                                  "Gauss-Newton optimum")
     assert history == [0] and 1 <= out.iterations <= fitting.MAX_REJECTIONS
     np.testing.assert_array_equal(np.asarray(out.u), np.asarray(u0))
+
+
+# ------------------------------------------------- bounds, result files, convergence honesty
+
+BOUNDED_FREE = ("c_f", "cd_in", "alpha_p")
+#: in optimiser order (PARAM_NAMES order)
+BOUNDED_ORDER = tuple(n for n in epvajax.PARAM_NAMES if n in BOUNDED_FREE)
+
+
+def _zero_recording():
+    """A 2-cycle recording (12 ms period, 2e-4 s samples) with zero lift: only its shape
+    and operating point enter :func:`fitting.build_problem`."""
+    op = OperatingPoint(80.0, 12.0, 0.25, 2.4, oil_psi=90.0)
+    t = np.arange(120) * 2e-4
+    z = np.zeros_like(t)
+    return Recording(t=t, lift=z, sol1_cmd=z, sol2_cmd=z, cycle=np.repeat(np.arange(2), 60),
+                     op=op, source="standin.csv")
+
+
+def _bounded_standin(props, target):
+    """A linear stand-in of the fit (30 residuals, as ``_linear``: one compile of the LM
+    steps for the module): ``A (x(u) - x_target) / x_scale`` with ``x(u)`` the three
+    physical values ``from_unconstrained`` gives through the properties' bijectors."""
+    a = jnp.asarray(np.random.default_rng(7).normal(size=(30, 3)))
+    scale = jnp.asarray([float(getattr(TRUE, n)) for n in BOUNDED_ORDER])
+    x_t = jnp.asarray([target[n] for n in BOUNDED_ORDER])
+
+    def res(u):
+        p = fitting.from_unconstrained(u, TRUE, props)
+        return a @ ((jnp.stack([getattr(p, n) for n in BOUNDED_ORDER]) - x_t) / scale)
+
+    return jax.jit(lambda u: (res(u), jax.jacfwd(res)(u))), jax.jit(res)
+
+
+@pytest.fixture(scope="module")
+def bounded_fit():
+    """LM on the stand-in with the props :func:`fitting.build_problem` makes for bounds
+    ``cd_in`` (0.5, 0.72), ``alpha_p`` (0.8, 0.95), the data wanting cd_in 0.77."""
+    s = FitSettings(free=BOUNDED_FREE, nuisance=(), cycle_nuisance=(),
+                    bounds={"cd_in": (0.5, 0.72), "alpha_p": (0.8, 0.95)})
+    props = fitting.build_problem([_zero_recording()], TRUE, s).props
+    full, res = _bounded_standin(props, dict(c_f=80.0, cd_in=0.77, alpha_p=0.9))
+    u0 = fitting.to_unconstrained(TRUE, props)
+    out = fitting.lm_drive(full, res, u0, s, 30, lambda *a, **k: None)
+    return s, props, out, fitting.from_unconstrained(out.u, TRUE, props)
+
+
+def test_bounds_are_the_bijectors_and_the_fit_stays_inside(bounded_fit):
+    """Each bound is its parameter's bijector (an Interval; the others keep theirs); the
+    fitted values stay inside, cd_in pressed against its upper bound (the data want
+    0.77), alpha_p inside (0.8, 0.95) though nothing pushes it out."""
+    _, props, out, fitted = bounded_fit
+    assert props.cd_in.bijector == fitting.Interval(0.5, 0.72)
+    assert props.alpha_p.bijector == fitting.Interval(0.8, 0.95)
+    assert props.c_f.bijector == fitting.Log()
+    assert 0.719 < float(fitted.cd_in) <= 0.72
+    assert 0.8 < float(fitted.alpha_p) < 0.95
+    assert np.isfinite(np.asarray(out.u)).all()
+
+
+def test_bounds_rejected_with_one_line():
+    """A start value outside its bounds, bounds outside the range (with a relation: alpha_p
+    >= 1/gas_k), on a frozen or unknown parameter, or not an interval: one line each."""
+    cases = [
+        ({"cd_in": (0.5, 0.69)}, r"^fit bounds of cd_in: start value 0.7 is outside "
+                                 r"\(0.5, 0.69\)$"),
+        ({"c_f": (10.0, 20.0)}, r"^fit bounds of c_f: start value 75.2 N s/m is outside "
+                                r"\(10, 20\)$"),
+        ({"cd_in": (0.3, 1.2)}, r"^fit bounds of cd_in: \(0.3, 1.2\) is not inside its range "
+                                r"\(0, 1\]$"),
+        ({"alpha_p": (0.6, 0.95)}, r"^fit bounds of alpha_p: \(0.6, 0.95\) is not inside its "
+                                   r"range \[0.714286, 1\]$"),
+        ({"k_p": (1e3, 1e5)}, r"^fit bounds: 'k_p' is not a free parameter"),
+        ({"c_x": (1.0, 2.0)}, r"^fit bounds: unknown parameter 'c_x'$"),
+        ({"c_f": (200.0, 10.0)}, r"^fit bounds of c_f: low 200 must be below high 10$"),
+        ({"c_f": (10.0,)}, r"^fit bounds of c_f: expected \(low, high\)"),
+    ]
+    for bounds, pattern in cases:
+        s = FitSettings(free=BOUNDED_FREE, bounds=bounds)
+        with pytest.raises(EpvaError, match=pattern):
+            fitting.fit([_zero_recording()], TRUE, s)
+    b = fitting.bounds_bijectors({"c_f": (10.0, np.inf)}, ("c_f",), TRUE)["c_f"]
+    assert b == fitting.Log(10.0)
+    assert float(b.forward(b.inverse(jnp.asarray(75.2)))) == pytest.approx(75.2, rel=1e-14)
+
+
+def test_fit_refuses_start_and_frozen_values_outside_their_ranges():
+    """The start values and the frozen base are checked before anything else."""
+    bad = eqx.tree_at(lambda p: p.c_f, TRUE, jnp.asarray(-3.0))
+    with pytest.raises(EpvaError, match=r"^fit start values: c_f = -3 N s/m is outside its "
+                                        r"range \(0, inf\)$"):
+        fitting.fit([_zero_recording()], bad, FitSettings())
+    frozen = eqx.tree_at(lambda p: p.k_p, TRUE, jnp.asarray(0.0))
+    with pytest.raises(EpvaError, match=r"^fit start values: k_p = 0 N/m is outside"):
+        fitting.fit([_zero_recording()], frozen, FitSettings())
+
+
+def _result_of(settings, fitted) -> fitting.FitResult:
+    """A :class:`fitting.FitResult` around the fitted stand-in parameters (the statistics
+    left empty: the file's model is what is tested)."""
+    est = {n: fitting.ParamEstimate(float(getattr(fitted, n)), 0.0, (0.0, 0.0))
+           for n in BOUNDED_ORDER}
+    return fitting.FitResult(
+        parameters=est, nuisance={}, cycle_nuisance={}, correlation=np.eye(3),
+        names=list(BOUNDED_ORDER), converged=True, reason="stand-in", iterations=1,
+        history=[], residual_stats={"rmse_mm": 0.0}, warnings=[], condition_number=1.0,
+        wall_time_s=0.0, compile_time_s=0.0, settings=dataclasses.asdict(settings),
+        selections=[], params=fitted)
+
+
+def test_result_file_restores_the_fitted_model_bitwise(bounded_fit, tmp_path):
+    """``to_json`` records every parameter of the fitted model and the settings (free set,
+    bounds, nuisances); ``load_params_file`` restores every leaf bit for bit, whatever the
+    base; a result file without ``model_parameters`` gives the fitted values on the base."""
+    s, _, _, fitted = bounded_fit
+    res = _result_of(s, fitted)
+    path = tmp_path / "fit.json"
+    res.write_json(path)
+    doc = json.loads(path.read_text())
+    assert list(doc["model_parameters"]) == list(epvajax.PARAM_NAMES)
+    assert doc["settings"]["free"] == list(BOUNDED_FREE)
+    assert doc["settings"]["bounds"] == {"cd_in": [0.5, 0.72], "alpha_p": [0.8, 0.95]}
+    assert doc["settings"]["nuisance"] == [] and doc["settings"]["cycle_nuisance"] == []
+    chapter2 = epvajax.default_params("chapter2")
+    back = load_params_file(path, chapter2)
+    for n in epvajax.PARAM_NAMES:
+        a, b = np.asarray(getattr(back, n)), np.asarray(getattr(fitted, n))
+        assert a.dtype == b.dtype == np.float64 and a.tobytes() == b.tobytes(), n
+    assert float(back.k_p) == float(TRUE.k_p) != float(chapter2.k_p)  # bench, not the base
+    del doc["model_parameters"]  # a result file written without them
+    path.write_text(json.dumps(doc))
+    old = load_params_file(path, chapter2)
+    assert float(old.cd_in) == float(fitted.cd_in) and float(old.k_p) == float(chapter2.k_p)
+
+
+class _Quadratic(eqx.Module):
+    """The smallest model the optax driver takes: residuals ``u - 1``."""
+
+    def residuals_ad(self, u):
+        return u - 1.0
+
+
+@pytest.mark.parametrize("method, max_iter, lr, reason", [
+    ("adam", 3, 0.02, "max_iter: adam stopped after 3 iterations; it has no convergence test "
+                      "of its own"),
+    ("sgd", 40, 0.0, "sgd has no convergence test: stopped after 10 iterations with the loss "
+                     "settled (within 1e-6 of its best for 10 iterations), not a tested optimum"),
+])
+def test_optax_runs_never_report_converged(method, max_iter, lr, reason):
+    """Adam and SGD have no stopping rule of their own: at max_iter, or with a settled loss
+    (learning rate 0: the loss never moves), the run is not converged and says why."""
+    s = FitSettings(method=method, max_iter=max_iter, learning_rate=lr)
+    out = fitting.drive_problem(fitting.FitProblem(_Quadratic(), jnp.zeros(3), None, (), []),
+                                s, None, lambda *a, **k: None)
+    assert (out.converged, out.reason) == (False, reason)
+
+
+@pytest.mark.slow
+def test_standin_fit_at_its_bound_through_the_fit_pipeline(tmp_path):
+    """build_problem -> drive_problem -> summarize on the stand-in lift, cd_in bounded to
+    (0.5, 0.72) while the data were made at 0.77: the fitted cd_in is pressed against the
+    bound with a warning and no standard error, c_f keeps a finite one, and the result file
+    restores the fitted model bit for bit."""
+    from epvajax.fitting import evaluate_full
+    from epvajax.fitting._summary import summarize
+    from tests.helpers.fit import FREE, standin_lift
+
+    s = FitSettings(free=FREE, nuisance=(), cycle_nuisance=(), bounds={"cd_in": (0.5, 0.72)},
+                    max_iter=12)
+    problem = fitting.build_problem([_zero_recording()], TRUE, s)
+    model = dataclasses.replace(problem.model, lift_fn=standin_lift)
+    free = dataclasses.replace(model, props=fitting.default_properties(FREE))
+    truth = epvajax.replace_params(TRUE, c_f=float(TRUE.c_f) * 1.1, cd_in=0.77)
+    u_true = fitting.to_unconstrained(truth, free.props)
+    data = with_data_at(free, u_true)
+    problem = problem._replace(model=dataclasses.replace(model, groups=data.groups))
+
+    def full_fn(v):
+        return evaluate_full(problem.model, v)
+
+    drive = fitting.drive_problem(problem, s, full_fn, lambda *a, **k: None)
+    res = summarize(problem, drive, full_fn, s, [], 0.0, evaluate_full)
+    assert 0.72 - 1e-6 * 0.22 <= res.parameters["cd_in"].value <= 0.72
+    assert any(w.startswith("cd_in = 0.72 is at its bound 0.72") for w in res.warnings)
+    assert np.isnan(res.parameters["cd_in"].stderr)
+    assert 0 < res.parameters["c_f"].stderr < np.inf
+    res.write_json(tmp_path / "fit.json")
+    back = load_params_file(tmp_path / "fit.json", epvajax.default_params())
+    for n in epvajax.PARAM_NAMES:
+        assert np.asarray(getattr(back, n)).tobytes() == \
+            np.asarray(getattr(res.params, n)).tobytes(), n

@@ -232,13 +232,20 @@ def test_unknown_parameter_lists_valid_names():
 
 
 def test_every_parameter_documented():
+    """Every parameter has a unit, a description, a source and a range; every preset value
+    lies inside its range and every relation holds (tests/test_param_ranges.py checks the
+    ranges themselves)."""
     for name in e.PARAM_NAMES:
-        unit, desc, source = e.PARAM_INFO[name]
+        unit, desc, source, rng = e.PARAM_INFO[name]
         assert unit and desc and source, name
+        assert isinstance(rng, e.ParamRange) and rng.low < rng.high, name
     for preset in e.PRESETS:
         p = e.default_params(preset)
-        vals = np.array([float(getattr(p, n)) for n in e.PARAM_NAMES])
-        assert np.all(np.isfinite(vals)) and np.all(vals >= 0), preset
+        for n in e.PARAM_NAMES:
+            assert e.PARAM_INFO[n].range.contains(float(getattr(p, n))), (preset, n)
+        for rel in e.PARAM_RELATIONS:
+            vals = {k: float(getattr(p, k)) for k in (rel.name, *rel.needs)}
+            assert rel.holds(vals), (preset, rel.text)
 
 
 # ---- bench preset (the 3-valve head of chapters 3-5): Tables 5.1-5.3

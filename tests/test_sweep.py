@@ -189,7 +189,7 @@ def test_failing_points_are_reported_and_the_rest_goes_on():
             "variations": [
                 {"name": "base"},
                 {"name": "stiff", "k_p": 1e10},  # Tsit5 runs out of max_steps
-                {"name": "massless", "mass": -1.0},  # eqx.error_if raises for the chunk
+                {"name": "massless", "mass": 1e-9},  # eqx.error_if raises for the chunk
             ],
         }
     )
@@ -202,7 +202,7 @@ def test_failing_points_are_reported_and_the_rest_goes_on():
     assert all("maximum number of solver steps" in r for r in by["stiff"][1])
     assert np.all(t["solver_result"][t["variation"] == "stiff"] == 1)
     assert list(by["massless"][0]) == ["failed", "failed"]
-    assert all(r == "error: mass must be > 0" for r in by["massless"][1])
+    assert all(r == "error: mass must be >= 1 mg" for r in by["massless"][1])
     # the base points share the chunk with raising points, and are still right
     base = t["variation"] == "base"
     ref = sweep(P0, grid_from_dict(g_dict_base()), model=oscillator_model(), chunk_size=CHUNK)

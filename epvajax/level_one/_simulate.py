@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
+from .._params import check_params
 from ._model import (
     I1,
     I2,
@@ -376,9 +377,12 @@ def simulate(
     **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
 
     A solver failure does not raise inside the solve; ``trace.result`` is nonzero. Use
-    :func:`check_trace` to turn it into an error naming the point.
+    :func:`check_trace` to turn it into an error naming the point. Concrete parameters
+    outside their ranges raise :class:`epvajax.EpvaError` first
+    (:func:`epvajax.check_params`; traced ones are not checked).
     """
     cycles = _check_cycles(cycles)
+    check_params(params, "simulate")
     drive = _as_drive(op)
     duration = cycles * _concrete_period(op)
     n = _sample_count(duration, dt)
@@ -408,6 +412,7 @@ def simulate_cycle(
     static; samples at or past the drive's period are NaN. Returns ``(trace, y_end)``
     with ``y_end`` the state at the end of the period (feed it to the next cycle).
     """
+    check_params(params, "simulate_cycle")
     trace, yend, _ = simulate_with_steps(
         params, drive, y0, 1, n_samples, dt, adjoint=adjoint, rtol=rtol, atol=atol,
         max_steps=max_steps,
@@ -438,6 +443,7 @@ def simulate_with_steps(
     (20,) SI, and the steps the solver took (accepted and rejected), e.g. for a
     work-precision table.
     """
+    check_params(params, "simulate_with_steps")
     return _simulate_drive(
         params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
         rtol, atol, int(max_steps),
@@ -467,9 +473,10 @@ def simulate_matrix(
     ``adjoint``: the default (``None`` or ``"forward"``) is the batched segment solver
     (the fast path; forward-differentiable, including the switching times); ``"reverse"``
     is ``jax.vmap`` over diffrax's solve with its checkpointed adjoint, for ``jax.grad``
-    through the whole matrix.
+    through the whole matrix. Concrete parameters are checked as by :func:`simulate`.
     """
     cycles = _check_cycles(cycles)
+    check_params(params, "simulate_matrix")
     ops = list(ops)
     if not ops:
         raise EpvaError("simulate_matrix needs at least one operating point")
@@ -518,9 +525,11 @@ def simulate_batch(
     **Returns:** ``(trace, y_end)``: a :class:`Trace` with a leading batch axis and the
     states at each run's end, shape (B, 20). Jittable and forward-differentiable
     (``jax.jvp``, ``jax.jacfwd``; also in the switching times); not reverse-differentiable
-    (use :func:`simulate` with ``adjoint="reverse"`` for ``jax.grad``).
+    (use :func:`simulate` with ``adjoint="reverse"`` for ``jax.grad``). Concrete
+    parameters are checked as by :func:`simulate`, every run's.
     """
     cycles = _check_cycles(cycles)
+    check_params(params, "simulate_batch")
     if not isinstance(drives, Drive):
         raise EpvaError(
             f"drives must be a batched Drive (stack_drives), got {type(drives).__name__}"

@@ -21,7 +21,16 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import Drive, OperatingPoint
-from .._params import PARAM_INFO, PARAM_NAMES, PRESETS, Params, params_to_dict
+from .._params import (
+    PARAM_INFO,
+    PARAM_NAMES,
+    PARAM_RELATIONS,
+    PRESETS,
+    Params,
+    check_param_value,
+    check_params,
+    params_to_dict,
+)
 from ..units import BENCH_DT, MS, US, psig_to_pa_abs, rpm_to_period_s, s_to_ms
 from ._models import MODELS
 
@@ -227,11 +236,34 @@ def _check_points(g: Grid) -> None:
             )
 
 
+def _check_param_values(g: Grid) -> None:
+    """Every parameter value the grid gives lies in its range (:data:`epvajax.PARAM_INFO`);
+    the error names the grid's key, e.g. ``grid.toml: [axes].c_f[2]: c_f = -3 N s/m ...``."""
+    src = g.source
+    for k, v in g.params.items():
+        check_param_value(k, v, f"{src}: [params].{k}")
+    for k, vals in g.axes.items():
+        if k in PARAM_INFO:
+            for i, v in enumerate(vals):
+                check_param_value(k, v, f"{src}: [axes].{k}[{i}]")
+    for k, v in g.fixed.items():
+        if k in PARAM_INFO:
+            check_param_value(k, v, f"{src}: [fixed].{k}")
+    for i, pt in enumerate(g.points):
+        for k, v in pt.items():
+            if k in PARAM_INFO:
+                check_param_value(k, v, f"{src}: [[points]] #{i + 1}.{k}")
+    for i, (_, vals) in enumerate(g.variations):
+        for k, v in vals.items():
+            check_param_value(k, v, f"{src}: [[variations]] #{i + 1}.{k}")
+
+
 def _validate_grid(g: Grid) -> None:
     _check_settings(g)
     _check_names(g)
     _check_variations(g)
     _check_points(g)
+    _check_param_values(g)
     n = g.n_points
     if n > MAX_POINTS:
         raise _err(g.source, f"{n} points is more than the {MAX_POINTS} a sweep accepts")
@@ -437,13 +469,38 @@ def _operating_inputs(row: Mapping) -> dict[str, float]:
     return values
 
 
+def _check_relations(grid: Grid, base_dict: dict, pcols: dict, var) -> None:
+    """The relations between parameters (:data:`epvajax.PARAM_RELATIONS`) hold at every
+    point where the grid sets one of their parameters; the error names the grid, the row
+    and the values."""
+    for rel in PARAM_RELATIONS:
+        involved = (rel.name, *rel.needs)
+        if not any(n in pcols for n in involved):
+            continue
+        values = {n: np.asarray(pcols[n] if n in pcols else base_dict[n], dtype=float)
+                  for n in involved}
+        ok = np.broadcast_to(np.asarray(rel.holds(values)), var.shape)
+        if ok.all():
+            continue
+        i = int(np.argmin(ok))
+        shown = ", ".join(
+            f"{n} = {float(np.broadcast_to(values[n], var.shape)[i]):.6g}"
+            + ("" if PARAM_INFO[n].unit == "-" else f" {PARAM_INFO[n].unit}")
+            for n in involved)
+        raise _err(grid.source, f"row {i + 1} (variation {var[i]!r}): {rel.text} does not "
+                                f"hold: {shown} ({rel.reason})")
+
+
 def expand(grid: Grid, base: Params) -> PointTable:
     """Expand a grid to its points; invalid operating points are flagged, not raised.
 
     **Arguments:** `grid`; `base`, the :class:`epvajax.Params` the grid's ``[params]``,
     parameter axes and variations apply to. **Returns:** the :class:`PointTable`, in grid
     order (per variation: the product of axes, last axis fastest, then the points).
+    **Raises:** :class:`epvajax.EpvaError` where `base` is invalid, or where a point's
+    parameters break a relation between parameters (e.g. ``r2 > r1``).
     """
+    check_params(base, f"{grid.source}: base parameters")
     variations = grid.variations or (("base", {}),)
     base_dict = params_to_dict(base)
     base_dict.update(grid.params)
@@ -468,6 +525,7 @@ def expand(grid: Grid, base: Params) -> PointTable:
             values = {k: row[k] for k in OP_INPUTS if k in row}
         for k, v in values.items():
             cols[k][i] = v
+    _check_relations(grid, base_dict, pcols, var)
     return PointTable(n, var, cols, pcols, valid, reason)
 
 

@@ -4,7 +4,7 @@ The stand-in is a damped oscillator M x'' + C_f x' + K_p x = F(t), F = (P_supply
 A_p while solenoid 1 is on (t < on_time), solved with diffrax Tsit5 (``throw=False``). It
 is small enough to compile in a second, yet like the real model it is an adaptive solve
 under vmap whose step count depends on the parameters: a very stiff spring exhausts
-``max_steps`` (a ``diffrax`` failure reported per member), and ``mass <= 0`` raises through
+``max_steps`` (a ``diffrax`` failure reported per member), and ``mass < 1 mg`` raises through
 ``eqx.error_if`` (a failure of the whole vmapped chunk).
 
 Used by the sweep tests and their subprocess scripts (``from tests.helpers.sweep import``).
@@ -50,7 +50,7 @@ def oscillator_point_fn(cycles: int, dt: float, max_period: float):
 
     def point(params, drive):
         TRACES.append(1)
-        m = eqx.error_if(params.mass, params.mass <= 0, "mass must be > 0")
+        m = eqx.error_if(params.mass, params.mass < 1e-6, "mass must be >= 1 mg")
 
         def f(t, y, args):
             x, v = y[0], y[1]
