@@ -37,6 +37,7 @@ from ._problem import group_lift_raw as group_lift_raw
 from ._problem import select_cycles as select_cycles
 from ._properties import DEFAULT_FREE as DEFAULT_FREE
 from ._properties import ParameterProperties as ParameterProperties
+from ._properties import bounds_bijectors as bounds_bijectors
 from ._properties import default_properties as default_properties
 from ._properties import from_unconstrained as from_unconstrained
 from ._properties import to_unconstrained as to_unconstrained
@@ -53,3 +54,15 @@ from ._stopping import no_progress as no_progress
 from ._stopping import stall_conditions as stall_conditions
 from ._stopping import stall_verdict as stall_verdict
 from ._summary import Z95 as Z95
+from ._validate import CONSISTENCY_LEVEL as CONSISTENCY_LEVEL
+from ._validate import TIMING_FRACTION as TIMING_FRACTION
+from ._validate import CycleTrace as CycleTrace
+from ._validate import ValidationReport as ValidationReport
+from ._validate import ValidationStats as ValidationStats
+from ._validate import consistency_test as consistency_test
+from ._validate import crossing_times as crossing_times
+from ._validate import effective_samples as effective_samples
+from ._validate import residual_autocorrelation as residual_autocorrelation
+from ._validate import validate as validate
+from ._validate import validation_statistics as validation_statistics
+from ._validate_plot import validation_figure as validation_figure
