@@ -1,9 +1,13 @@
 """Command-line interface: a thin layer over the public API.
 
 Each subcommand lives in its own module ``epvajax/cli/_<name>.py`` defining
-``add_parser(subparsers)`` (which sets ``func`` on its parser). Errors of the user's
-making (:class:`epvajax.EpvaError`, ``ValueError``, ``OSError``) are printed as one line
-and exit with status 2; nothing prints a traceback.
+``add_parser(subparsers)`` (which sets ``func`` on its parser). Before a command runs,
+every output path it was given is checked (``_common.check_outputs``: writable, no
+directory created but a command's own output folder), so that a bad path fails at once, not
+after the work. Errors of the user's making (:class:`epvajax.EpvaError`, ``ValueError``,
+``OSError``) are printed as one line and exit with status 2; nothing prints a traceback.
+``epvajax fit`` exits 3 when the fit stopped without converging (result still written).
+Progress shows on stderr only on a terminal or in a notebook; ``--quiet`` silences it.
 """
 
 from __future__ import annotations
@@ -12,10 +16,13 @@ import argparse
 import os
 import sys
 
-from . import _control, _demo, _fit, _identify, _matrix, _simulate, _sweep, _synth
+from epvajax import __version__
+
+from . import _control, _demo, _fit, _identify, _matrix, _simulate, _sweep, _synth, _validate
+from ._common import check_outputs
 
 # Subcommand modules, in the order they appear in --help.
-_COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _control, _identify, _sweep)
+_COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _validate, _control, _identify, _sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,7 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="epvajax",
         description="Differentiable simulator of electro-pneumatic valve actuators (EPVA).",
+        epilog="Exit status: 0 success; 2 bad input (one line on stderr); 3 a fit that stopped "
+        "without converging (its result still written); 130 interrupted.",
     )
+    parser.add_argument("--version", action="version", version=f"epvajax {__version__}",
+                        help="print the version (epvajax VERSION) and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in _COMMANDS:
         mod.add_parser(sub)
@@ -36,8 +47,11 @@ def main(argv=None) -> int:
     **Arguments:** `argv` the arguments after the program name (default ``sys.argv[1:]``).
 
     **Returns:** the exit status: 0 on success; 2 with no subcommand (after the help) or on
-    an error of the user's making (printed as one line on stderr); 130 when interrupted.
-    Invalid options exit through argparse (``SystemExit`` with status 2).
+    an error of the user's making (printed as one line on stderr; an output path that
+    cannot be written is one, found before any work); 3 when ``fit`` stopped without
+    converging (the result written all the same, marked ``"converged": false``); 130 when
+    interrupted. Invalid options and ``--help``/``--version`` exit through argparse
+    (``SystemExit`` with status 2, or 0).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -45,6 +59,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     try:
+        check_outputs(args)
         rc = args.func(args)
     except KeyboardInterrupt:
         print("epvajax: interrupted", file=sys.stderr)

@@ -20,7 +20,14 @@ from epvajax.intake import (
     plot_run,
 )
 
-from ._common import add_param_args, check_output_path, print_json, resolve_params
+from ._common import (
+    add_param_args,
+    add_quiet_arg,
+    busy,
+    print_json,
+    resolve_params,
+    resolve_preset,
+)
 
 
 def _floats(text, what):
@@ -70,6 +77,7 @@ def add_parser(sub):
     q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     q.add_argument("--json", action="store_true", help="print the result as JSON")
     q.add_argument("--plot", metavar="FILE.png", help="plot lift, parameters and inputs")
+    add_quiet_arg(q)
     q.set_defaults(func=run_intake)
     try:
         from epvajax.cli._control_exhaust import add_parsers as _add_exhaust
@@ -81,28 +89,44 @@ def add_parser(sub):
 
 def run_intake(args):
     refs = _floats(args.reference, "reference")
-    if args.plot:
-        check_output_path(args.plot, "--plot")
     for name in ("cycles_per_step", "cycles"):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise EpvaError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if not (0.0 < args.duty < 1.0):
         raise EpvaError(f"--duty must be in (0, 1), got {args.duty}")
-    params = resolve_params(args)
-    settings = IntakeSettings(lag_init=args.lag_ms * 1e-3, feedforward=args.feedforward)
     variation_kind = args.variation or ("bench" if args.plant == "level_one" else "none")
+    if variation_kind == "bench" and args.plant != "level_one":
+        raise EpvaError("--variation bench is calibrated on the level-one plant; use "
+                        "--plant level_one (the level-two plant takes --noise-mm)")
+    params = resolve_params(args)
+    with busy(args, f"{args.plant} plant, {args.rpm:g} rpm"):
+        result, meta = _run(args, params, refs, variation_kind)
+    result["meta"].update(preset=resolve_preset(args), variation=variation_kind,
+                          feedforward=args.feedforward, **meta)
+    if args.plot:
+        _plot(result, args.plot)
+    if args.json:
+        print_json(result)
+    else:
+        _print(result)
+    return 0
+
+
+def _run(args, params, refs, variation_kind):
+    """The closed-loop run of ``control intake``: ``(result, meta)``, ``meta`` the model
+    reduction (level-one plant) and the variation's calibration (bench variation)."""
+    meta = {}
+    settings = IntakeSettings(lag_init=args.lag_ms * 1e-3, feedforward=args.feedforward)
     variation = None
     if variation_kind == "bench":
-        if args.plant != "level_one":
-            raise EpvaError("--variation bench is calibrated on the level-one plant; use "
-                            "--plant level_one (the level-two plant takes --noise-mm)")
-        variation, var_info = calibrate_variation(
+        variation, meta["variation_calibration"] = calibrate_variation(
             params, args.rpm, supply_psi=args.supply_psi, oil_psi=args.oil_psi, duty=args.duty)
     model = None
     if args.plant == "level_one":
         model, info = level_one_model(params, args.rpm, args.supply_psi, args.oil_psi,
                                       args.duty, args.lag_ms)
+        meta["model_reduction"] = info
         settings = level_one_settings(info, lag_init=args.lag_ms * 1e-3,
                                       feedforward=args.feedforward)
     result, rec = intake_run(
@@ -113,20 +137,7 @@ def run_intake(args):
         noise_mm=args.noise_mm, variation=variation, seed=args.seed, settings=settings,
         model=model,
     )
-    result["meta"]["preset"] = args.preset
-    result["meta"]["variation"] = variation_kind
-    result["meta"]["feedforward"] = args.feedforward
-    if model is not None:
-        result["meta"]["model_reduction"] = info
-    if variation is not None:
-        result["meta"]["variation_calibration"] = var_info
-    if args.plot:
-        _plot(result, args.plot)
-    if args.json:
-        print_json(result)
-    else:
-        _print(result)
-    return 0
+    return result, meta
 
 
 def _plot(result, path):

@@ -10,6 +10,8 @@ import sys
 
 from epvajax import EpvaError
 
+from ._common import add_quiet_arg, busy
+
 
 def _floats(text: str, what: str):
     try:
@@ -38,12 +40,19 @@ def add_parsers(control_subparsers) -> None:
                    help="plant: the level-two exhaust actuator (default) or the chapter-2 "
                    "level-one model with the back-pressure force")  # fmt: skip
     p.add_argument("--back-pressure", choices=("blowdown", "chamber"), default="blowdown",
-                   help="in-cylinder blowdown with cycle-to-cycle variation, or the bench chamber")  # fmt: skip
+                   help="in-cylinder blowdown with cycle-to-cycle variation, or the bench "
+                   "chamber")
+    p.add_argument("--feedforward", choices=("predictive", "table"), default="predictive",
+                   help="predictive: PDC + ICP on the Kalman estimate, fired within the cycle "
+                   "(default); table: the bench's real-time scheme, an offline lag table for "
+                   "the PI-trimmed reference (Secs. 4.5, 5.4)")
     p.add_argument("--noise-mm", type=float, default=0.1,
-                   help="sensor white-noise sigma at the 40 us sample period, mm (default 0.1)")  # fmt: skip
+                   help="sensor white-noise sigma at the 40 us sample period, mm "
+                   "(default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (back pressure, noise)")
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.add_argument("--plot", metavar="FILE", help="write a plot (PNG/PDF) of lift and error")
+    add_quiet_arg(p)
     p.set_defaults(func=_run_exhaust)
 
     q = control_subparsers.add_parser(
@@ -54,6 +63,7 @@ def add_parsers(control_subparsers) -> None:
     q.add_argument("--supply-psi", type=float, default=120.0, help="supply, psi gauge")
     q.add_argument("--back-psi", type=float, default=60.0, help="chamber pressure at opening, psi")
     q.add_argument("--json", action="store_true", help="print JSON")
+    add_quiet_arg(q)
     q.set_defaults(func=_run_lags)
 
 
@@ -63,11 +73,13 @@ def _run_exhaust(args) -> int:
     refs = _floats(args.reference, "reference")
     if args.cycles_per_step < 1:
         raise EpvaError(f"--cycles-per-step must be >= 1, got {args.cycles_per_step}")
-    result, out = control_exhaust(
-        rpm=args.rpm, supply_psi=args.supply_psi, reference_mm=refs,
-        cycles_per_step=args.cycles_per_step, plant=args.plant,
-        back_pressure=args.back_pressure, noise_mm=args.noise_mm, seed=args.seed,
-    )  # fmt: skip
+    with busy(args, f"{args.plant} plant, {len(refs) * args.cycles_per_step} cycles"):
+        result, out = control_exhaust(
+            rpm=args.rpm, supply_psi=args.supply_psi, reference_mm=refs,
+            cycles_per_step=args.cycles_per_step, plant=args.plant,
+            back_pressure=args.back_pressure, noise_mm=args.noise_mm, seed=args.seed,
+            feedforward=args.feedforward,
+        )  # fmt: skip
     if args.plot:
         import matplotlib
 
@@ -85,7 +97,8 @@ def _run_exhaust(args) -> int:
               f"{c['error_mm']:7.3f} {c['lag_ms']:7.2f} {c['back_pressure_psi']:6.1f}")  # fmt: skip
     k, pr, sm = result["kalman"], result["prediction"], result["summary"]
     print(f"Kalman max |error|: {k['max_abs_error_mm']:.3f} mm, {k['max_abs_error_m_s']:.3f} m/s; "
-          f"prediction: {pr['max_abs_error_mm']:.3f} mm, {pr['max_abs_error_m_s']:.3f} m/s")  # fmt: skip
+          f"prediction: {pr['max_abs_error_mm']:.3f} mm, "
+          f"{pr['max_abs_error_m_s']:.3f} m/s")
     print(f"steady-state max |error| {sm['steady_state_max_abs_error_mm']:.3f} mm, first cycle "
           f"at a new reference max {sm['first_cycle_max_abs_error_mm']:.3f} mm")  # fmt: skip
     return 0
@@ -94,8 +107,9 @@ def _run_exhaust(args) -> int:
 def _run_lags(args) -> int:
     from epvajax.exhaust import exhaust_lags
 
-    rows = exhaust_lags(_floats(args.lifts, "lifts"), supply_psi=args.supply_psi,
-                        back_psi=args.back_psi)  # fmt: skip
+    lifts = _floats(args.lifts, "lifts")
+    with busy(args, f"solving the lags of {len(lifts)} lift(s)"):
+        rows = exhaust_lags(lifts, supply_psi=args.supply_psi, back_psi=args.back_psi)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
@@ -116,7 +130,8 @@ def _plot(result, fig=None):
     if fig is None:
         fig = plt.figure(figsize=(8, 8))
     ax = fig.subplots(3, 1, sharex=True)
-    ax[0].step(cyc, [c["reference_mm"] for c in result["cycles"]], "k", where="mid", label="reference")
+    ax[0].step(cyc, [c["reference_mm"] for c in result["cycles"]], "k", where="mid",
+               label="reference")
     ax[0].plot(cyc, [c["peak_lift_mm"] for c in result["cycles"]], "o-", color="0.5", ms=3,
                label="peak lift (true)")  # fmt: skip
     ax[0].set_ylabel("lift, mm")

@@ -16,21 +16,26 @@ import numpy as np
 
 from epvajax import EpvaError
 
-from ._common import add_param_args, check_output_path, print_json, resolve_params
+from ._common import add_param_args, add_quiet_arg, busy, print_json, resolve_params
+from ._inputs import add_channels_arg, read_recordings
 
 
 def add_parser(sub):
     p = sub.add_parser("identify", help="identify C_f1, C_f2 on a bench recording (MIT rule)",
                        description="Level-two identification of C_f1 and C_f2 on a bench "
                        "recording: the thesis's MIT rule or an offline gradient fit.")
-    p.add_argument("file", metavar="FILE.csv", help="bench recording (.csv or .csv.gz)")
-    p.add_argument("--method", choices=("mit", "gradient"), default="mit")
+    p.add_argument("file", metavar="FILE", help="bench recording (.csv, .csv.gz, .mat, .mf4)")
+    add_channels_arg(p)
+    p.add_argument("--method", choices=("mit", "gradient"), default="mit",
+                   help="the MIT rule cycle by cycle (default) or an offline gradient fit of "
+                   "the same windows")
     p.add_argument("--closing-start-mm", type=float, default=1.0,
                    help="start the closing window this far into the return, from the measured "
                    "state (default 1 mm; 0 = at the return point from rest)")
     add_param_args(p, default_preset="bench")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="plot the estimates per cycle")
+    add_quiet_arg(p)
     p.set_defaults(func=run)
 
 
@@ -40,9 +45,23 @@ def _f(x, scale=1.0, nd=6):
 
 
 def run(args):
+    if not (0.0 <= args.closing_start_mm < 5.0):
+        raise EpvaError(f"--closing-start-mm must be in [0, 5), got {args.closing_start_mm}")
+    if args.plot and args.method != "mit":
+        raise EpvaError("--plot draws the per-cycle estimates of --method mit; the gradient "
+                        "method has none")
+    with busy(args, f"identifying C_f1, C_f2 ({args.method})"):
+        out = _identify(args)
+    if args.plot:
+        _plot(out, args.plot)
+    _print(out, args)
+    return 0
+
+
+def _identify(args) -> dict:
+    """The identification's result document (model reduction, per-cycle or final values)."""
     import jax.numpy as jnp
 
-    from epvajax.bench import read_bench_csv
     from epvajax.intake import (
         IntakeSettings,
         cycles_from_recording,
@@ -53,9 +72,7 @@ def run(args):
     )
     from epvajax.level_two import reduce_level_one
 
-    if args.plot:
-        check_output_path(args.plot, "--plot")
-    rec, meta = read_bench_csv(args.file)
+    (rec,), (meta,) = read_recordings([args.file], args)
     params = resolve_params(args)
     cd = cycles_from_recording(rec)
     # the sensor's offset: the seated level at the end of each cycle
@@ -74,8 +91,6 @@ def run(args):
     if cd.has_current:
         d2, _ = solenoid_delay(cd.t, cd.i2[0], cd.t_on1[0] + cd.lag[0])
         extra = float(red.dt2 - d2)
-    if not (0.0 <= args.closing_start_mm < 5.0):
-        raise EpvaError(f"--closing-start-mm must be in [0, 5), got {args.closing_start_mm}")
     settings = IntakeSettings(pulse_end_extra=extra,
                               close_start_drop=args.closing_start_mm * 1e-3)
     out = dict(file=args.file, method=args.method, cycles=int(cd.lift.shape[0]),
@@ -99,8 +114,11 @@ def run(args):
         c1, c2, s1, s2, rms, steps = identify_gradient(model, settings, cd)
         out.update(c_f1=_f(c1), c_f2=_f(c2), stderr_c_f1=_f(s1), stderr_c_f2=_f(s2),
                    rms_error_um=_f(rms, 1e6, 2), steps=int(steps))
-    if args.plot and args.method == "mit":
-        _plot(out, args.plot)
+    return out
+
+
+def _print(out, args) -> None:
+    """The result on stdout: JSON (``--json``) or the per-cycle table and the values."""
     if args.json:
         print_json(out)
     else:
@@ -111,7 +129,6 @@ def run(args):
             print(f"converged (within 5 % of the final values) from cycle {out['converged_cycle']}")
             print(f"delta1o {out['delta1o_ms']} ms, delta2o {out['delta2o_ms']} ms")
         print(f"C_f1 = {out['c_f1']}, C_f2 = {out['c_f2']} N s/m ({args.method})")
-    return 0
 
 
 def _converged(c1, c2, tol=0.05):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from epvajax import EpvaError, check_trace, level_one, save_figure, simulate_matrix, thesis_matrix
 
-from ._common import add_param_args, check_output_path, print_json, resolve_params, use_agg
+from ._common import add_param_args, add_quiet_arg, busy, print_json, resolve_params, use_agg
 
 
 def add_parser(sub):
@@ -16,6 +16,7 @@ def add_parser(sub):
     p.add_argument("--plot", metavar="FILE.png", help="the analogue of Figs 2.12-2.20")
     p.add_argument("--devices", type=int, default=1,
                    help="shard the points over N devices (default 1)")
+    add_quiet_arg(p)
     p.set_defaults(func=run)
 
 
@@ -39,10 +40,9 @@ def save_matrix_plot(ops, trace, path) -> None:
 def run(args):
     if args.devices < 1:
         raise EpvaError(f"--devices must be >= 1, got {args.devices}")
-    if args.plot:
-        check_output_path(args.plot, "--plot")
     params = resolve_params(args)
-    ops, trace, rows = matrix_rows(params, args.devices)
+    with busy(args, "compiling and simulating the 18 points"):
+        ops, trace, rows = matrix_rows(params, args.devices)
     if args.plot:
         save_matrix_plot(ops, trace, args.plot)
     if args.json:

@@ -10,10 +10,12 @@ from epvajax.level_one import per_cycle_metrics, plot_trace, trace_metrics
 
 from ._common import (
     add_param_args,
-    check_output_path,
+    add_quiet_arg,
+    busy,
     finite_or_none,
     print_json,
     resolve_params,
+    resolve_preset,
     use_agg,
 )
 
@@ -31,6 +33,7 @@ def add_parser(sub):
     p.add_argument("--out", metavar="FILE.csv", help="write the trace as a bench CSV")
     p.add_argument("--plot", metavar="FILE.png", help="plot lift, pressure and commands")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    add_quiet_arg(p)
     p.set_defaults(func=run)
 
 
@@ -54,7 +57,8 @@ def metrics_dict(m, k=None):
 def _summary(trace, op, args) -> dict:
     """The JSON result: operating point, cycles, preset and the first cycle's metrics (and
     every cycle's under ``per_cycle`` when there are several)."""
-    out = {"operating_point": op.as_dict(), "cycles": args.cycles, "preset": args.preset}
+    out = {"operating_point": op.as_dict(), "cycles": args.cycles,
+           "preset": resolve_preset(args)}
     if args.cycles > 1:  # top level: the first cycle; every cycle under "per_cycle"
         per = per_cycle_metrics(trace, op.period_ms * 1e-3)
         out.update(metrics_dict(per, 0))
@@ -92,14 +96,12 @@ def run(args):
     op = OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
     if args.cycles < 1:
         raise EpvaError(f"--cycles must be >= 1, got {args.cycles}")
-    for path, what in ((args.out, "--out"), (args.plot, "--plot")):
-        if path:
-            check_output_path(path, what)
     params = resolve_params(args)
-    trace = check_trace(simulate(params, op, cycles=args.cycles), label=_label(op))
-    out = _summary(trace, op, args)
+    with busy(args, f"simulating {_label(op)}"):
+        trace = check_trace(simulate(params, op, cycles=args.cycles), label=_label(op))
+        out = _summary(trace, op, args)
     if args.out:
-        _write_trace_csv(args.out, trace, op, args.preset)
+        _write_trace_csv(args.out, trace, op, out["preset"])
     if args.plot:
         use_agg()
         save_figure(plot_trace(trace, title=_label(op)), args.plot)

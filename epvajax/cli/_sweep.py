@@ -11,7 +11,7 @@ import jax
 from epvajax import EpvaError, save_figure
 from epvajax.sweeps import load_grid, plot_sweep, sweep
 
-from ._common import use_agg
+from ._common import add_quiet_arg, check_output_path, use_agg
 
 
 def add_parser(subparsers) -> None:
@@ -42,12 +42,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--restart", action="store_true",
                    help="discard results already written to --out and start again")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
-    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    add_quiet_arg(p, "--no-progress")
     mh = p.add_argument_group("multi-host (jax.distributed; see docs/SWEEP.md)")
     mh.add_argument("--coordinator", metavar="HOST:PORT",
                     help="coordinator address of jax.distributed.initialize")
-    mh.add_argument("--num-processes", type=int, metavar="P")
-    mh.add_argument("--process-id", type=int, metavar="I")
+    mh.add_argument("--num-processes", type=int, metavar="P",
+                    help="number of processes of the sweep (one per host)")
+    mh.add_argument("--process-id", type=int, metavar="I",
+                    help="this process's index, 0 .. P-1 (process 0 writes the CSV)")
     p.set_defaults(func=run)
 
 
@@ -94,7 +96,7 @@ def _reexec_distributed(args) -> None:
         if value is not None:
             argv += [flag, str(value)]
     for flag, on in (("--restart", args.restart), ("--json", args.json),
-                     ("--no-progress", args.no_progress)):
+                     ("--quiet", args.quiet)):
         if on:
             argv.append(flag)
     env = dict(os.environ)
@@ -105,7 +107,27 @@ def _reexec_distributed(args) -> None:
                                str(args.num_processes), str(args.process_id), *argv], env)
 
 
+def default_out(grid_path) -> str:
+    """The results CSV of a sweep given no ``--out``: the grid's name with ``.csv``, in the
+    current directory."""
+    return os.path.splitext(os.path.basename(grid_path))[0] + ".csv"
+
+
+def check_store(out) -> None:
+    """Refuse, before any work, a results path whose store cannot be used: the CSV itself
+    (:func:`check_output_path`), its parts folder ``<out>.parts`` (a folder, if present) and
+    its record ``<out>.sweep.json`` (a file, if present), all in the CSV's directory."""
+    check_output_path(out, "--out")
+    parts, record = out + ".parts", out + ".sweep.json"
+    if os.path.exists(parts) and not os.path.isdir(parts):
+        raise EpvaError(f"--out {out}: {parts} (the sweep's parts folder) is not a directory")
+    if os.path.isdir(record):
+        raise EpvaError(f"--out {out}: {record} (the sweep's record) is a directory")
+
+
 def run(args) -> int:
+    out = args.out or default_out(args.grid)
+    check_store(out)  # before anything is solved (or the processes started)
     dist = (args.coordinator, args.num_processes, args.process_id)
     if any(v is not None for v in dist):
         if any(v is None for v in dist):
@@ -114,7 +136,6 @@ def run(args) -> int:
             _reexec_distributed(args)  # does not return
 
     grid = load_grid(args.grid)
-    out = args.out or os.path.splitext(os.path.basename(args.grid))[0] + ".csv"
     if args.chunk_size is not None and args.chunk_size < 1:
         raise EpvaError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     res = sweep(
@@ -123,7 +144,7 @@ def run(args) -> int:
         out=out,
         chunk_size=args.chunk_size,
         n_devices=args.devices,
-        progress=False if args.no_progress else None,
+        progress=False if args.quiet else None,
         restart=args.restart,
     )
     if jax.process_index() != 0:

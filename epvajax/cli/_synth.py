@@ -8,7 +8,7 @@ from epvajax import OperatingPoint
 from epvajax.bench import synthesize, write_bench_csv
 from epvajax.units import MM, MS, PSI
 
-from ._common import add_param_args, resolve_params
+from ._common import add_param_args, add_quiet_arg, busy, resolve_params, resolve_preset
 
 
 def add_parser(sub):
@@ -24,7 +24,7 @@ def add_parser(sub):
     p.add_argument("--lag-ms", type=float, required=True, help="solenoid 1 to 2 lag, ms")
     p.add_argument("--oil-psi", type=float, default=None,
                    help="oil supply, psi gauge (default: = air)")
-    p.add_argument("--cycles", type=int, default=1)
+    p.add_argument("--cycles", type=int, default=1, help="solenoid periods (default 1)")
     add_param_args(p, default_preset="bench")  # --preset, --params, --set (true values, SI)
     p.add_argument("--noise-mm", type=float, default=None, help="lift sensor noise (std), mm")
     p.add_argument("--resolution-mm", type=float, default=None, help="lift quantisation step, mm")
@@ -36,8 +36,10 @@ def add_parser(sub):
                    help="true mean supply minus the stated one, psi")
     p.add_argument("--no-supply-channel", action="store_true",
                    help="do not record the supply_pa column")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the imperfections (default 0)")
     p.add_argument("--out", required=True, help="output FILE.csv or FILE.csv.gz")
+    add_quiet_arg(p)
     p.set_defaults(func=run)
 
 
@@ -49,14 +51,15 @@ def _opt(v, scale):
 def run(args):
     op = OperatingPoint(args.supply_psi, args.period_ms, args.duty, args.lag_ms, args.oil_psi)
     params = resolve_params(args)
-    rec, meta = synthesize(
-        params, op, args.cycles,
-        noise=_opt(args.noise_mm, MM), resolution=_opt(args.resolution_mm, MM),
-        offset=_opt(args.offset_mm, MM), ripple=_opt(args.ripple_psi, PSI),
-        jitter=_opt(args.jitter_ms, MS), supply_error=_opt(args.supply_error_psi, PSI),
-        seed=args.seed, supply_channel=not args.no_supply_channel,
-    )
-    meta["preset"] = args.preset
+    with busy(args, f"simulating {args.cycles} cycle(s)"):
+        rec, meta = synthesize(
+            params, op, args.cycles,
+            noise=_opt(args.noise_mm, MM), resolution=_opt(args.resolution_mm, MM),
+            offset=_opt(args.offset_mm, MM), ripple=_opt(args.ripple_psi, PSI),
+            jitter=_opt(args.jitter_ms, MS), supply_error=_opt(args.supply_error_psi, PSI),
+            seed=args.seed, supply_channel=not args.no_supply_channel,
+        )
+    meta["preset"] = resolve_preset(args)
     if args.params:
         meta["params_file"] = args.params
     if args.resolution_mm:

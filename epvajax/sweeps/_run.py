@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import sys
 import time
 
 import jax
@@ -30,6 +29,7 @@ import numpy as np
 from .. import _sharding
 from .._io import atomic_write_text
 from .._params import Params, default_params
+from .._progress import Progress
 from ..units import MS
 from . import _store
 from ._grid import OP_INPUTS, Grid, PointTable, as_grid, drives_and_params, expand
@@ -248,29 +248,22 @@ def _fill_rows(result, model, table, idx, metrics):
 
 
 class _Progress:
-    """One self-overwriting line on a terminal (stderr); silent otherwise."""
+    """The sweep's progress line (:class:`epvajax._progress.Progress`): points done,
+    points per second of solving, time left, the chunk."""
 
     def __init__(self, enabled, total_points):
-        self.on = sys.stderr.isatty() if enabled is None else bool(enabled)
         self.total = total_points
-        self.t0 = time.perf_counter()
+        self.line = Progress("sweep", "{desc}: {n}/{total} points ({percentage:.0f}%){postfix}",
+                             total=max(1, total_points), enabled=enabled)
 
     def update(self, done, rate_points, rate_time, note=""):
-        if not self.on:
-            return
         rate = rate_points / rate_time if rate_time > 0 else float("nan")
         left = (self.total - done) / rate if rate and rate > 0 else float("nan")
         eta = f"{left:.0f} s" if math.isfinite(left) else "?"
-        sys.stderr.write(
-            f"\rsweep: {done}/{self.total} points ({100 * done / self.total:.0f}%), "
-            f"{rate:.1f} points/s, {eta} left {note}\x1b[K"
-        )
-        sys.stderr.flush()
+        self.line.update(done, f"{rate:.1f} points/s, {eta} left {note}".rstrip())
 
     def close(self):
-        if self.on:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        self.line.close()
 
 
 # --------------------------------------------------------------------------- driver
@@ -384,7 +377,8 @@ def sweep(
       :data:`MAX_AUTO_CHUNK` points, shrunk if XLA's memory analysis of the compiled chunk
       exceeds `memory_budget` bytes (default an eighth of RAM, at most 1 GiB).
     - `n_devices`: shard each chunk over this many local devices (``jax.shard_map``).
-    - `progress`: a progress line on stderr; ``None`` = only if stderr is a terminal.
+    - `progress`: a progress display (a line on stderr, a widget in a notebook);
+      ``None`` = only if stderr is a terminal or this is a notebook kernel.
 
     Multi-process (after ``jax.distributed.initialize``): process ``p`` of ``P`` solves the
     chunks ``c`` with ``c % P == p`` and writes them to the parts folder; after a barrier
