@@ -6,11 +6,15 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast bench checks docs venv clean
 
-$(STAMP): pyproject.toml
+# The exact versions the suite and benchmarks were run with (constraints.txt; pyproject.toml
+# states the ranges a user's install may take).
+CONSTRAINTS := constraints.txt
+
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	@command -v $(PY) >/dev/null 2>&1 || { echo "make: $(PY) not found (set PY=python3.x, 3.11 or newer)"; exit 2; }
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -c $(CONSTRAINTS) -e ".[test]"
 	@touch $(STAMP)
 
 venv: $(STAMP)
@@ -45,7 +49,7 @@ checks: $(STAMP)
 # The documentation and API reference (mkdocs + mkdocstrings) into site/; warnings fail it.
 docs: $(STAMP)
 	@$(BIN)/python -c "import mkdocs, mkdocstrings_handlers.python" 2>/dev/null || \
-	  $(BIN)/python -m pip install -q -e ".[docs]"
+	  $(BIN)/python -m pip install -q -c $(CONSTRAINTS) -e ".[docs]"
 	$(BIN)/python -m mkdocs build --strict --site-dir site
 
 clean:

@@ -10,10 +10,12 @@ markdown_extensions:
 strict: true
 nav:
   - Home: index.md
+  - Tutorial: tutorial.md
   - Model: MODEL.md
   - Control: CONTROL.md
   - Exhaust: EXHAUST.md
   - Fitting: FITTING.md
+  - Formats: FORMATS.md
   - Sweeps: SWEEP.md
   - Results: RESULTS.md
   - API:

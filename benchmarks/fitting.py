@@ -65,8 +65,7 @@ from epvajax.bench import read_bench_csv
 from epvajax.fitting import CYCLE_NUISANCE_BIJECTOR, WARMUP_PERIODS, select_cycles
 from epvajax.units import MM
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-DATA_DIR = os.path.join(_HERE, "..", "data")
+DATA_DIR = os.fspath(e.shipped_data())
 #: The shipped recordings (data/README.md), as ``epvajax fit`` fits them with no file.
 DEFAULT_DATA = ("bench_1200rpm_80psi.csv.gz", "bench_5000rpm_80psi.csv.gz")
 FREE = fitting.DEFAULT_FREE

@@ -12,6 +12,8 @@ _jax.config.update("jax_enable_x64", True)
 from . import lsq as lsq  # noqa: E402
 from . import units as units  # noqa: E402
 from ._errors import EpvaError as EpvaError  # noqa: E402
+from ._data import shipped_data as shipped_data  # noqa: E402
+from ._data import shipped_recordings as shipped_recordings  # noqa: E402
 from ._io import atomic_write_bytes as atomic_write_bytes  # noqa: E402
 from ._io import atomic_write_text as atomic_write_text  # noqa: E402
 from ._io import save_figure as save_figure  # noqa: E402
@@ -20,14 +22,23 @@ from ._operating import OperatingPoint as OperatingPoint  # noqa: E402
 from ._operating import stack_drives as stack_drives  # noqa: E402
 from ._params import PARAM_INFO as PARAM_INFO  # noqa: E402
 from ._params import PARAM_NAMES as PARAM_NAMES  # noqa: E402
+from ._params import PARAM_RELATIONS as PARAM_RELATIONS  # noqa: E402
 from ._params import PRESETS as PRESETS  # noqa: E402
+from ._params import ParamInfo as ParamInfo  # noqa: E402
+from ._params import ParamRange as ParamRange  # noqa: E402
+from ._params import ParamRelation as ParamRelation  # noqa: E402
 from ._params import Params as Params  # noqa: E402
+from ._params import check_param_value as check_param_value  # noqa: E402
+from ._params import check_params as check_params  # noqa: E402
 from ._params import default_params as default_params  # noqa: E402
 from ._params import get_param as get_param  # noqa: E402
+from ._params import param_range as param_range  # noqa: E402
 from ._params import params_from_dict as params_from_dict  # noqa: E402
 from ._params import params_to_dict as params_to_dict  # noqa: E402
 from ._params import replace_params as replace_params  # noqa: E402
+from ._progress import Progress as Progress  # noqa: E402
 
+#: The package version (the one place it is stated; pyproject.toml reads it from here).
 __version__ = "0.1.0"
 
 # --- level-one model (chapter 2)

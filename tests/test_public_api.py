@@ -28,8 +28,9 @@ PUBLIC_ONLY = ("epvajax/cli", "fitting", "experiments", "benchmarks")
 #: Layer of each part of the package, lowest first; the root ``epvajax/__init__.py`` is the
 #: facade that re-exports the layers up to the sweeps, and is used by fitting and the CLI.
 LAYERS = {
-    "_errors": 0, "_io": 0, "_operating": 0, "_params": 0, "_sharding": 0, "units": 0,
-    "lsq": 0,
+    "_data": 0, "_errors": 0, "_io": 0, "_operating": 0, "_params": 0, "_sharding": 0,
+    "units": 0,
+    "lsq": 0, "_progress": 0,
     "_solver": 1,
     "level_one": 2, "level_two": 2,
     "bench": 3, "intake": 3, "exhaust": 3,

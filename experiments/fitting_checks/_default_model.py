@@ -5,11 +5,11 @@ compile-time diagnostics."""
 import dataclasses
 import os
 
-from epvajax import fitting
+from epvajax import fitting, shipped_data
 from epvajax.bench import read_bench_csv
 
 #: The shipped recordings (data/README.md), as ``epvajax fit`` fits them with no file.
-DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "data")
+DATA_DIR = os.fspath(shipped_data())
 DEFAULT_DATA = ("bench_1200rpm_80psi.csv.gz", "bench_5000rpm_80psi.csv.gz")
 
 
