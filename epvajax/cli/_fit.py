@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -302,10 +301,7 @@ def _bounds_kw(args, free) -> dict:
     text = getattr(args, "bounds", None)
     if text is None:
         return {}
-    bounds = parse_bounds(text, free)
-    if "bounds" not in {f.name for f in dataclasses.fields(fitting.FitSettings)}:
-        raise EpvaError("--bounds: this epvajax.fitting has no bounds (FitSettings.bounds)")
-    return {"bounds": bounds}
+    return {"bounds": parse_bounds(text, free)}
 
 
 def _free(args) -> tuple[str, ...]:
