@@ -7,13 +7,15 @@ the same level-two plant, seeds and PI gains, 600 rpm, 120 psi:
 
 - chamber (Sec. 5.4): 8 -> 6 -> 10 -> 8 mm, 25 / 50 / 50 / 25 cycles, the chamber's
   pressure up to 14.5 psi lower cycle to cycle, and once with no variation;
-- blowdown (Sec. 4.4): 11 -> 6 -> 8 -> 11 mm, 20 cycles each.
+- blowdown (Sec. 4.4): 11 -> 6 -> 8 -> 11 mm, 20 cycles each;
+- each case again with the closing timing set by a predetermined delta_2 per lift (L987):
+  solenoid 1 off delta_2(reference) before the wanted closing time (``CLOSING_MS``).
 
 The thesis's chamber result (L1831): 6 mm in 2 cycles, 10 and 8 mm in 1, every error
 under 0.7 mm, steady under 1 mm. Also the open-loop lift against the back pressure at a
 fixed lag, the sensitivity a table cannot follow within a cycle.
 
-Run: .venv/bin/python experiments/ch5_exhaust_realtime.py [--out DIR]  (about 5 minutes)
+Run: .venv/bin/python experiments/ch5_exhaust_realtime.py [--out DIR]  (about 8 minutes)
 Writes DIR/ch5_exhaust_realtime.json.
 """
 
@@ -40,6 +42,10 @@ CASES = {
                     cycles_per_step=[25, 50, 50, 25]),
     "blowdown": dict(back_pressure="blowdown", reference_mm=[11, 6, 8, 11], cycles_per_step=20),
 }
+#: The wanted closing time of the closing-timing runs, ms from the solenoid-1 command: 2.8
+#: ms before the nominal 8 mm cycle closes (58.8 ms, solenoid 1 off at the 25 % duty, 50
+#: ms), so that every set point's delta_2 fits.
+CLOSING_MS = 56.0
 THESIS_CHAMBER = dict(cycles_to_track={6: 2, 10: 1, 8: 1}, transient_error_below_mm=0.7,
                       steady_state_below_mm=1.0, line="L1831")
 
@@ -53,6 +59,7 @@ def _row(result):
                for p in s["steps"]],
         steady_state_max_abs_error_mm=s["steady_state_max_abs_error_mm"],
         max_abs_error_mm=s["max_abs_error_mm"],
+        closing_ms_range=[p["closing_ms_range"] for p in s["steps"]],
     )
 
 
@@ -83,13 +90,15 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     out = dict(thesis_chamber=THESIS_CHAMBER, runs={}, sensitivity={})
     quiet = replace_settings(default_settings(), chamber_var=0.0)
-    runs = [(c, ff, None) for c in CASES for ff in ("predictive", "table")]
-    runs += [("chamber", ff, quiet) for ff in ("predictive", "table")]
-    for case, ff, settings in runs:
+    runs = [(c, ff, None, None) for c in CASES for ff in ("predictive", "table")]
+    runs += [("chamber", ff, quiet, None) for ff in ("predictive", "table")]
+    runs += [(c, ff, None, CLOSING_MS) for c in CASES for ff in ("predictive", "table")]
+    for case, ff, settings, closing in runs:
         t0 = time.time()
         r, _ = control_exhaust(rpm=600, supply_psi=120, seed=a.seed, feedforward=ff,
-                               settings=settings, **CASES[case])
-        key = f"{case}{'' if settings is None else '_no_variation'}/{ff}"
+                               settings=settings, closing_ms=closing, **CASES[case])
+        key = (f"{case}{'' if settings is None else '_no_variation'}/{ff}"
+               f"{'' if closing is None else f'/closing_{closing:g}ms'}")
         out["runs"][key] = dict(_row(r), wall_s=time.time() - t0)
         print(key, json.dumps(out["runs"][key]), flush=True)
     for kind in CASES:

@@ -15,8 +15,10 @@ At 1200 rpm (100 ms) and 5000 rpm (24 ms), 80 psi air, 90 psi oil, 25 % duty, be
 6. histograms of peak lift and lift integral, open against closed (Figs 5.7-5.10).
 
 Run: .venv/bin/python experiments/ch5_intake.py [--per-step N] [--stats N] [--rpm R ...]
-[--groups G] [--open-only] (defaults 40 cycles per step, 200 cycles of statistics, one data
-group; about 5 min per speed and group on one core). Writes experiments/out/ch5_intake.json
+[--groups G] [--open-only [--open-lag-ms L]] (defaults 40 cycles per step, 200 cycles of
+statistics, one data group; about 5 min per speed and group on one core). The thesis's
+counts: ``--per-step 500 --groups 5``; Table 5.3: ``--rpm 1200 --open-only --open-lag-ms
+3.4 --groups 5``. Writes experiments/out/ch5_intake.json
 and ch5_histograms_<rpm>.png.
 """
 
@@ -111,13 +113,13 @@ def _group(p, rpm, n_stats, seed, settings, s_open, common, open_only):
     return g, hist
 
 
-def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
+def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False, open_lag_ms=None):
     t0 = time.time()
     var, vinfo = calibrate_variation(p, rpm)
-    lag_ms = vinfo["lag"] * 1e3
+    lag_ms = vinfo["lag"] * 1e3 if open_lag_ms is None else open_lag_ms
     model, minfo = level_one_model(p, rpm, 80.0, 90.0, 0.25, lag_ms)
     settings = level_one_settings(minfo, lag_init=vinfo["lag"])
-    s_open = level_one_settings(minfo, lag_init=vinfo["lag"], min_open_cycles=10**6)
+    s_open = level_one_settings(minfo, lag_init=lag_ms * 1e-3, min_open_cycles=10**6)
     common = dict(rpm=rpm, lag_ms=lag_ms, plant="level_one", variation=var, model=model)
     grp, hists = [], []
     for k in range(groups):
@@ -125,7 +127,7 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
         grp.append(g)
         hists.append(h)
         print(json.dumps(g), flush=True)
-    out = dict(rpm=rpm, lag_for_9mm_ms=lag_ms, calibration=vinfo, model_reduction=minfo,
+    out = dict(rpm=rpm, lag_ms=lag_ms, calibration=vinfo, model_reduction=minfo,
                groups=grp, thesis=THESIS[int(rpm)], per_step=per_step, stats_cycles=n_stats)
     so = [g["open_loop"]["peak_three_sigma_mm"] for g in grp]
     sio = [g["open_loop"]["integral_three_sigma_pct"] for g in grp]
@@ -152,6 +154,7 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
             switch_cycle_steps=res_steps["switch_cycle"],
             steps=[dict(reference_mm=s["reference_mm"], cycles_to_0p5mm=s["cycles_to_0p5mm"],
                         first_cycle_error_mm=s["first_cycle_error_mm"],
+                        max_abs_error_after_5_mm=s["max_abs_error_after_5_mm"],
                         max_abs_steady_error_mm=s["max_abs_steady_error_mm"],
                         peak_three_sigma_mm=s["peak_three_sigma_mm"]) for s in steps],
             c_f1_c_f2_at_switch=(res_steps["summary"].get("c_f1"),
@@ -161,7 +164,8 @@ def run_speed(p, rpm, per_step, n_stats, seed, groups=1, open_only=False):
     if hists:
         h = hists[0]
         fig = _hist(h["pk_o"], h.get("pk_c"), h["li_o"], h.get("li_c"), rpm)
-        ej.save_figure(fig, os.path.join(OUT, f"ch5_histograms_{int(rpm)}.png"))
+        tag = "" if open_lag_ms is None else f"_lag{open_lag_ms:g}"
+        ej.save_figure(fig, os.path.join(OUT, f"ch5_histograms_{int(rpm)}{tag}.png"))
     return out
 
 
@@ -197,17 +201,28 @@ def main():
     ap.add_argument("--groups", type=int, default=1,
                     help="data groups (thesis: 5; 0: the reference steps only)")
     ap.add_argument("--open-only", action="store_true", help="open-loop statistics only")
+    ap.add_argument("--open-lag-ms", type=float, default=None,
+                    help="with --open-only: the lag of the open-loop runs (default: the 9 mm "
+                    "lag; Table 5.3: 3.4)")
+    ap.add_argument("--json-name", default="ch5_intake.json",
+                    help="result file in experiments/out (keys by speed and mode are merged)")
     a = ap.parse_args()
     p = ej.default_params("bench")
     os.makedirs(OUT, exist_ok=True)
-    path = os.path.join(OUT, "ch5_intake.json")
+    path = os.path.join(OUT, a.json_name)
     results = {}
     if os.path.exists(path):
         with open(path) as f:
             results = json.load(f)
     for rpm in a.rpm:
-        r = run_speed(p, rpm, a.per_step, a.stats, a.seed, a.groups, a.open_only)
+        if a.open_lag_ms is not None and not a.open_only:
+            ap.error("--open-lag-ms needs --open-only")
+        r = run_speed(p, rpm, a.per_step, a.stats, a.seed, a.groups, a.open_only, a.open_lag_ms)
         key = str(int(rpm)) + ("_open" if a.open_only else "") + ("_steps" if not a.groups else "")
+        if a.open_lag_ms is not None:
+            key += f"_lag{a.open_lag_ms:g}"
+        if a.per_step != 40 and a.groups:
+            key += f"_per{a.per_step}"
         results[key] = r
         skip = ("calibration", "model_reduction", "thesis")
         print(json.dumps({k: v for k, v in r.items() if k not in skip}, indent=1))

@@ -123,13 +123,17 @@ def test_table_lag_interpolates_and_holds_at_the_ends():
 @pytest.mark.slow
 def test_table_feedforward_tracks_a_repeatable_back_pressure_and_not_a_varying_one():
     """The bench's real-time scheme (offline lag table + PI, Secs. 4.5, 5.4): with the
-    chamber at the same pressure every cycle it tracks like the predictive loop; with the
-    chamber's 0-14.5 psi drops it cannot follow them within the cycle."""
+    chamber at the same pressure every cycle it tracks like the predictive loop and closes
+    the valve at the wanted time; with the chamber's 0-14.5 psi drops it cannot follow them
+    within the cycle."""
     quiet = ep.exhaust.replace_settings(default_settings(), chamber_var=0.0)
     kw = dict(rpm=600, supply_psi=120, reference_mm=[8, 6, 10], cycles_per_step=6,
               back_pressure="chamber", seed=0, feedforward="table")
-    r, out = control_exhaust(settings=quiet, **kw)
+    r, out = control_exhaust(settings=quiet, closing_ms=56.0, **kw)
     steps = r["summary"]["steps"]
+    # closing timing by the predetermined delta_2 per lift (L987): on the reference
+    np.testing.assert_allclose(np.asarray(out.closing), 56e-3, atol=0.1e-3)
+    assert np.ptp(np.asarray(out.s1_off)) > 0.4e-3  # solenoid 1 released earlier at 10 mm
     assert all(s["first_cycle_error_mm"] < 0.3 for s in steps)
     assert r["summary"]["steady_state_max_abs_error_mm"] < 0.3
     assert not np.any(np.asarray(out.fired_by_prediction))  # no prediction in the cycle

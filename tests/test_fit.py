@@ -214,22 +214,27 @@ def test_cli_synth_fit_json_plot_params_round_trip(tmp_path):
 
 @pytest.mark.parametrize("content",
                          ["", "time_s,lift_mm,sol1_cmd,sol2_cmd\n", "\x00\x01\x02binary"])
-def test_cli_fit_bad_file_one_line_exit_2(tmp_path, content):
+def test_cli_fit_bad_file_one_line_exit_2(tmp_path, content, capsys):
+    from epvajax.cli import main
+
     f = tmp_path / "bad.csv"
     f.write_bytes(content.encode())
     before = f.read_bytes()
-    p = _cli("fit", str(f), "--out", str(tmp_path / "out.json"))
-    assert p.returncode == 2
-    lines = p.stderr.strip().splitlines()
+    rc = main(["fit", str(f), "--out", str(tmp_path / "out.json"), "--no-compile-cache"])
+    assert rc == 2
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("epvajax: error: ") and "bad.csv" in lines[0]
     assert f.read_bytes() == before
     assert not (tmp_path / "out.json").exists()
 
 
-def test_cli_fit_missing_and_directory(tmp_path):
+def test_cli_fit_missing_and_directory(tmp_path, capsys):
+    from epvajax.cli import main
+
     for target, msg in [(tmp_path / "none.csv", "no such file"), (tmp_path, "is a directory")]:
-        p = _cli("fit", str(target))
-        assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr
+        assert main(["fit", str(target), "--no-compile-cache"]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
 def test_gauss_newton_step_and_distance_on_a_linear_problem():

@@ -27,6 +27,7 @@ from ._lags import LAG_SWEEP_MS as LAG_SWEEP_MS
 from ._lags import TABLE_LIFTS as TABLE_LIFTS
 from ._lags import lag_table as lag_table
 from ._lags import realtime_table as realtime_table
+from ._lags import with_closing as with_closing
 from ._lags import with_table as with_table
 from ._linear import peak_displacement as peak_displacement
 from ._linear import predict_state as predict_state
@@ -37,6 +38,9 @@ from ._loop import predict_pulse_end as predict_pulse_end
 from ._loop import run as run
 from ._loop import run_single_cycles as run_single_cycles
 from ._loop import run_with_draws as run_with_draws
+from ._loop import CLOSING_FRACTION as CLOSING_FRACTION
+from ._loop import closing_time as closing_time
+from ._loop import s1_off_command as s1_off_command
 from ._loop import table_lag as table_lag
 from ._make import make_config as make_config
 from ._piecewise import SegmentModel as SegmentModel

@@ -12,7 +12,7 @@ from .._errors import EpvaError
 from .._params import default_params
 from ..units import MM, MS, PSI
 from ._config import FEEDFORWARDS, PLANTS
-from ._lags import lag_table, with_table
+from ._lags import lag_table, with_closing, with_table
 from ._loop import run
 from ._make import make_config
 from ._settings import default_settings, replace_settings
@@ -53,13 +53,17 @@ def control_exhaust(
     use_icp=True,
     predictor="sampled",
     feedforward="predictive",
+    closing_ms=None,
 ):
     """Run the closed-loop exhaust lift control (Secs. 4.3-4.4, 5.4).
 
     ``feedforward``: ``"predictive"`` (the model-based predictive feedforward, PDC + ICP on
     the Kalman estimate, fired within the cycle) or ``"table"`` (the bench's real-time
     scheme: the offline lag table of :func:`realtime_table` for the trimmed reference,
-    Secs. 4.5 and 5.4); both with the per-cycle PI of ``settings``.
+    Secs. 4.5 and 5.4); both with the per-cycle PI of ``settings``. ``closing_ms``: the
+    wanted closing time, ms from the solenoid-1 command; solenoid 1 is then commanded off
+    a predetermined delta_2 per lift before it (L987; level-two plant); ``None``: off at
+    the fixed duty.
 
     **Returns:** ``(result, out)``: a JSON-ready dict in mm/ms/psi (``cycles``, ``kalman``,
     ``prediction``, ``summary``) and the raw :class:`CycleOut` (SI, with traces).
@@ -80,9 +84,24 @@ def control_exhaust(
                       source=source, use_icp=use_icp, plant=plant,
                       predictor=predictor)  # fmt: skip
     if feedforward == "table":
-        cfg = with_table(cfg)
+        cfg = with_table(cfg, closing_ms=closing_ms)
+    elif closing_ms is not None:
+        cfg = with_closing(cfg, closing_ms)
     out = run(cfg, refs, jax.random.PRNGKey(int(seed)))
     return summarize(out, steps), out
+
+
+def _ms_or_none(t):
+    """A time in s as ms, or ``None`` where it is not finite."""
+    t = float(t)
+    return t / MS if math.isfinite(t) else None
+
+
+def _range_ms(ts):
+    """``[min, max]`` of the finite times ``ts`` (s) in ms, or ``None``."""
+    ts = np.asarray(ts)
+    ts = ts[np.isfinite(ts)]
+    return [float(ts.min() / MS), float(ts.max() / MS)] if ts.size else None
 
 
 def summarize(out, steps):
@@ -114,6 +133,8 @@ def summarize(out, steps):
             prediction_max_abs_error_mm=float(out.pred_err_x[i] / MM),
             prediction_max_abs_error_m_s=float(out.pred_err_v[i]),
             fired_by_prediction=bool(out.fired_by_prediction[i]),
+            closing_ms=_ms_or_none(out.closing[i]),
+            s1_off_ms=float(out.s1_off[i] / MS),
             solver_failed=bool(out.solver_failed[i]),
         ))  # fmt: skip
     # per step: first-cycle error, cycles to 0.5 mm, steady state (second half of the step)
@@ -129,6 +150,7 @@ def summarize(out, steps):
             cycles_to_0_5_mm=int(within[0] + 1) if within.size else None,
             steady_state_max_abs_error_mm=float(np.max(ss)),
             steady_state_mean_error_mm=float(np.mean(err[start + n // 2 : start + n]) / MM),
+            closing_ms_range=_range_ms(out.closing[start : start + n]),
         ))  # fmt: skip
         start += n
     result = dict(

@@ -71,6 +71,11 @@ class ExhaustConfig(eqx.Module):
     #: (Secs. 4.3-4.4); ``"table"``: at the table's lag for the trimmed reference, no
     #: prediction in the cycle (the bench's real-time scheme, Secs. 4.5 and 5.4)
     feedforward: str = eqx.field(static=True, default="predictive")
+    #: closing timing by a predetermined delta_2 per lift (L987): the wanted closing time
+    #: (s from the solenoid-1 command) and, per ``table_lift``, the time the valve takes
+    #: from the solenoid-1 off command to closing; ``None``: solenoid 1 off at ``on_time``
+    closing_ref: jnp.ndarray | None = None
+    table_delta2: jnp.ndarray | None = None
 
 
 def with_fields(cfg: ExhaustConfig, **fields) -> ExhaustConfig:

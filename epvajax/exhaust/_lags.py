@@ -14,6 +14,8 @@ measured chamber pressure (60 psi at opening), to save real-time throughput. Her
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,7 +23,7 @@ from .._errors import EpvaError
 from ..units import MM, MS, PSI
 from ._identify import fit_model
 from ._config import ExhaustConfig, with_fields
-from ._loop import nominal_chamber_mass, run_single_cycles
+from ._loop import nominal_chamber_mass, run_single_cycles, run_with_draws
 from ._make import make_config
 from ._settings import ExhaustSettings, replace_settings
 
@@ -73,36 +75,80 @@ def lag_table(params, settings: ExhaustSettings, lifts, *, supply_psi=120.0, bac
     return dict(lift=lifts, lag=np.asarray(lag), open_loop_lag=ol_lag, peak=np.asarray(pk))
 
 
+def _nominal_cycles(cfg: ExhaustConfig, lifts):
+    """One noise-free predictive cycle per lift (true state, no PI, nominal back pressure,
+    solenoid 1 off at ``on_time``): the solenoid-2 lags and the closing times, s."""
+    s = cfg.settings
+    nominal = with_fields(cfg, closed=True, feedforward="predictive", source="true",
+                          closing_ref=None)  # fmt: skip
+    draw = s.p_evo if cfg.kind == "blowdown" else jnp.zeros(())
+    m0 = nominal_chamber_mass(cfg)
+
+    @eqx.filter_jit
+    def lanes(c, lifts):
+        def one(r):
+            out = run_with_draws(c, r[None], jnp.reshape(draw, (1,)),
+                                 jnp.zeros((1, c.n_window)), jnp.full((1,), s.lag_max), m0)
+            return out.lag[0], out.closing[0]
+
+        return jax.vmap(one)(lifts)
+
+    lags, closing = lanes(nominal, lifts)
+    return np.asarray(lags), np.asarray(closing)
+
+
 def realtime_table(cfg: ExhaustConfig, lifts=TABLE_LIFTS):
-    """The offline feedforward table of the bench's real-time scheme (Secs. 4.5, 5.4).
+    """The offline tables of the bench's real-time scheme (Secs. 4.5, 5.4; L987).
 
     The thesis ran no prediction in real time: "the developed strategy was used to
     calculate the lag between the activation of the first and the second solenoid for
-    different lift set points in simulation" (Sec. 4.5). So here: for each lift, one cycle
-    of the predictive controller (PDC + ICP on the noise-free state, no PI) on ``cfg``'s
-    plant at its nominal back pressure (blowdown: ``p_evo``; chamber: the recovered
-    pressure, no drop), and the lag at which it commands solenoid 2.
+    different lift set points in simulation" (Sec. 4.5), and the closing timing comes from
+    "de-activating solenoid #1 by time delta_2 before exhaust valve closing", delta_2
+    "predetermined from the different valve lift set points" (Sec. 4.2). So here: for each
+    lift, one cycle of the predictive controller (PDC + ICP on the noise-free state, no PI)
+    on ``cfg``'s plant at its nominal back pressure (blowdown: ``p_evo``; chamber: the
+    recovered pressure, no drop): the lag at which it commands solenoid 2, and delta_2 =
+    the closing time (:func:`closing_time`) less the solenoid-1 off command.
 
-    **Returns:** ``(lifts, lags)`` (m, s) over the lifts the predictor reached before
-    ``lag_max`` (lifts rising), for :func:`epvajax.exhaust.with_table`.
+    **Returns:** ``(lifts, lags, delta2)`` (m, s, s) over the lifts the predictor reached
+    before ``lag_max`` (lifts rising; delta2 NaN where the rest of the period is not
+    simulated), for :func:`epvajax.exhaust.with_table`.
     """
     lifts = jnp.asarray(lifts, dtype=jnp.float64)
-    s = cfg.settings
-    nominal = with_fields(cfg, closed=True, feedforward="predictive", source="true")
-    n = lifts.shape[0]
-    draws = jnp.full((n,), s.p_evo) if cfg.kind == "blowdown" else jnp.zeros((n,))
-    _, lags = run_single_cycles(nominal, lifts, jnp.full((n,), s.lag_max),
-                                nominal_chamber_mass(cfg), draws)  # fmt: skip
-    lags = np.asarray(lags)
-    ok = np.isfinite(lags) & (lags < float(s.lag_max) - 1e-9)
+    lags, closing = _nominal_cycles(cfg, lifts)
+    ok = np.isfinite(lags) & (lags < float(cfg.settings.lag_max) - 1e-9)
     if ok.sum() < 2:
         raise EpvaError("the predictive controller reached fewer than two of the table's lifts")
-    return np.asarray(lifts)[ok], lags[ok]
+    delta2 = closing - float(cfg.on_time)
+    return np.asarray(lifts)[ok], lags[ok], delta2[ok]
 
 
-def with_table(cfg: ExhaustConfig, lifts=TABLE_LIFTS) -> ExhaustConfig:
+def with_table(cfg: ExhaustConfig, lifts=TABLE_LIFTS, *, closing_ms=None) -> ExhaustConfig:
     """``cfg`` with the real-time scheme's feedforward: the lag of :func:`realtime_table`
-    for the trimmed reference, looked up before each cycle, and the per-cycle PI."""
-    table_lift, table_lag = realtime_table(cfg, lifts)
-    return with_fields(cfg, closed=True, feedforward="table",
-                       table_lift=jnp.asarray(table_lift), table_lag=jnp.asarray(table_lag))
+    for the trimmed reference, looked up before each cycle, and the per-cycle PI; with
+    ``closing_ms`` (ms from the solenoid-1 command) also its closing timing: solenoid 1 off
+    delta_2(reference) before that time."""
+    table_lift, table_lag, delta2 = realtime_table(cfg, lifts)
+    cfg = with_fields(cfg, closed=True, feedforward="table",
+                      table_lift=jnp.asarray(table_lift), table_lag=jnp.asarray(table_lag),
+                      table_delta2=jnp.asarray(delta2))  # fmt: skip
+    return with_closing(cfg, closing_ms) if closing_ms is not None else cfg
+
+
+def with_closing(cfg: ExhaustConfig, closing_ms, lifts=TABLE_LIFTS) -> ExhaustConfig:
+    """``cfg`` with closing-timing control by a predetermined delta_2 per lift (L987):
+    solenoid 1 is commanded off delta_2(reference) before ``closing_ms`` (ms from the
+    solenoid-1 command). The delta_2 table is :func:`realtime_table`'s (computed here
+    unless ``cfg`` has one). Level-two plant, full cycles only."""
+    if cfg.plant != "level_two" or not cfg.full_cycle:
+        raise EpvaError("closing-timing control needs the level-two plant over full cycles")
+    closing = float(closing_ms) * MS
+    if not (np.isfinite(closing) and float(cfg.settings.window) < closing < float(cfg.period)):
+        raise EpvaError(f"closing_ms must lie between the controlled window "
+                        f"({float(cfg.settings.window) / MS:g} ms) and the period "
+                        f"({float(cfg.period) / MS:g} ms), got {closing_ms}")
+    if cfg.table_delta2 is None:
+        table_lift, _, delta2 = realtime_table(cfg, lifts)
+        cfg = with_fields(cfg, table_lift=jnp.asarray(table_lift),
+                          table_delta2=jnp.asarray(delta2))
+    return with_fields(cfg, closing_ref=jnp.asarray(closing))

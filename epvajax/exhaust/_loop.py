@@ -82,6 +82,8 @@ class CycleOut(eqx.Module):
     pred_err_v: jnp.ndarray
     fired_by_prediction: jnp.ndarray
     solver_failed: jnp.ndarray  # level-one plant: a diffrax solve did not succeed
+    closing: jnp.ndarray  # s from the solenoid-1 command (:func:`closing_time`)
+    s1_off: jnp.ndarray  # s: the solenoid-1 off command
     traces: dict
 
 
@@ -347,6 +349,41 @@ def table_lag(cfg: ExhaustConfig, lift):
     return jnp.interp(lift, cfg.table_lift, cfg.table_lag)
 
 
+#: The valve counts as closed below this fraction of the cycle's peak (:func:`closing_time`).
+CLOSING_FRACTION = 0.1
+
+
+def closing_time(cfg: ExhaustConfig, traces, peak, s1_off):
+    """The cycle's closing time, s from the solenoid-1 command: its first fall through
+    :data:`CLOSING_FRACTION` of ``peak`` after the solenoid-1 off command ``s1_off``,
+    interpolated between samples (a later bounce off the seat does not count); NaN where
+    the rest of the period was not simulated (``full_cycle`` false) or the valve did not
+    close."""
+    if "rest" not in traces:
+        return jnp.asarray(jnp.nan)
+    x = jnp.concatenate([traces["window"]["x"], traces["rest"]["x"]])
+    n = x.shape[0]
+    dt = cfg.settings.dt
+    thr = CLOSING_FRACTION * peak
+    k = jnp.arange(n)
+    below = (x < thr) & (k * dt >= s1_off) & (k > 0)
+    first = jnp.min(jnp.where(below, k, n))
+    x0, x1 = x[jnp.clip(first - 1, 0, n - 1)], x[jnp.clip(first, 0, n - 1)]
+    frac = jnp.where(x0 > x1, (x0 - thr) / (x0 - x1), 1.0)
+    t = (first - 1 + jnp.clip(frac, 0.0, 1.0)) * dt
+    return jnp.where(first < n, t, jnp.nan)
+
+
+def s1_off_command(cfg: ExhaustConfig, ref):
+    """The solenoid-1 off command, s: at ``on_time``, or, with a closing reference,
+    delta_2(ref) before it on the sample grid (the predetermined delta_2 per lift, L987)."""
+    if cfg.closing_ref is None:
+        return cfg.on_time
+    dt = cfg.settings.dt
+    delta2 = jnp.interp(ref, cfg.table_lift, cfg.table_delta2)
+    return jnp.round((cfg.closing_ref - delta2) / dt) * dt
+
+
 def _cycle(cfg: ExhaustConfig, carry, inputs):
     """One engine cycle. carry = (m_chamber, integ, trim, y_act); inputs = (ref, draw,
     lag_cmd, noise). ``y_act`` is the level-one actuator's states at the cycle start
@@ -356,7 +393,8 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     ref, draw, lag_cmd, noise = inputs
     gas, _, st0, p_before = _cycle_start(cfg, m_ch, draw, y_act)
     model, observers = _cycle_model(cfg, p_before)
-    release = cfg.on_time + cfg.settings.dt_off
+    s1_off = s1_off_command(cfg, ref)
+    release = s1_off + cfg.settings.dt_off
     tr = transitions(model, cfg.settings.dt) if cfg.predictor == "sampled" else None
     if cfg.closed and cfg.feedforward == "table":  # commanded on the sample grid
         dt = cfg.settings.dt
@@ -377,6 +415,7 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         reference=ref, trim=trim, peak=peak, measured_peak=measured, lag=t_fire,
         back_pressure=bp, kalman_err_x=ex, kalman_err_v=ev, pred_err_x=px, pred_err_v=pv,
         fired_by_prediction=jnp.any(w["by_pred"]), solver_failed=failed, traces=traces,
+        closing=closing_time(cfg, traces, peak, s1_off), s1_off=s1_off,
     )  # fmt: skip
     return (m_end, integ_new, trim_new, y_end), out
 

@@ -246,7 +246,8 @@ def _cycle_row(rec, k, closed, d1o, d1o_fo, d2o, d2o_fo):
 
 def _step_summary(rec, a, b):
     """The closed-loop cycles ``a:b`` at one reference: cycles to within 0.5 mm, the
-    error of the first cycle (reference minus peak), the steady (second-half) maximum error, mean and 3 sigma of the peak (mm) and the 3 sigma
+    error of the first cycle (reference minus peak), the steady (second-half) maximum error
+    and the maximum error after the first five cycles, mean and 3 sigma of the peak (mm) and the 3 sigma
     of the lift integral (% of its mean)."""
     ref = rec["reference"]
     err = ref[a:b] - rec["peak"][a:b]
@@ -263,6 +264,7 @@ def _step_summary(rec, a, b):
         in_one_cycle=bool(within.size and within[0] <= 1),
         first_cycle_error_mm=_f(err[0], 1e3) if err.size else None,
         max_abs_steady_error_mm=_f(np.max(np.abs(ss)), 1e3) if ss.size else None,
+        max_abs_error_after_5_mm=_f(np.max(np.abs(err[5:])), 1e3) if err.size > 5 else None,
         peak_mean_mm=_f(mp if mp is not None else np.nan, 1e3),
         peak_three_sigma_mm=_f(s3p if s3p is not None else np.nan, 1e3),
         integral_three_sigma_pct=_f(s3i if s3i is not None else np.nan, 100.0, 3),
