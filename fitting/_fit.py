@@ -72,8 +72,9 @@ class FitSettings:
     stall_gn_tol: float = 0.5
     learning_rate: float = 0.02  # optax methods, in unconstrained units
     rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
-    #: ODE step budget per period; None: the model's (4096, enough to rtol ~1e-9; a 24 ms
-    #: bench cycle takes ~7,000 steps at 1e-11)
+    #: ODE step budget per period; None: the model's
+    #: (:func:`epvajax.level_one.step_budget`: 4096 at the default tolerance, growing as
+    #: tol^(-1/5) for tighter ones; a 24 ms bench cycle takes ~7,000 steps at 1e-11)
     max_steps: int | None = None
 
 

@@ -37,12 +37,12 @@ from epvajax.bench import Recording
 from epvajax.level_one import (
     ATOL,
     LIFT_INDEX,
-    MAX_STEPS,
     RTOL,
     broadcast_params,
     rest_state,
     simulate_cycle,
     solve_batch,
+    step_budget,
 )
 from epvajax.units import MM, PSI
 
@@ -238,7 +238,8 @@ def group_lift(params, group: Group, offsets, supply_dp, warmup: str, adjoint: s
 
 def _tol(rtol, max_steps):
     tol = dict(rtol=RTOL, atol=ATOL) if rtol is None else dict(rtol=rtol, atol=rtol)
-    tol["max_steps"] = MAX_STEPS if max_steps is None else int(max_steps)
+    tol["max_steps"] = step_budget(1, tol["rtol"], tol["atol"]) if max_steps is None \
+        else int(max_steps)
     return tol
 
 

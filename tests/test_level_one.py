@@ -306,3 +306,26 @@ def test_cups_instantaneous_without_volume():
     assert float(dyb[P_CR]) < -1e6  # spool 1 open: the inlet cup blows down (Pa/s)
     assert float(dyb[P_CL]) > 1e6  # and the outlet cup fills
     assert float(observe(0.001, yb, pb, d)["p_cup_r"]) == float(d.supply)
+
+
+def test_step_budget_follows_the_tolerance():
+    lo = e.level_one
+    assert lo.step_budget(1) == lo.MAX_STEPS and lo.step_budget(3) == 3 * lo.MAX_STEPS
+    assert lo.step_budget(1, 1e-11, 1e-11) == 10 * lo.MAX_STEPS  # (1e-6 / 1e-11) ** (1/5)
+    assert lo.step_budget(2, 1e-4, 1e-4) == 2 * lo.MAX_STEPS  # never below the default
+    assert lo.step_budget(1, 1e-6, 1e-8) == lo.step_budget(1, 1e-8, 1e-8)  # the tighter
+
+
+@pytest.mark.slow
+def test_tight_tolerance_solve_ends_with_the_default_budget():
+    """At rtol = atol = 1e-11 a 100 ms cycle needs more than MAX_STEPS steps: with the
+    default budget it finishes (finite trace, result 0), with MAX_STEPS it reports the
+    exhausted budget in ``result`` instead of raising."""
+    tight = e.simulate(P, OP, rtol=1e-11, atol=1e-11)
+    assert int(tight.result) == 0 and np.all(np.isfinite(np.asarray(tight.lift)))
+    short = e.simulate(P, OP, rtol=1e-11, atol=1e-11, max_steps=e.level_one.MAX_STEPS)
+    assert int(short.result) != 0
+    with pytest.raises(e.EpvaError):
+        e.check_trace(short, "tight")
+    ref = e.simulate(P, OP)  # the default tolerance agrees to its own accuracy
+    assert np.max(np.abs(np.asarray(tight.lift) - np.asarray(ref.lift))) < 20e-6

@@ -36,6 +36,7 @@ from ._plots import plot_trace as plot_trace
 from ._simulate import ATOL as ATOL
 from ._simulate import MAX_STEPS as MAX_STEPS
 from ._simulate import RTOL as RTOL
+from ._simulate import step_budget as step_budget
 from ._simulate import Trace as Trace
 from ._simulate import broadcast_params as broadcast_params
 from ._simulate import check_trace as check_trace

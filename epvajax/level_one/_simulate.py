@@ -54,6 +54,22 @@ ATOL = 1e-6
 #: the per-step sample cotangents, max_steps x 7 x 20, about 4.6 MB a period).
 MAX_STEPS = 4096
 
+
+
+def step_budget(cycles: int, rtol=RTOL, atol=ATOL) -> int:
+    """The default step budget of a solve over ``cycles`` periods: :data:`MAX_STEPS` per
+    period at the default tolerances, times ``(tol_default / tol) ** (1/5)`` for a tighter
+    ``tol = min(rtol, atol)`` (the steps of a fifth-order method grow so), so that a tight
+    tolerance still ends its solve (at rtol 1e-11, 10x). Tolerances that are not concrete
+    numbers get the default budget."""
+    try:
+        tol = min(float(rtol), float(atol))
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return MAX_STEPS * int(cycles)
+    factor = max(1.0, (min(RTOL, ATOL) / tol) ** 0.2) if tol > 0 else 1.0
+    return int(np.ceil(round(factor * MAX_STEPS, 6))) * int(cycles)
+
+
 _SCALE = np.asarray(STATE_SCALE)  # NumPy: importing epvajax must not start a JAX backend
 
 
@@ -372,7 +388,10 @@ def simulate(
       ``drive.on_time``).
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
-    - `max_steps`: solver step budget (default ``MAX_STEPS`` per period).
+    - `max_steps`: solver step budget (default :func:`step_budget`: ``MAX_STEPS`` per
+      period, more at tolerances tighter than the default). Where it runs out,
+      ``Trace.result`` is nonzero and the samples after the failure are NaN;
+      :func:`check_trace` turns that into an error naming the point.
 
     **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
 
@@ -387,7 +406,7 @@ def simulate(
     duration = cycles * _concrete_period(op)
     n = _sample_count(duration, dt)
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
-    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
+    max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
     trace, _, _ = _simulate_drive(
         params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps
     )
@@ -404,7 +423,7 @@ def simulate_cycle(
     adjoint=None,
     rtol: float = RTOL,
     atol: float = ATOL,
-    max_steps: int = MAX_STEPS,
+    max_steps: int | None = None,
 ):
     """One solenoid period from state ``y0``: jittable, vmappable and scannable.
 
@@ -431,7 +450,7 @@ def simulate_with_steps(
     adjoint=None,
     rtol: float = RTOL,
     atol: float = ATOL,
-    max_steps: int = MAX_STEPS,
+    max_steps: int | None = None,
 ):
     """:func:`simulate` from the state ``y0`` with an explicit grid, and the solver's steps.
 
@@ -444,6 +463,8 @@ def simulate_with_steps(
     work-precision table.
     """
     check_params(params, "simulate_with_steps")
+    cycles = _check_cycles(cycles)
+    max_steps = step_budget(cycles, rtol, atol) if max_steps is None else max_steps
     return _simulate_drive(
         params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
         rtol, atol, int(max_steps),
@@ -482,7 +503,7 @@ def simulate_matrix(
         raise EpvaError("simulate_matrix needs at least one operating point")
     drives = stack_drives([_as_drive(o) for o in ops])
     n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
-    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
+    max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
     batched = adjoint is None or (isinstance(adjoint, str) and adjoint == "forward")
     if batched and n_devices == 1:
         return _matrix_batch(
@@ -548,7 +569,7 @@ def simulate_batch(
                 "simulate_batch needs n_samples under jit (the periods are traced)"
             ) from None
         n_samples = _sample_count(cycles * longest, dt)
-    max_steps = MAX_STEPS * cycles if max_steps is None else int(max_steps)
+    max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
     params_b = _broadcast_params(params, n_points)
     if y0 is None:
         y0 = jax.vmap(rest_state)(params_b, drives)
