@@ -32,6 +32,7 @@ from epvajax import (
     EpvaError,
     Progress,
     atomic_write_text,
+    check_param_value,
     default_params,
     replace_params,
 )
@@ -69,6 +70,7 @@ def parse_set(items):
             raise EpvaError(f"--set {name}: {text!r} is not a number") from None
         if not math.isfinite(value):
             raise EpvaError(f"--set {name}: value must be finite, got {text!r}")
+        check_param_value(name, value, "--set")
         out[name] = value
     return out
 
