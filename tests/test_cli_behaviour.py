@@ -464,3 +464,11 @@ def test_progress_lines(tqdm, monkeypatch):
     with epvajax.Progress("x", total=3, enabled=False, stream=s) as p:
         p.update(2, "y")
     assert s.getvalue() == ""
+
+
+def test_set_out_of_range_is_one_line_naming_the_option(capsys):
+    rc = main(["simulate", "--supply-psi", "30", "--period-ms", "100", "--duty", "0.3",
+               "--lag-ms", "5", "--set", "c_f=-3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0] == "epvajax: error: --set: c_f = -3 N s/m is outside its range (0, inf)"
