@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import epvajax as ep
-from epvajax.units import MM
 from epvajax.cli._control_exhaust import add_parsers
 from epvajax.exhaust import control_exhaust, default_settings, exhaust_lags, make_config, run
+from epvajax.units import MM
 
 
 def _parser():

@@ -43,12 +43,12 @@ def test_timing_and_peak_errors_hand_computed():
     10 mm peak) is crossed at 1.2 / 7.8 ms measured and 1.4222 / 7.9778 ms simulated;
     simulated = measured + 0.02 mm crosses 4 us early and late."""
     meas = _trapezoid(T_MS)
-    e = fitting._validate.cycle_errors(_trace(meas, 0.9 * _trapezoid(T_MS - 0.2)))
+    e = fitting._residuals.cycle_errors(_trace(meas, 0.9 * _trapezoid(T_MS - 0.2)))
     assert e["peak_error_mm"] == pytest.approx(-1.0, abs=1e-12)
     assert e["opening_error_ms"] == pytest.approx(0.2 + 1.0 / 4.5 - 0.2, abs=1e-9)
     assert e["closing_error_ms"] == pytest.approx(0.2 - 1.0 / 45.0, abs=1e-9)
     assert fitting.crossing_times(T_MS, meas, 1.0) == pytest.approx((1.2, 7.8), abs=1e-12)
-    e = fitting._validate.cycle_errors(_trace(meas, meas + 0.02))
+    e = fitting._residuals.cycle_errors(_trace(meas, meas + 0.02))
     assert e["rmse_mm"] == pytest.approx(0.02, rel=1e-12)
     assert e["peak_error_mm"] == pytest.approx(0.02, abs=1e-12)
     assert e["opening_error_ms"] == pytest.approx(-0.004, abs=1e-9)
@@ -64,7 +64,7 @@ def test_timing_and_peak_errors_hand_computed():
 def test_statistics_rmse_and_variance_tests_by_hand():
     """RMSE, mean, max, the chi-square test (T, nu, two-sided p) and the F test by hand,
     for white residuals with P nuisances taken."""
-    v = fitting._validate
+    v = fitting._tails
 
     rng = np.random.default_rng(3)
     meas = _trapezoid(T_MS)
@@ -183,12 +183,12 @@ F_TAILS = (
 def test_chi_square_and_f_tails_against_scipy():
     """The package's own tail areas (the package has no SciPy) against SciPy's, each to
     1e-6 of the smaller tail, from 1 to 10^6 degrees of freedom."""
-    v = fitting._validate
+    t = fitting._tails
     for x, k, lo, up in CHI2:
-        got = v.chi2_tails(x, k)
+        got = t.chi2_tails(x, k)
         assert max(abs(got[0] - lo), abs(got[1] - up)) < 1e-6 * min(lo, up), (x, k, got)
     for x, d1, d2, lo, up in F_TAILS:
-        got = v.f_tails(x, d1, d2)
+        got = t.f_tails(x, d1, d2)
         assert max(abs(got[0] - lo), abs(got[1] - up)) < 1e-5 * min(lo, up), (x, d1, d2, got)
 
 

@@ -31,15 +31,15 @@ from ._lags import with_closing as with_closing
 from ._lags import with_table as with_table
 from ._linear import peak_displacement as peak_displacement
 from ._linear import predict_state as predict_state
+from ._loop import CLOSING_FRACTION as CLOSING_FRACTION
 from ._loop import CycleOut as CycleOut
+from ._loop import closing_time as closing_time
 from ._loop import kalman_step as kalman_step
 from ._loop import predict_peak as predict_peak
 from ._loop import predict_pulse_end as predict_pulse_end
 from ._loop import run as run
 from ._loop import run_single_cycles as run_single_cycles
 from ._loop import run_with_draws as run_with_draws
-from ._loop import CLOSING_FRACTION as CLOSING_FRACTION
-from ._loop import closing_time as closing_time
 from ._loop import s1_off_command as s1_off_command
 from ._loop import table_lag as table_lag
 from ._make import make_config as make_config

@@ -21,8 +21,8 @@ import numpy as np
 
 from .._errors import EpvaError
 from ..units import MM, MS, PSI
-from ._identify import fit_model
 from ._config import ExhaustConfig, with_fields
+from ._identify import fit_model
 from ._loop import nominal_chamber_mass, run_single_cycles, run_with_draws
 from ._make import make_config
 from ._settings import ExhaustSettings, replace_settings

@@ -20,7 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
-from .._params import check_params
+from .._operating import Drive, OperatingPoint, stack_drives
+from .._params import Params, check_params
+from .._sharding import shard_map_batch
+from .._solver import diffrax_solve, solve_segments, stored_step_solve
+from ..units import BENCH_DT
 from ._model import (
     I1,
     I2,
@@ -40,11 +44,6 @@ from ._model import (
     observe,
     rest_state,
 )
-from .._operating import Drive, OperatingPoint, stack_drives
-from .._params import Params
-from .._sharding import shard_map_batch
-from .._solver import diffrax_solve, solve_segments, stored_step_solve
-from ..units import BENCH_DT
 
 #: Default tolerances on the scaled state (see the work-precision table in the README).
 RTOL = 1e-6
