@@ -32,6 +32,7 @@ from epvajax.exhaust import (
     control_exhaust,
     default_settings,
     make_config,
+    nominal_chamber_mass,
     replace_settings,
     run_single_cycles,
 )
@@ -69,14 +70,10 @@ def _sensitivity(kind, lag_s=4.32e-3):
     cfg = make_config(p, s, rpm=600, supply_psi=120, kind=kind, closed=False)
     if kind == "chamber":
         back = np.array([0.0, 7.25, 14.5])  # the drop below the recovered pressure
-        draws = jnp.asarray(back * PSI)
-        m0 = (p.p_atm + s.chamber_supply - 5.0 * PSI) * s.chamber_volume / (
-            p.gas_r * s.chamber_temp)
     else:
         back = 55.0 + np.array([-14.5, 0.0, 14.5])  # EVO pressure
-        draws = jnp.asarray(back * PSI)
-        m0 = 0.0
-    peaks, _ = run_single_cycles(cfg, jnp.zeros(3), jnp.full(3, lag_s), m0, draws)
+    peaks, _ = run_single_cycles(cfg, jnp.zeros(3), jnp.full(3, lag_s),
+                                 nominal_chamber_mass(cfg), jnp.asarray(back * PSI))
     peaks = np.asarray(peaks) / MM
     return dict(lag_ms=lag_s * 1e3, back_psi=back.tolist(), peak_mm=peaks.tolist(),
                 mm_per_psi=float((peaks[-1] - peaks[0]) / (back[-1] - back[0])))

@@ -259,20 +259,30 @@ class FitModel(eqx.Module):
         same solve. Equal to :meth:`residuals` and :meth:`jacobian` (``tests/test_fit.py``)."""
         fd = self.uses_lag_fd
         tangents = self._ad_tangents(u)
-        idx = np.asarray(self._solve_tangents())
+        idx = np.asarray(self._solve_tangents(), dtype=int)
 
         def solve_part(v):
             return self._raw_lifts(v, fd)
 
-        lifts, dl, results = jax.vmap(
-            lambda t: jax.jvp(solve_part, (u,), (t,), has_aux=True), out_axes=(None, 0, None)
-        )(tangents[idx])
-        dl = [jnp.zeros((tangents.shape[0],) + x.shape[1:], x.dtype).at[idx].set(x) for x in dl]
-        rv, cols, blocks = jax.vmap(
-            lambda t, d: jax.jvp(lambda v, lf: self._post(v, lf), (u, lifts), (t, d),
-                                 has_aux=True),
-            out_axes=(None, 0, None),
-        )(tangents, dl)
+        if idx.size:
+            lifts, dl, results = jax.vmap(
+                lambda t: jax.jvp(solve_part, (u,), (t,), has_aux=True),
+                out_axes=(None, 0, None),
+            )(tangents[idx])
+            dl = [jnp.zeros((tangents.shape[0],) + x.shape[1:], x.dtype).at[idx].set(x)
+                  for x in dl]
+        else:  # no tangent reaches the solve (only offsets, shifts, a lag difference)
+            lifts, results = solve_part(u)
+            dl = [jnp.zeros((tangents.shape[0],) + x.shape, x.dtype) for x in lifts]
+        if tangents.shape[0]:
+            rv, cols, blocks = jax.vmap(
+                lambda t, d: jax.jvp(lambda v, lf: self._post(v, lf), (u, lifts), (t, d),
+                                     has_aux=True),
+                out_axes=(None, 0, None),
+            )(tangents, dl)
+        else:  # nothing to differentiate
+            rv, blocks = self._post(u, lifts)
+            cols = jnp.zeros((0,) + rv.shape, rv.dtype)
         lag_col = (rv[1] - rv[2]) / (2.0 * LAG_FD_STEP) if fd else None
         results = [jnp.max(x, axis=0) for x in results]
         return rv[0], self.assemble(cols[:, 0], lag_col), blocks, results

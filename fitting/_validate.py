@@ -20,17 +20,14 @@ import dataclasses
 import math
 
 import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from epvajax import EpvaError, Params, atomic_write_text
 from epvajax.units import MM, MS, PSI
 
 from ._driver import lm_drive
-from ._fit import FitSettings, build_problem
-from ._model import _EVAL_JIT, evaluate_full
-from ._problem import LAG_FD_STEP
+from ._fit import FitSettings, _memo_full, build_problem
+from ._model import _EVAL_JIT
 from ._properties import default_properties
 from ._residuals import (
     CONSISTENCY_LEVEL,
@@ -133,48 +130,8 @@ class ValidationReport:
         atomic_write_text(str(path), self.residuals_csv())
 
 
-def _nuisance_full(m, u):
-    """:meth:`FitModel.evaluate_jacobian` of a model whose nuisances act on the solve's
-    output only (offset, shift, a central-difference lag): one primal solve (the lag
-    variants as lanes), the Jacobian from the post-processing; no forward-mode solve to
-    compile."""
-    fd = m.uses_lag_fd
-    lifts, results = m._raw_lifts(u, fd)
-    tangents = m._ad_tangents(u)
-
-    def post(v):
-        return m._post(v, lifts)
-
-    rv, blocks = post(u)
-    if tangents.shape[0]:
-        _, cols, _ = jax.vmap(lambda t: jax.jvp(post, (u,), (t,), has_aux=True),
-                              out_axes=(None, 0, None))(tangents)
-    else:
-        cols = jnp.zeros((0,) + rv.shape, rv.dtype)
-    lag_col = (rv[1] - rv[2]) / (2.0 * LAG_FD_STEP) if fd else None
-    results = [jnp.max(x, axis=0) for x in results]
-    return rv[0], m.assemble(cols[:, 0], lag_col), blocks, results
-
-
-_NUISANCE_FULL_JIT = eqx.filter_jit(_nuisance_full)
 #: :meth:`FitModel.split` as one compiled program (its eager ops compile one by one)
 _SPLIT_JIT = eqx.filter_jit(lambda m, u: m.split(u))
-
-
-def _memo_program(model):
-    """``u -> (r, J, blocks, results)`` of the nuisance-only ``model``, remembering the
-    last point (the driver's final point is asked for again)."""
-    program = evaluate_full if model._solve_tangents() else _NUISANCE_FULL_JIT
-    last = []
-
-    def full(v):
-        if last and np.array_equal(last[0], np.asarray(v)):
-            return last[1]
-        out = program(model, v)
-        last[:] = [np.asarray(v), out]
-        return out
-
-    return full
 
 
 def _estimate_nuisances(model, u0, s: FitSettings):
@@ -183,7 +140,7 @@ def _estimate_nuisances(model, u0, s: FitSettings):
     if u0.shape[0] == 0:
         _, blocks, results = _EVAL_JIT(model, u0)
         return u0, None, blocks, results
-    full = _memo_program(model)
+    full = _memo_full(model)
     n_obs = int(sum(int(np.asarray(g.mask).sum()) for g in model.groups))
     drive = lm_drive(full, lambda v: full(v)[0], u0, s, n_obs, lambda *a: None)
     _, _, blocks, results = full(drive.u)

@@ -35,6 +35,7 @@ from ._loop import CLOSING_FRACTION as CLOSING_FRACTION
 from ._loop import CycleOut as CycleOut
 from ._loop import closing_time as closing_time
 from ._loop import kalman_step as kalman_step
+from ._loop import nominal_chamber_mass as nominal_chamber_mass
 from ._loop import predict_peak as predict_peak
 from ._loop import predict_pulse_end as predict_pulse_end
 from ._loop import run as run

@@ -14,8 +14,6 @@ measured chamber pressure (60 psi at opening), to save real-time throughput. Her
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -23,7 +21,7 @@ from .._errors import EpvaError
 from ..units import MM, MS, PSI
 from ._config import ExhaustConfig, with_fields
 from ._identify import fit_model
-from ._loop import nominal_chamber_mass, run_single_cycles, run_with_draws
+from ._loop import nominal_chamber_mass, run_single_cycles
 from ._make import make_config
 from ._settings import ExhaustSettings, replace_settings
 
@@ -81,19 +79,10 @@ def _nominal_cycles(cfg: ExhaustConfig, lifts):
     s = cfg.settings
     nominal = with_fields(cfg, closed=True, feedforward="predictive", source="true",
                           closing_ref=None)  # fmt: skip
-    draw = s.p_evo if cfg.kind == "blowdown" else jnp.zeros(())
-    m0 = nominal_chamber_mass(cfg)
-
-    @eqx.filter_jit
-    def lanes(c, lifts):
-        def one(r):
-            out = run_with_draws(c, r[None], jnp.reshape(draw, (1,)),
-                                 jnp.zeros((1, c.n_window)), jnp.full((1,), s.lag_max), m0)
-            return out.lag[0], out.closing[0]
-
-        return jax.vmap(one)(lifts)
-
-    lags, closing = lanes(nominal, lifts)
+    n = lifts.shape[0]
+    draws = jnp.full((n,), s.p_evo) if cfg.kind == "blowdown" else jnp.zeros((n,))
+    _, lags, closing = run_single_cycles(nominal, lifts, jnp.full((n,), s.lag_max),
+                                         nominal_chamber_mass(cfg), draws, closing=True)
     return np.asarray(lags), np.asarray(closing)
 
 

@@ -483,17 +483,18 @@ def run(cfg: ExhaustConfig, references, key, lags=None) -> CycleOut:
 
 
 @eqx.filter_jit
-def run_single_cycles(cfg: ExhaustConfig, references, lags, m_chamber, draws=None, noise=None):
+def run_single_cycles(cfg: ExhaustConfig, references, lags, m_chamber, draws=None, noise=None,
+                      closing: bool = False):  # fmt: skip
     """Independent single cycles, one per lane, vmapped and jitted (:func:`run_with_draws`
     of one cycle each).
 
     **Arguments:** `cfg`, `references` (m, (n,)), `lags` (s, (n,)) the solenoid-2 commands
     (open loop; the fallback in closed loop), `m_chamber` (kg) the chamber's gas mass before
     the draw, `draws` (n,) the back-pressure draws (None: 0), `noise` (m, (n, n_window)) the
-    sensor noise (None: noise-free).
+    sensor noise (None: noise-free), `closing` (static) also return the closing times.
 
     **Returns:** `(peaks, lags)`: the true peak lift (m) and the solenoid-2 command time (s)
-    of each cycle.
+    of each cycle; with `closing`, `(peaks, lags, closings)` (s, :func:`closing_time`).
     """
     n = references.shape[0]
     if noise is None:
@@ -502,6 +503,8 @@ def run_single_cycles(cfg: ExhaustConfig, references, lags, m_chamber, draws=Non
     def one(r, lag, nz, d):
         d = jnp.zeros(1) if d is None else d[None]
         out = run_with_draws(cfg, r[None], d, nz[None], lag[None], m_chamber)
+        if closing:
+            return out.peak[0], out.lag[0], out.closing[0]
         return out.peak[0], out.lag[0]
 
     return jax.vmap(one)(references, lags, noise, draws)
