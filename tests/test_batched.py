@@ -60,7 +60,7 @@ def _oscillator_terms(y, lane, seg):
     return (y[1], -(w**2) * y[0])
 
 
-@pytest.mark.slow  # 15 s: the longest fast test; the fast tier keeps the block layout's
+@pytest.mark.slow  # 15 s, the longest of the default run
 def test_one_lane_jvp_in_the_component_layout():
     # One lane: with field_terms the values are the block layout's, bit for bit, and the
     # forward-mode tangent (integrated term by term) is the exact sensitivity.
