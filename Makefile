@@ -22,16 +22,14 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/epvajax demo --out out
 
-# Whole suite, slow tests included (what CI runs). Three pytest processes, one per group of
-# test files (each prints its summary; the target fails if any group fails): one process
-# for the whole suite compiled several hundred XLA programs and once crashed inside XLA's
-# compiler late in the run (a segfault that the same tests did not reproduce on their own).
-TEST_GROUPS := "tests/test_[a-f]*.py" "tests/test_[g-l]*.py" "tests/test_[m-z]*.py"
+# Whole suite, slow tests included (what CI runs): one pytest process per group of test
+# files, two at a time (tests/run_groups.py says why; each group prints its summary and the
+# target fails if any group fails).
+TEST_GROUPS := "tests/test_f*.py" "tests/test_[a-e]*.py" "tests/test_[g-l]*.py" \
+	"tests/test_[m-s]*.py" "tests/test_[t-z]*.py"
+TEST_JOBS ?= 2
 test: $(STAMP)
-	@status=0; for group in $(TEST_GROUPS); do \
-	  echo "== pytest $$group"; \
-	  $(BIN)/python -m pytest -q -m "slow or not slow" $$group || status=1; \
-	done; exit $$status
+	$(BIN)/python tests/run_groups.py --jobs $(TEST_JOBS) $(TEST_GROUPS)
 
 # Default developer loop: everything but the slow marker.
 test-fast: $(STAMP)
