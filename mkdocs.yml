@@ -17,6 +17,7 @@ nav:
   - Fitting: FITTING.md
   - Formats: FORMATS.md
   - Sweeps: SWEEP.md
+  - Design: DESIGN.md
   - Results: RESULTS.md
   - API:
       - epvajax: api/epvajax.md
@@ -27,6 +28,7 @@ nav:
       - epvajax.exhaust: api/exhaust.md
       - epvajax.sweeps: api/sweeps.md
       - epvajax.fitting: api/fitting.md
+      - epvajax.design: api/design.md
       - epvajax.units: api/units.md
       - epvajax.lsq: api/lsq.md
 plugins:

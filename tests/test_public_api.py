@@ -37,6 +37,8 @@ LAYERS = {
     "sweeps": 4,
     "": 5,  # the facade, epvajax/__init__.py
     "fitting": 6,
+    "design": 6.5,  # the bench design: uses the fit's model
+    "tune": 6.5,  # gradient tuning of the controllers: uses the loops and the facade
     "cli": 7,
     "__main__": 8,  # python -m epvajax: runs the CLI
 }

@@ -18,11 +18,23 @@ import sys
 
 from epvajax import __version__
 
-from . import _control, _demo, _fit, _identify, _matrix, _simulate, _sweep, _synth, _validate
+from . import (
+    _control,
+    _demo,
+    _design,
+    _fit,
+    _identify,
+    _matrix,
+    _simulate,
+    _sweep,
+    _synth,
+    _validate,
+)
 from ._common import check_outputs
 
 # Subcommand modules, in the order they appear in --help.
-_COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _validate, _control, _identify, _sweep)
+_COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _validate, _control, _identify, _sweep,
+             _design)
 
 
 def build_parser() -> argparse.ArgumentParser:
