@@ -172,9 +172,10 @@ def main():
                                            alpha_p=0.85), OP).lift
     x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
 
-    def loss(x, adjoint):
+    def loss(x, adjoint, control=True):
         p = e.replace_params(P, **dict(zip(NAMES, x)))
-        return jnp.mean((e.simulate(p, OP, adjoint=adjoint).lift - ref_lift) ** 2)
+        tr = e.simulate(p, OP, adjoint=adjoint, sensitivity_error_control=control)
+        return jnp.mean((tr.lift - ref_lift) ** 2)
 
     fwd = jax.jit(lambda x: loss(x, None))
     fwd_b = jax.jit(lambda x: loss(x, "forward"))
@@ -182,6 +183,8 @@ def main():
     rca = diffrax.RecursiveCheckpointAdjoint()
     vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
+    jac_off = jax.jit(lambda x: (loss(x, "forward"),
+                                 jax.jacfwd(lambda z: loss(z, "forward", False))(x)))
     fm = diffrax.ForwardMode()
     jac_fm = jax.jit(lambda x: (loss(x, fm), jax.jacfwd(lambda z: loss(z, fm))(x)))
     print("\n## value and gradient of a trace loss (4 parameters)\n")
@@ -189,6 +192,7 @@ def main():
              ("value+grad, reverse (stored-step discrete adjoint)", vg_rev),
              ("value+grad, reverse (diffrax RecursiveCheckpointAdjoint)", vg_rca),
              ("value+jacfwd, forward (batched segment solver)", jac_fwd),
+             ("value+jacfwd, forward (batched, tangents not error-controlled)", jac_off),
              ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm))
     comps = []
     for name, fn in calls:

@@ -11,6 +11,7 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from epvajax._solver import diffrax_solve, stored_step_solve
 
@@ -51,9 +52,9 @@ def loss_stored(params, drive, u0, rtol=1e-8):
     return jnp.sum(us[:, 0] ** 2) + u_end[1] ** 2, result
 
 
-def loss_diffrax(params, drive, u0, rtol=1e-8):
+def loss_diffrax(params, drive, u0, rtol=1e-8, cap=False):
     sol = diffrax_solve(field_t, (params, drive), u0, T1, TS, drive["lag"][None], rtol, rtol,
-                        MAX_STEPS)
+                        MAX_STEPS, stability_cap=cap)
     us, u_end = sol.ys
     return jnp.sum(us[:, 0] ** 2) + u_end[-1, 1] ** 2
 
@@ -67,11 +68,12 @@ def test_values_are_the_diffrax_solve():
 
 def test_parameter_and_initial_state_gradients_equal_diffrax_checkpointed_adjoint():
     """The discrete adjoint of the recorded steps is the gradient of the computed trace, as
-    diffrax's RecursiveCheckpointAdjoint (which recomputes the steps) gives it."""
+    diffrax's RecursiveCheckpointAdjoint (which recomputes the steps) gives it: the trace of
+    the stability-capped steps, which a differentiated call takes."""
     u0 = jnp.array([1e-3, 0.0])
     g_new = jax.jit(jax.grad(lambda p, u: loss_stored(p, DRIVE, u)[0], argnums=(0, 1)))(
         PARAMS, u0)
-    g_rca = jax.jit(jax.grad(lambda p, u: loss_diffrax(p, DRIVE, u), argnums=(0, 1)))(
+    g_rca = jax.jit(jax.grad(lambda p, u: loss_diffrax(p, DRIVE, u, cap=True), argnums=(0, 1)))(
         PARAMS, u0)
     for a, b in zip(jax.tree.leaves(g_new), jax.tree.leaves(g_rca)):
         assert abs(float(jnp.max(jnp.abs(b)))) > 0.0
@@ -118,3 +120,42 @@ def test_step_budget_exhausted_is_reported():
     _, _, result, _ = small(PARAMS, DRIVE, U0, TS, DRIVE["lag"][None], jnp.asarray(T1),
                             jnp.asarray(1e-8), jnp.asarray(1e-8))
     assert int(result) == int(diffrax.RESULTS.max_steps_reached._value)
+
+
+L_STIFF = 2.0e3  # 1/s, the stiff mode's rate
+T_STIFF = 0.25  # s
+
+
+def _stiff_t(t, u, args):
+    """x' = -x (slow, sets the state's steps); z' = -L (z - c), z from its equilibrium."""
+    return jnp.stack([-u[0], -L_STIFF * (u[1] - args[0]["c"])])
+
+
+def _stiff_seg(u, args, cmd):
+    return _stiff_t(0.0, u, args)
+
+
+def _stiff_grad(cap):
+    solve = stored_step_solve(_stiff_t, _stiff_seg, lambda ts, a: ts[..., None], 4000,
+                              stability_cap=cap)
+
+    def z_end(c):
+        u0 = jnp.stack([1.0, jax.lax.stop_gradient(c)])  # z at its equilibrium, tangent 0
+        _, u_end, _, n = solve({"c": c}, {}, u0, jnp.zeros(1), jnp.array([0.5 * T_STIFF]),
+                               jnp.asarray(T_STIFF), jnp.asarray(1e-6), jnp.asarray(1e-6))
+        return u_end[1], n
+
+    return jax.grad(z_end, has_aux=True)(jnp.asarray(0.5))
+
+
+@pytest.mark.slow  # two compilations of the stored-step solve and its backward pass
+def test_stability_cap_keeps_the_adjoint_of_a_stiff_mode_at_rest_right():
+    """dz(T)/dc = 1 - exp(-L T). The state's error estimate is zero for z, so the plain
+    steps follow x alone, far past Tsit5's limit 3.3 / L, and the discrete adjoint over them
+    explodes; with the stability cap (the default) it is right."""
+    exact = 1.0 - np.exp(-L_STIFF * T_STIFF)
+    g_cap, n_cap = _stiff_grad(True)
+    g_plain, n_plain = _stiff_grad(False)
+    np.testing.assert_allclose(float(g_cap), exact, rtol=1e-5)
+    assert not abs(float(g_plain) - exact) < 1e-2
+    assert int(n_plain) < int(n_cap) < 2 * 3.3 ** -1 * L_STIFF * T_STIFF  # about L T / 3

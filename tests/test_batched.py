@@ -68,10 +68,11 @@ def test_one_lane_jvp_in_the_component_layout():
     y0 = jnp.array([[1.0, 0.0]])
     n, dt = 101, 0.01
 
-    def solve(w, y0, terms):
+    def solve(w, y0, terms, control=True):
         return solve_segments(
             _oscillator, y0, edges, jnp.zeros(1), w, n, dt, rtol=1e-10, atol=1e-12,
             max_steps=4000, field_terms=_oscillator_terms if terms else None,
+            sensitivity_error_control=control,
         )
 
     w = jnp.array([[[3.0], [7.0], [1.5]]])
@@ -100,11 +101,13 @@ def test_one_lane_jvp_in_the_component_layout():
         2 * eps
     )
     np.testing.assert_allclose(np.asarray(t_end[0]), fd, rtol=1e-7, atol=1e-8)
-    # and under jax.jacfwd (the tangents batched) the same columns
-    jac = jax.jacfwd(lambda w: solve(w, y0, True)[1])(w)
+    # and under jax.jacfwd (the tangents batched) the same columns; with the tangents in
+    # the error norm jacfwd's three tangents and jvp's one take different steps (they then
+    # differ at the tolerance, 1.6e-12 here), so this compares the value solve's steps
+    jac = jax.jacfwd(lambda w: solve(w, y0, True, False)[1])(w)
     np.testing.assert_allclose(
         np.asarray(jac[0, :, 0, 1, 0]), np.asarray(jax.jvp(
-            lambda w: solve(w, y0, True)[1], (w,), (dw,))[1][0]), rtol=0, atol=1e-12
+            lambda w: solve(w, y0, True, False)[1], (w,), (dw,))[1][0]), rtol=0, atol=1e-12
     )
     # jax.linearize (optimistix's solvers use it) works, with the same tangent
     end, lin = jax.linearize(lambda w: solve(w, y0, True)[1], w)

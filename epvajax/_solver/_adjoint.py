@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
+from ._stiffness import StabilityCap
 from ._tableau import A_PAD, dense_weights
 
 _DENSE_DERIV = jax.vmap(jax.jacfwd(dense_weights))
@@ -113,17 +114,20 @@ def _flags(x):
 
 
 def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, steps=False,
-                  t0=0.0, adjoint=None):
+                  t0=0.0, adjoint=None, stability_cap=False):
     """One ``diffrax.diffeqsolve`` of ``field_t(t, u, args)``: Tsit5, PI steps (pcoeff 0.4,
     icoeff 0.3) clipped to the jump times ``jump_ts``, from ``t0`` to ``t1`` with first
     step 1e-6, saving at ``ts``, at ``t1`` and (``steps``) at every accepted step.
 
-    ``adjoint`` is diffrax's (default ``RecursiveCheckpointAdjoint``); failures do not
-    raise (``throw=False``: see ``sol.result``). Returns the ``diffrax.Solution``.
+    ``stability_cap``: also keep h |lambda| within Tsit5's stability limit
+    (:class:`StabilityCap`; the steps for derivatives). ``adjoint`` is diffrax's (default
+    ``RecursiveCheckpointAdjoint``); failures do not raise (``throw=False``: see
+    ``sol.result``). Returns the ``diffrax.Solution``.
     """
-    controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3), jump_ts=jump_ts
-    )
+    pid = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3)
+    if stability_cap:
+        pid = StabilityCap(pid, field_t)
+    controller = diffrax.ClipStepSizeController(pid, jump_ts=jump_ts)
     subs = [diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]
     if steps:
         subs.append(diffrax.SubSaveAt(steps=True))
@@ -145,7 +149,8 @@ def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, 
 
 
 @functools.cache
-def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
+def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
+                      stability_cap: bool = True):
     """Build ``solve(params, drive, u0, ts, edges, t1, rtol, atol) -> (us, u_end, result,
     num_steps)``, one diffrax solve from 0 to ``t1`` with the ``edges`` as jump times.
 
@@ -160,6 +165,11 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
     ``us`` are the scaled states at ``ts`` (in [0, t1]), ``u_end`` the scaled state at
     ``t1``. Differentiable in reverse mode with respect to ``params``, ``drive``, ``u0``,
     ``edges`` and ``t1``; ``max_steps`` bounds the accepted and rejected steps.
+
+    ``stability_cap`` (default): the forward pass of a differentiated call steps with
+    :class:`StabilityCap`, so the recorded steps, and the discrete adjoint over them, stay
+    inside Tsit5's stability limit; its values are those of that solve. Undifferentiated
+    calls are the plain solve.
     """
 
     def primal(params, drive, u0, ts, edges, t1, rtol, atol):
@@ -174,7 +184,8 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int):
         params, drive, u0 = _value(params), _value(drive), u0.value
         ts, edges, t1, rtol, atol = ts.value, edges.value, t1.value, rtol.value, atol.value
         sol = diffrax_solve(
-            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, steps=True
+            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, steps=True,
+            stability_cap=stability_cap,
         )
         us, uend, ustep = sol.ys
         _, _, tstep = sol.ts

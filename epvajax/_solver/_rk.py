@@ -74,6 +74,7 @@ def solve_segments(
     block: int = 16,
     save=None,
     field_terms=None,
+    sensitivity_error_control: bool = True,
 ):
     """Integrate B independent problems over their segments, sampling a uniform grid.
 
@@ -98,13 +99,18 @@ def solve_segments(
     - `save`: optional tuple of state indices to sample (default all); ``ys`` then has
       ``len(save)`` columns in that order (less memory traffic when few are needed).
     - `field_terms`: optional, the same field term by term (a tuple of n scalars in and
-      out). For one lane (B = 1) the forward-mode derivative (``jax.jvp``/``jax.jacfwd``)
-      then integrates in the component layout (:class:`_Components`, up to
-      ``MAX_COMPONENT_TANGENTS`` tangents); the values are the block solve's, bit for bit.
+      out). For one lane (B = 1) the forward-mode derivative then integrates in the
+      component layout (:class:`_Components`, up to ``MAX_COMPONENT_TANGENTS`` tangents).
+    - `sensitivity_error_control`: forward mode (``jax.jvp``/``jax.jacfwd``) integrates the
+      state and its tangents together with one step sequence; with this on (the default)
+      the step's error ratio covers the tangents as well as the state (CVODES's full error
+      control, ``errconS``; :func:`_sensitivity_error_ratio`), off the state's only (the
+      tangent is then the exact JVP of the value solve's step sequence).
 
     **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, n),
     ``y_end`` (B, n), ``result`` (B,) int (0 ok, 1 step budget exhausted), ``num_steps``
-    (B,) int.
+    (B,) int. The values are those of the solve without tangents, in every case; with
+    error control the tangents come from the (finer) step sequence of the augmented solve.
     """
     y0 = jnp.asarray(y0, dtype=jnp.float64)
     edges = jnp.asarray(edges, dtype=jnp.float64)
@@ -112,14 +118,17 @@ def solve_segments(
     config = dict(n_samples=n_samples, max_steps=max_steps, block=block, save=save)
     f64 = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
     args = (y0, edges, lane_args, seg_args, f64(rtol), f64(atol), f64(dt), f64(dt0))
-    if field_terms is None or y0.shape[0] != 1:
-        return _solve(field, False, *args, **config)
-    return _solve_with_component_tangents(field, field_terms, args, config)
+    terms = field_terms if y0.shape[0] == 1 else None
+    return _differentiable_solve(field, terms, bool(sensitivity_error_control), args, config)
 
 
-def _solve_with_component_tangents(field, field_terms, args, config):
-    """``_solve(field, False, *args)`` whose JVP integrates the tangents in the layout
-    :func:`_tangents` picks (a ``custom_jvp`` with symbolic zeros).
+#: Argument leaves never differentiated: rtol, atol and dt0 (the last leaves but dt).
+_FIXED_FROM_END = (4, 3, 1)
+
+
+def _differentiable_solve(field, field_terms, control, args, config):
+    """``_solve(field, False, *args)`` with a ``custom_jvp`` (symbolic zeros) whose tangents
+    are :func:`_solve_tangents`, in the layout :func:`_tangent_rule` picks.
 
     The values come from the block solve (as without derivatives; under ``jax.jacfwd``
     they are unused and XLA drops that solve). Values apart also keep ``jax.linearize``
@@ -136,61 +145,91 @@ def _solve_with_component_tangents(field, field_terms, args, config):
         t_leaves = jax.tree_util.tree_leaves(
             tangents, is_leaf=lambda x: isinstance(x, SymbolicZero)
         )
+        fixed = {len(leaves) - k for k in _FIXED_FROM_END}
         live = [
             k for k, tl in enumerate(t_leaves)
-            if not isinstance(tl, SymbolicZero) and tl.dtype != jax.dtypes.float0
+            if k not in fixed and not isinstance(tl, SymbolicZero)
+            and tl.dtype != jax.dtypes.float0
         ]
         dead = [k for k in range(len(leaves)) if k not in live]
+        primal_out = _solve(field, False, *primals, **config)
+        zeros_int = [np.zeros(np.shape(o), dtype=jax.dtypes.float0) for o in primal_out[2:]]
+        if not live:
+            return primal_out, (jnp.zeros_like(primal_out[0]), jnp.zeros_like(primal_out[1]),
+                                *zeros_int)
 
-        def of_live(components, xs, others):
+        def build(xs, others):
             full = [None] * len(leaves)
             for k, x in zip(live, xs):
                 full[k] = x
             for k, x in zip(dead, others):
                 full[k] = x
-            return _solve(field_terms if components else field, components,
-                          *jax.tree_util.tree_unflatten(tree, full), **config)
+            return jax.tree_util.tree_unflatten(tree, full)
 
-        primal_out = _solve(field, False, *primals, **config)
-        t_out = _tangents(of_live, [leaves[k] for k in live], [t_leaves[k] for k in live],
-                          [leaves[k] for k in dead])
-        return primal_out, t_out
+        p = [leaves[k] for k in live]
+        pt = [t_leaves[k] for k in live]
+        rule = _tangent_rule(field, field_terms, control, build, config)
+        ys_d, yend_d = rule(p, pt, [leaves[k] for k in dead], _tangent_scale(p, pt))
+        return primal_out, (ys_d, yend_d, *zeros_int)
 
     solve.defjvp(solve_jvp, symbolic_zeros=True)
     return solve(*args)
 
 
-def _tangents(fn, primals, tangents, others):
-    """The tangent outputs of ``jax.jvp(lambda p: fn(components, p, others), (primals,),
-    (tangents,))``, in the layout that pays for the number of tangents.
+def _tangent_scale(p, pt):
+    """The tangent's size relative to what it perturbs, rho = max over the differentiated
+    leaves of max|v| / max|x| (max|x| taken as 1 where zero; rho 1 for a zero tangent).
 
-    ``jax.jacfwd`` batches the tangents (``vmap``); the ``custom_vmap`` rule sees how many
-    and picks the component layout for up to ``MAX_COMPONENT_TANGENTS`` (one tangent, as in
-    ``jax.jvp``, too), the block layout beyond or when the primals are batched as well
-    (``vmap`` over runs: the batch widens every array). Everything traced is an argument
-    (a ``custom_vmap`` function must not close over tracers).
+    The tangent's absolute tolerance is ``atol rho``: CVODES's ``atol / |pbar|`` for the
+    sensitivity to a parameter p_i (tangent e_i, pbar_i = p_i), here for any direction.
+    """
+    ratios = []
+    for x, v in zip(p, pt):
+        size = jnp.max(jnp.abs(x)) if jnp.size(x) else jnp.ones(())
+        ratios.append(jnp.max(jnp.abs(v)) / jnp.where(size > 0, size, 1.0))
+    rho = jnp.max(jnp.stack([jnp.asarray(r, jnp.float64) for r in ratios]))
+    return jax.lax.stop_gradient(jnp.where(rho > 0, rho, 1.0))
+
+
+def _tangent_rule(field, field_terms, control, build, config):
+    """The tangents of the solve along one direction, and along k at once under ``vmap``
+    of the tangents (``jax.jacfwd``): a ``custom_vmap`` whose rule integrates all k with
+    the state in ONE loop (one step sequence; with error control, the worst tangent
+    decides). The component layout for one lane with ``field_terms`` and up to
+    ``MAX_COMPONENT_TANGENTS`` tangents, the block layout beyond; when the primals are
+    batched too (``vmap`` over runs) each run is its own solve. Everything traced is an
+    argument (a ``custom_vmap`` function must not close over tracers).
     """
 
-    def run(components, p, t, o):
-        return jax.jvp(lambda q: fn(components, q, o), (p,), (t,))[1]
+    def run(components, p, pt, others, rho):
+        fn = field_terms if components else field
+        return _solve_tangents(fn, components, control, build, p, pt, others, rho, **config)
+
+    one = field_terms is not None
+
+    def single(p, pt, others, rho):
+        ys_d, yend_d = run(one, p, [t[None] for t in pt], others, rho[None])
+        return ys_d[0], yend_d[0]
 
     @jax.custom_batching.custom_vmap
-    def tangent_out(primals, tangents, others):  # one tangent
-        return run(True, primals, tangents, others)
+    def tangent_out(p, pt, others, rho):
+        return single(p, pt, others, rho)
 
     @tangent_out.def_vmap
-    def tangent_out_batched(axis_size, in_batched, primals, tangents, others):
-        p_batched, t_batched, o_batched = in_batched
-        any_p = any(jax.tree_util.tree_leaves((p_batched, o_batched)))
-        components = axis_size <= MAX_COMPONENT_TANGENTS and not any_p
-        axes = lambda flags: [0 if b else None for b in flags]  # noqa: E731
-        out = jax.vmap(
-            lambda p, t, o: run(components, p, t, o),
-            in_axes=(axes(p_batched), axes(t_batched), axes(o_batched)),
-        )(primals, tangents, others)
+    def tangent_out_batched(axis_size, in_batched, p, pt, others, rho):
+        p_b, t_b, o_b, r_b = in_batched
+        if any(jax.tree_util.tree_leaves((p_b, o_b))):
+            axes = lambda flags: [0 if b else None for b in flags]  # noqa: E731
+            out = jax.vmap(single, in_axes=(axes(p_b), axes(t_b), axes(o_b),
+                                            0 if r_b else None))(p, pt, others, rho)
+        else:
+            grow = lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)  # noqa: E731
+            pt = [grow(t, b) for t, b in zip(pt, t_b)]
+            rho = grow(rho, r_b)
+            out = run(one and axis_size <= MAX_COMPONENT_TANGENTS, p, pt, others, rho)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return tangent_out(primals, tangents, others)
+    return tangent_out
 
 
 # ----------------------------------------------------------------------------- layouts
@@ -349,6 +388,16 @@ def _error_ratio(lay, y, y_new, y_err, rtol, atol):
     return jnp.where(bad | ~jnp.isfinite(err), jnp.inf, err)
 
 
+def _sensitivity_error_ratio(lay, yd, y_new_d, y_err_d, rtol, atol_s):
+    """The error ratio of the tangents (CVODES ``errconS``): the RMS ratio of each
+    tangent's own error estimate, scaled by ``atol_s[i] + rtol max(|s_i|, |s_i,new|)``,
+    the largest over the k tangents (leading axis of ``yd``); ``(B,)``."""
+    each = jax.vmap(lambda s, sn, se, a: _error_ratio(lay, s, sn, se, rtol, a))(
+        yd, y_new_d, y_err_d, atol_s
+    )
+    return jnp.max(each, axis=0)
+
+
 def _pi_step_size(err, h, h_try, prev_inv):
     """diffrax's PI step-size rule (``PIDController``, pcoeff 0.4, icoeff 0.3).
 
@@ -427,92 +476,189 @@ class _Grid:
         return self.t_start + (jout + self.block - 1).astype(jnp.float64) * self.dt
 
 
-def _initial_state(lay, grid, rhs, y0, dt0):
-    """The loop's carry at the start: sample 0 is the initial state, stage 1 evaluated."""
-    nb = y0.shape[0]
+class _Problem:
+    """One solve's inputs seen by a step: the layout, the grid and the batched field.
+
+    ``args`` are ``solve_segments``' traced arguments ``(y0, edges, lane_args, seg_args,
+    rtol, atol, dt, dt0)``; a step rebuilds this from them, so that forward-mode tangents
+    of the edges, the lane and segment arguments and ``dt`` flow through it.
+    """
+
+    def __init__(self, field, components, args, n_samples, block, save):
+        y0, edges, lane_args, seg_args, self.rtol, self.atol, dt, self.dt0 = args
+        self.lay = _LAYOUTS[components]
+        self.grid = _Grid(edges, dt, n_samples, block, save, y0.shape[1])
+        self.y0 = y0
+        batched_field = self.lay.batch_field(field)
+        self.rhs = lambda y, seg: self.lay.call(
+            batched_field, y, lane_args, self.grid.seg_arg(seg_args, seg)
+        )
+
+
+def _initial_state(pb):
+    """The loop's carry at the start, as ``((t, y, f, buf), meta)``: the differentiable
+    part (time, state, first stage, output buffer with sample 0 the initial state) and the
+    controller's bookkeeping."""
+    lay, grid = pb.lay, pb.grid
+    nb = pb.y0.shape[0]
     buf = jnp.zeros((nb, grid.n_samples + grid.block, grid.cols.size), dtype=jnp.float64)
-    buf = buf.at[:, 0, :].set(y0[:, grid.cols])
-    y = lay.unstack(y0)
+    buf = buf.at[:, 0, :].set(pb.y0[:, grid.cols])
+    y = lay.unstack(pb.y0)
     seg0 = jnp.zeros(nb, dtype=jnp.int32)
-    f0 = rhs(y, seg0)
-    return dict(
-        t=grid.t_start,
-        y=y,
-        f=f0,
+    meta = dict(
         fsal=jnp.ones(nb, dtype=bool),
-        h=jnp.full(nb, dt0, dtype=jnp.float64),
+        h=jnp.full(nb, pb.dt0, dtype=jnp.float64),
         seg=seg0,
         jout=jnp.ones(nb, dtype=jnp.int32),
         prev_inv=jnp.ones(nb, dtype=jnp.float64),
         steps=jnp.zeros(nb, dtype=jnp.int32),
         done=jnp.zeros(nb, dtype=bool),
-        buf=buf,
     )
+    return (grid.t_start, y, pb.rhs(y, seg0), buf), meta
 
 
-def _first_stage(lay, rhs, s, active):
+def _first_stage(lay, rhs, y, f, meta, active):
     """Stage 1: first same as last, except after an edge (new commands) where it is
     recomputed (only when some active lane needs it)."""
-    fsal = s["fsal"]
+    fsal = meta["fsal"]
     return jax.lax.cond(
         jnp.any(~fsal & active),
-        lambda: lay.each(lambda f, r: jnp.where(lay.lanewise(fsal), f, r), s["f"],
-                         rhs(s["y"], s["seg"])),
-        lambda: s["f"],
+        lambda: lay.each(lambda fc, r: jnp.where(lay.lanewise(fsal), fc, r), f,
+                         rhs(y, meta["seg"])),
+        lambda: f,
     )
 
 
-def _step(lay, grid, rhs, rtol, atol, max_steps, s):
-    """One step of every active lane: try, accept or reject, sample, advance."""
-    t, y, h, seg = s["t"], s["y"], s["h"], s["seg"]
-    active = ~s["done"]
-    k1 = _first_stage(lay, rhs, s, active)
-    t_edge = grid.next_edge(seg)
-    h_try, hit, h_safe = _clip_to_edge(t, h, t_edge, grid.sample_cap(s["jout"]))
-    kk, y_new, y_err = _tsit5_step(lay, lambda yi: rhs(yi, seg), y, k1, h_try)
-    err = _error_ratio(lay, y, y_new, y_err, rtol, atol)
-    accept, h_next, inv_store = _pi_step_size(err, h, h_try, s["prev_inv"])
-    take = active & accept
+def _try_step(pb, x, meta):
+    """The trial step of every lane from the carry ``x = (t, y, f, buf)``.
+
+    Returns ``((h_try, h_safe, t_edge, kk, y_new, y_err), hit)``: the floating-point part
+    (differentiable) and where the step ends on its segment's edge.
+    """
+    t, y, f, _ = x
+    k1 = _first_stage(pb.lay, pb.rhs, y, f, meta, ~meta["done"])
+    t_edge = pb.grid.next_edge(meta["seg"])
+    h_try, hit, h_safe = _clip_to_edge(t, meta["h"], t_edge, pb.grid.sample_cap(meta["jout"]))
+    kk, y_new, y_err = _tsit5_step(pb.lay, lambda yi: pb.rhs(yi, meta["seg"]), y, k1, h_try)
+    return (h_try, h_safe, t_edge, kk, y_new, y_err), hit
+
+
+def _take_step(pb, x, trial, meta, take, hit):
+    """The carry after the trial step where ``take`` (accepted, active), unchanged
+    elsewhere, with the samples it covers written. Returns ``(x_new, count)``."""
+    lay = pb.lay
+    t, y, f, buf = x
+    h_try, h_safe, t_edge, kk, y_new, _ = trial
     t_new = jnp.where(hit, t_edge, t + h_try)
-    buf, count = _scatter_samples(lay, grid, s["buf"], s["jout"], take, t, t_new, y, kk,
+    buf, count = _scatter_samples(lay, pb.grid, buf, meta["jout"], take, t, t_new, y, kk,
                                   h_try, h_safe)
-    seg_new = jnp.where(take & hit, seg + 1, seg)
-    done_new = s["done"] | (take & hit & (seg_new >= grid.n_seg))
-    steps = s["steps"] + active.astype(jnp.int32)
-    done_new = done_new | (steps >= max_steps)
+    keep = lay.lanewise(take)
+    x_new = (
+        jnp.where(take, t_new, t),
+        lay.each(lambda yc, ync: jnp.where(keep, ync, yc), y, y_new),
+        lay.each(lambda kc, fc: jnp.where(keep, kc[6], fc), kk, f),
+        buf,
+    )
+    return x_new, count
+
+
+def _advance_meta(meta, n_seg, max_steps, take, hit, count, h_next, inv_store):
+    """The controller's bookkeeping after a step (segment, samples, budget, done)."""
+    active = ~meta["done"]
+    seg_new = jnp.where(take & hit, meta["seg"] + 1, meta["seg"])
+    steps = meta["steps"] + active.astype(jnp.int32)
+    done = meta["done"] | (take & hit & (seg_new >= n_seg)) | (steps >= max_steps)
     return dict(
-        t=jnp.where(take, t_new, t),
-        y=lay.each(lambda yc, ync: jnp.where(lay.lanewise(take), ync, yc), y, y_new),
-        f=lay.each(lambda kc, fc: jnp.where(lay.lanewise(take), kc[6], fc), kk, s["f"]),
-        fsal=jnp.where(take, ~hit, s["fsal"]),
-        h=jnp.where(active, h_next, h),
+        fsal=jnp.where(take, ~hit, meta["fsal"]),
+        h=jnp.where(active, h_next, meta["h"]),
         seg=seg_new,
-        jout=jnp.where(take, s["jout"] + count, s["jout"]),
-        prev_inv=jnp.where(take, inv_store, s["prev_inv"]),
+        jout=jnp.where(take, meta["jout"] + count, meta["jout"]),
+        prev_inv=jnp.where(take, inv_store, meta["prev_inv"]),
         steps=steps,
-        done=done_new,
-        buf=buf,
+        done=done,
     )
 
 
-def _solve(field, components, y0, edges, lane_args, seg_args, rtol, atol, dt, dt0, *,
-           n_samples, max_steps, block, save):
-    """``solve_segments`` in one of the two layouts: the state as one ``(n, B)`` block
-    (``components`` False, ``field`` on vectors, :class:`_Block`) or as n arrays ``(B,)``
-    (``field`` on tuples, :class:`_Components`)."""
-    lay = _LAYOUTS[components]
-    grid = _Grid(edges, dt, n_samples, block, save, y0.shape[1])
-    batched_field = lay.batch_field(field)
-
-    def rhs(y, seg):
-        return lay.call(batched_field, y, lane_args, grid.seg_arg(seg_args, seg))
-
-    state = _initial_state(lay, grid, rhs, y0, dt0)
-    out = jax.lax.while_loop(
-        lambda s: jnp.any(~s["done"]),
-        lambda s: _step(lay, grid, rhs, rtol, atol, max_steps, s),
-        state,
-    )
-    finished = out["seg"] >= grid.n_seg
+def _outputs(pb, x, meta, n_samples):
+    """``(ys, y_end, result, num_steps)`` from the final carry."""
+    finished = meta["seg"] >= pb.grid.n_seg
     result = jnp.where(finished, RESULT_OK, RESULT_MAX_STEPS).astype(jnp.int32)
-    return out["buf"][:, :n_samples, :], lay.stack(out["y"]).T, result, out["steps"]
+    return x[3][:, :n_samples, :], pb.lay.stack(x[1]).T, result, meta["steps"]
+
+
+def _solve(field, components, *args, n_samples, max_steps, block, save):
+    """``solve_segments``' values in one of the two layouts: the state as one ``(n, B)``
+    block (``components`` False, ``field`` on vectors, :class:`_Block`) or as n arrays
+    ``(B,)`` (``field`` on tuples, :class:`_Components`)."""
+    pb = _Problem(field, components, args, n_samples, block, save)
+
+    def body(c):
+        x, meta = c
+        trial, hit = _try_step(pb, x, meta)
+        err = _error_ratio(pb.lay, x[1], trial[4], trial[5], pb.rtol, pb.atol)
+        accept, h_next, inv_store = _pi_step_size(err, meta["h"], trial[0], meta["prev_inv"])
+        take = ~meta["done"] & accept
+        x_new, count = _take_step(pb, x, trial, meta, take, hit)
+        return x_new, _advance_meta(meta, pb.grid.n_seg, max_steps, take, hit, count,
+                                    h_next, inv_store)
+
+    x, meta = jax.lax.while_loop(lambda c: jnp.any(~c[1]["done"]), body, _initial_state(pb))
+    return _outputs(pb, x, meta, n_samples)
+
+
+# ------------------------------------------------------------- forward-mode derivative
+
+
+def _jvp_k(fn, primals, tangents):
+    """``fn(*primals) -> (out, aux)`` and its JVPs along k tangents at once (each leaf of
+    ``tangents`` with a leading k axis; the primal computed once). Returns ``(out,
+    out_dot (k, ...), aux)``."""
+    return jax.vmap(lambda t: jax.jvp(fn, primals, t, has_aux=True), out_axes=(None, 0, None))(
+        tangents
+    )
+
+
+def _solve_tangents(field, components, control, build, p, pt, others, rho, *,
+                    n_samples, max_steps, block, save):
+    """The tangents of ``solve_segments``' ``(ys, y_end)`` along k directions, the state
+    and its k tangents integrated together with ONE step sequence per lane.
+
+    ``build(p, others)`` gives the solve's arguments from the differentiated leaves ``p``
+    (tangents ``pt``, leading axis k) and the others. A step is the JVP of the Tsit5 step
+    (the tangent's stages are the JVPs of the stages, its error estimate the JVP of the
+    state's), with the step size's own tangent where the step ends on a parameter-dependent
+    edge. With ``control`` the error ratio is the larger of the state's and
+    :func:`_sensitivity_error_ratio` (tangent i scaled by ``atol rho[i] + rtol |s_i|``,
+    ``rho`` from :func:`_tangent_scale`),
+    so steps shrink where the tangents are hard to follow; without, the state's only
+    (then the result is the plain JVP of the solve). Returns ``(ys_dot, y_end_dot)``,
+    each with the leading k axis.
+    """
+    static = dict(n_samples=n_samples, block=block, save=save)
+    problem = lambda q: _Problem(field, components, build(q, others), **static)  # noqa: E731
+    pb = problem(p)
+    x, xd, meta = _jvp_k(lambda q: _initial_state(problem(q)), (p,), (pt,))
+
+    def body(c):
+        x, xd, meta = c
+        trial, trial_d, hit = _jvp_k(lambda q, xx: _try_step(problem(q), xx, meta), (p, x),
+                                     (pt, xd))
+        err = _error_ratio(pb.lay, x[1], trial[4], trial[5], pb.rtol, pb.atol)
+        if control:
+            err_s = _sensitivity_error_ratio(pb.lay, xd[1], trial_d[4], trial_d[5], pb.rtol,
+                                             pb.atol * rho)
+            err = jnp.maximum(err, err_s)
+        accept, h_next, inv_store = _pi_step_size(err, meta["h"], trial[0], meta["prev_inv"])
+        take = ~meta["done"] & accept
+        x_new, xd_new, count = _jvp_k(
+            lambda q, xx, tr: _take_step(problem(q), xx, tr, meta, take, hit),
+            (p, x, trial), (pt, xd, trial_d),
+        )
+        meta = _advance_meta(meta, pb.grid.n_seg, max_steps, take, hit, count, h_next,
+                             inv_store)
+        return x_new, xd_new, meta
+
+    _, xd, _ = jax.lax.while_loop(lambda c: jnp.any(~c[2]["done"]), body, (x, xd, meta))
+    ys_d = xd[3][:, :, :n_samples, :]
+    y_end_d = jax.vmap(lambda y: pb.lay.stack(y).T)(xd[1])
+    return ys_d, y_end_d

@@ -167,7 +167,8 @@ def _segment_terms(u, lane, cmd):
 
 
 def _solve_batch(
-    params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps, save=None
+    params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps, save=None,
+    sensitivity_error_control=True,
 ):
     """Many lanes at once with the batched segment solver; all leaves batched.
 
@@ -188,6 +189,7 @@ def _solve_batch(
         max_steps=max_steps,
         save=save,
         field_terms=_segment_terms,
+        sensitivity_error_control=sensitivity_error_control,
     )
     cols = _SCALE if save is None else _SCALE[np.asarray(save, dtype=int)]
     return ys * cols[None, None, :], yend * _SCALE[None, :], result, nsteps
@@ -196,6 +198,7 @@ def _solve_batch(
 def solve_batch(
     params_b, drives, y0_b, cycles: int, n_samples: int, dt: float = BENCH_DT, *,
     rtol: float = RTOL, atol: float = ATOL, max_steps: int = MAX_STEPS, save=None,
+    sensitivity_error_control: bool = True,
 ):
     """Many independent lanes in one batched Tsit5 solve (forward-differentiable).
 
@@ -208,13 +211,15 @@ def solve_batch(
       j < n_samples (samples past a lane's end are extrapolated: mask them).
     - `rtol`, `atol`, `max_steps`: tolerances on the scaled state and the step budget.
     - `save`: optional state indices to sample (e.g. ``(LIFT_INDEX,)``).
+    - `sensitivity_error_control`: whether forward-mode tangents enter the step's error
+      norm (default; see :func:`simulate`).
 
     **Returns:** ``(ys, y_end, result, num_steps)``: ``ys`` (B, n_samples, N) SI with N
     the saved states, ``y_end`` (B, 20), ``result`` (B,) 0 ok / 1 step budget exhausted,
     ``num_steps`` (B,).
     """
     return _solve_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps,
-                        save=save)
+                        save=save, sensitivity_error_control=sensitivity_error_control)
 
 
 def broadcast_params(params, n_points: int):
@@ -240,10 +245,12 @@ def _broadcast_params(params, n_points):
     return jax.tree_util.tree_map(one, params)
 
 
-def _traces_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps):
+def _traces_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps,
+                  sensitivity_error_control=True):
     """Batched traces (leading points axis) on a common grid, NaN past each lane's end."""
     ys, yend, result, nsteps = _solve_batch(
-        params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps
+        params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max_steps,
+        sensitivity_error_control=sensitivity_error_control,
     )
     grid = jnp.arange(n_samples, dtype=jnp.float64) * dt
 
@@ -258,8 +265,10 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1.
 
     ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
-    steps (the solver layer's stored-step adjoint; the forward values are the same diffrax
-    solve); a diffrax adjoint instance is used as given.
+    steps (the solver layer's stored-step adjoint; undifferentiated, the values are the
+    plain diffrax solve; differentiated, the solve's steps are also held inside Tsit5's
+    stability limit, ``StabilityCap``); a diffrax adjoint instance is used as given, with
+    the same stability-capped steps (it is asked for to differentiate).
     """
     if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
         solve = stored_step_solve(
@@ -273,6 +282,7 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     sol = diffrax_solve(
         _vector_field_scaled, (params, drive), y0 / _SCALE, t1, ts, jump_ts, rtol, atol,
         max_steps, t0=t0, adjoint=_adjoint(adjoint),
+        stability_cap=isinstance(adjoint, diffrax.AbstractAdjoint),
     )
     ys, yend = sol.ys
     return ys * _SCALE[None, :], yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
@@ -306,8 +316,10 @@ def _sample_count(duration: float, dt: float) -> int:
     return int(np.floor(duration / dt + 1e-9))
 
 
-@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
-def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps",
+                                             "sensitivity_error_control"))
+def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps,
+                    sensitivity_error_control=True):
     if isinstance(adjoint, str) and adjoint == "forward":
         lane = lambda x: jnp.asarray(x)[None]  # noqa: E731
         traces, yend, nsteps = _traces_batch(
@@ -320,6 +332,7 @@ def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, ato
             rtol,
             atol,
             max_steps,
+            sensitivity_error_control,
         )
         return jax.tree_util.tree_map(lambda x: x[0], traces), yend[0], nsteps[0]
     t1 = cycles * drive.period
@@ -370,6 +383,7 @@ def simulate(
     atol: float = ATOL,
     y0=None,
     max_steps: int | None = None,
+    sensitivity_error_control: bool = True,
 ) -> Trace:
     """Simulate the level-one model at one operating point over whole solenoid periods.
 
@@ -391,6 +405,12 @@ def simulate(
       period, more at tolerances tighter than the default). Where it runs out,
       ``Trace.result`` is nonzero and the samples after the failure are NaN;
       :func:`check_trace` turns that into an error naming the point.
+    - `sensitivity_error_control`: with ``adjoint="forward"``, whether the step-size
+      controller sees the tangents' local error as well as the state's (default True:
+      CVODES's full error control of forward sensitivities; the derivatives are then right
+      at every tolerance, docs/MODEL.md "Integration"). False: the state's only, the exact
+      JVP of the value solve's steps, which can blow up where the steps sit past a stiff
+      contact's stability limit. No effect on the values.
 
     **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
 
@@ -407,7 +427,8 @@ def simulate(
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
     trace, _, _ = _simulate_drive(
-        params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps
+        params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps,
+        bool(sensitivity_error_control),
     )
     return trace
 
@@ -450,12 +471,14 @@ def simulate_with_steps(
     rtol: float = RTOL,
     atol: float = ATOL,
     max_steps: int | None = None,
+    sensitivity_error_control: bool = True,
 ):
     """:func:`simulate` from the state ``y0`` with an explicit grid, and the solver's steps.
 
     **Arguments:** `params`, `drive` (an SI :class:`Drive`), `y0` (20,) SI, `cycles`
     periods from t = 0, `n_samples` samples of the grid ``j dt`` (s; static; NaN past the
-    end), and `adjoint`, `rtol`, `atol`, `max_steps` as for :func:`simulate`.
+    end), and `adjoint`, `rtol`, `atol`, `max_steps`, `sensitivity_error_control` as for
+    :func:`simulate`.
 
     **Returns:** ``(trace, y_end, num_steps)``: the :class:`Trace`, the state at the end
     (20,) SI, and the steps the solver took (accepted and rejected), e.g. for a
@@ -466,7 +489,7 @@ def simulate_with_steps(
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else max_steps
     return _simulate_drive(
         params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
-        rtol, atol, int(max_steps),
+        rtol, atol, int(max_steps), bool(sensitivity_error_control),
     )
 
 
@@ -528,6 +551,7 @@ def simulate_batch(
     rtol: float = RTOL,
     atol: float = ATOL,
     max_steps: int | None = None,
+    sensitivity_error_control: bool = True,
 ):
     """Many independent runs in one batched solve: the fast path for Monte-Carlo, sweeps and
     fitting over many cycles.
@@ -541,6 +565,8 @@ def simulate_batch(
     - `n_samples`: samples of the common ``dt`` grid (static; default ``cycles`` times the
       longest period, which must then be concrete). Samples past a run's own end are NaN.
     - `cycles`: periods per run, from ``t = 0`` (solenoid 1 switches on at the start of each).
+    - `sensitivity_error_control`: as for :func:`simulate` (forward-mode tangents in the
+      step's error norm; default True).
 
     **Returns:** ``(trace, y_end)``: a :class:`Trace` with a leading batch axis and the
     states at each run's end, shape (B, 20). Jittable and forward-differentiable
@@ -576,12 +602,16 @@ def simulate_batch(
     if y0.shape != (n_points, len(STATE_SCALE)):
         raise EpvaError(f"y0 must have shape ({n_points}, {len(STATE_SCALE)}), got {y0.shape}")
     trace, yend, _ = _traces_batch_jit(
-        params_b, drives, y0, cycles, int(n_samples), float(dt), float(rtol), float(atol), max_steps
+        params_b, drives, y0, cycles, int(n_samples), float(dt), float(rtol), float(atol),
+        max_steps, bool(sensitivity_error_control),
     )
     return trace, yend
 
 
-_traces_batch_jit = jax.jit(_traces_batch, static_argnames=("cycles", "n_samples", "max_steps"))
+_traces_batch_jit = jax.jit(
+    _traces_batch,
+    static_argnames=("cycles", "n_samples", "max_steps", "sensitivity_error_control"),
+)
 
 
 @functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "max_steps"))

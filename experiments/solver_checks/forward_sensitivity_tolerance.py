@@ -1,18 +1,24 @@
-"""Forward-mode sensitivities against the ODE tolerance, over three bench cycles.
+"""Derivatives of a three-cycle lift loss against the ODE tolerance, every path.
 
-A known defect, kept here to reproduce it: the batched segment solver's forward-mode
-derivative (``adjoint="forward"``) of a lift-trace loss blows up at rtol = 1e-8, and only
-there (1e-7 and 1e-9 are fine), from the seated phase of the second cycle on; the reverse
-path and diffrax's ``ForwardMode`` stay right. The sensitivities are not error-controlled
-(the step controller sees the state only), see docs/MODEL.md "Integration".
+Over three bench cycles (80 psi, 24 ms period, 25 % duty, 5 ms lag, ``bench`` preset,
+``simulate(..., cycles=3)``), d sum(lift^2) / d c_f by: the batched solver's forward mode
+with the tangents in the step's error norm (``adjoint="forward"``, the default), the same
+without (``sensitivity_error_control=False``: the state's error only), the reverse path
+(``jax.grad``, ``adjoint="reverse"``: the stored-step adjoint, its forward pass's steps
+held inside Tsit5's stability limit), and the central difference of a tight solve
+(rtol 1e-11, c_f +- 0.5 N s/m). One step budget for every tolerance (one compilation per
+path). See docs/MODEL.md "Integration".
 
-Run: ``.venv/bin/python experiments/solver_checks/forward_sensitivity_tolerance.py``
-(about 3 minutes on 2 cores). Prints d loss / d c_f per tolerance and path.
+Run: ``.venv/bin/python experiments/solver_checks/forward_sensitivity_tolerance.py
+[--rtols 1e-5,1e-6,...] [--reverse-only] [--out table.md]`` (about 10 minutes on 2 shared
+cores). Prints a Markdown table (and writes it to ``--out``).
 """
 
 from __future__ import annotations
 
-import diffrax
+import argparse
+import time
+
 import jax
 import jax.numpy as jnp
 
@@ -21,26 +27,57 @@ import epvajax as e
 P = e.default_params("bench")
 OP = e.OperatingPoint(80.0, 24.0, 0.25, 5.0)
 CYCLES = 3
+C_F = 80.0
+BUDGET = e.level_one.step_budget(CYCLES, 1e-11, 1e-11)
 
 
-def loss(c_f, rtol, adjoint):
+def loss(c_f, rtol, adjoint, control=True):
     tr = e.simulate(e.replace_params(P, c_f=c_f), OP, cycles=CYCLES, rtol=rtol, atol=rtol,
-                    adjoint=adjoint)
+                    adjoint=adjoint, max_steps=BUDGET, sensitivity_error_control=control)
     return jnp.sum(tr.lift**2)
 
 
-def main():
-    print(f"d loss/d c_f, loss = sum(lift^2) over {CYCLES} cycles of {OP}")
-    print("| rtol | batched forward (jacfwd) | diffrax ForwardMode | reverse (grad) | "
-          "central difference (h = 0.5 N s/m) |")
-    print("|---|---|---|---|---|")
-    for rtol in (1e-6, 1e-7, 1e-8, 1e-9):
-        fwd = jax.jacfwd(lambda c: loss(c, rtol, "forward"))(80.0)
-        fm = jax.jacfwd(lambda c: loss(c, rtol, diffrax.ForwardMode()))(80.0)
-        rev = jax.grad(lambda c: loss(c, rtol, "reverse"))(80.0)
-        fd = (loss(80.5, rtol, "reverse") - loss(79.5, rtol, "reverse")) / 1.0
-        print(f"| {rtol:g} | {float(fwd):.6e} | {float(fm):.6e} | {float(rev):.6e} | "
-              f"{float(fd):.6e} |", flush=True)
+def derivatives(rtol, reverse_only=False):
+    """d loss / d c_f by each path at ``rtol``: (controlled, uncontrolled, reverse), or
+    (reverse,) alone."""
+    rev = float(jax.grad(lambda c: loss(c, rtol, "reverse"))(C_F))
+    if reverse_only:
+        return (rev,)
+    on = jax.jvp(lambda c: loss(c, rtol, "forward"), (C_F,), (1.0,))[1]
+    off = jax.jvp(lambda c: loss(c, rtol, "forward", False), (C_F,), (1.0,))[1]
+    return float(on), float(off), rev
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rtols", default="1e-5,1e-6,1e-7,1e-8,1e-9,1e-10")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--reverse-only", action="store_true", help="the reverse column alone")
+    a = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    fd = float((loss(C_F + 0.5, 1e-11, "reverse") - loss(C_F - 0.5, 1e-11, "reverse")) / 1.0)
+    head = ("| rtol | forward, error-controlled (default) | rel. error | forward, state error "
+            "only | rel. error | ")
+    lines = [
+        f"d sum(lift^2)/d c_f over {CYCLES} cycles of {OP}; reference: central difference "
+        f"at rtol 1e-11, {fd:.6e}",
+        "",
+        ("| rtol | " if a.reverse_only else head)
+        + "reverse (stored steps, stability-capped) | rel. error |",
+        "|---|---|---|" + ("" if a.reverse_only else "---|---|---|---|"),
+    ]
+    print("\n".join(lines), flush=True)
+    for rtol in (float(x) for x in a.rtols.split(",")):
+        vals = derivatives(rtol, a.reverse_only)
+        cells = " | ".join(f"{v:.6e} | {abs(v - fd) / abs(fd):.1e}" for v in vals)
+        lines.append(f"| {rtol:g} | {cells} |")
+        print(lines[-1], flush=True)
+    lines.append("")
+    lines.append(f"({time.perf_counter() - t0:.0f} s)")
+    print(lines[-1])
+    if a.out:
+        with open(a.out, "w") as f:
+            f.write("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,124 @@
+"""Derivatives a user can trust at every tolerance: the error-controlled forward
+sensitivities of the batched solver (``solve_segments(..., sensitivity_error_control=)``)
+and the fit's finite-difference probe of its Jacobian.
+
+Fast: the tangents' error ratio (scaling, worst tangent, non-finite); the probe on a
+stand-in residual with a deliberately wrong Jacobian. Slow: a stiff stand-in whose state
+sits at an exact fixed point (its error estimate is zero, so without tangent control the
+steps grow far past the stiff mode's stability limit and the tangent explodes); forward
+and reverse against central differences over three bench cycles of the level-one model
+(the full sweep of tolerances:
+``experiments/solver_checks/forward_sensitivity_tolerance.py``, docs/RESULTS.md).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import epvajax as e
+from epvajax._solver import solve_segments
+from epvajax._solver._rk import _LAYOUTS, _sensitivity_error_ratio
+from fitting._probe import PROBE_FACTOR, check_columns, column_disagreement, probe_columns
+
+L_STIFF = 2.0e3  # 1/s, the stiff mode's rate
+T_END = 0.25  # s
+
+
+def _stiff(y, lane, seg):
+    """x' = -x (slow, sets the state's steps); z' = -L (z - c p), z from its equilibrium."""
+    c = lane
+    return jnp.stack([-y[0], -L_STIFF * (y[1] - c)])
+
+
+def _solve(c, control, rtol=1e-6):
+    y0 = jnp.stack([jnp.ones(1), jax.lax.stop_gradient(c)], axis=1)  # z0 = c, tangent 0
+    return solve_segments(_stiff, y0, jnp.array([[0.0, T_END]]), c, jnp.zeros((1, 1, 1)), 26,
+                          0.01, rtol=rtol, atol=rtol, max_steps=4000,
+                          sensitivity_error_control=control)
+
+
+def test_sensitivity_error_ratio_scales_each_tangent_and_takes_the_worst():
+    lay = _LAYOUTS[False]
+    s = jnp.zeros((2, 3, 1))  # k = 2 tangents, n = 3, B = 1
+    err = jnp.zeros((2, 3, 1)).at[1, 0, 0].set(3e-6)
+    ratio = _sensitivity_error_ratio(lay, s, s, err, 1e-6, jnp.array([1e-6, 1e-6]))
+    np.testing.assert_allclose(np.asarray(ratio), [3.0 / np.sqrt(3.0)], rtol=1e-12)
+    # a looser absolute tolerance for that tangent (CVODES atol / pbar) lowers its ratio
+    ratio = _sensitivity_error_ratio(lay, s, s, err, 1e-6, jnp.array([1e-6, 1e-5]))
+    np.testing.assert_allclose(np.asarray(ratio), [0.3 / np.sqrt(3.0)], rtol=1e-12)
+    bad = err.at[0, 2, 0].set(jnp.nan)
+    assert np.isinf(np.asarray(_sensitivity_error_ratio(lay, s, bad, err, 1e-6,
+                                                        jnp.ones(2))))[0]
+
+
+@pytest.mark.slow  # two compilations of the augmented solve: about 10 s
+def test_stiff_tangent_is_right_only_with_error_control():
+    c = jnp.array([0.5])
+    exact = 1.0 - np.exp(-L_STIFF * T_END)  # dz/dc at T_END: c (1 - exp(-L t))' = 1 - e^-Lt
+    (_, y_on, _, _), (_, d_on, _, _) = jax.jvp(lambda c: _solve(c, True), (c,), (1.0 * c,))
+    (_, y_off, _, _), (_, d_off, _, _) = jax.jvp(lambda c: _solve(c, False), (c,), (1.0 * c,))
+    np.testing.assert_array_equal(np.asarray(y_on), np.asarray(y_off))  # values unchanged
+    np.testing.assert_allclose(float(d_on[0, 1]) / float(c[0]), exact, rtol=1e-4)
+    # without tangent control the steps follow the slow mode only, far past 3.3 / L
+    assert not abs(float(d_off[0, 1]) / float(c[0]) - exact) < 1e-2
+
+
+def _linear_residuals(u):
+    a = np.array([[1.0, 2.0], [0.5, -1.0], [3.0, 0.0]])
+    return a @ u + 0.1 * u[0] ** 2
+
+
+def test_probe_passes_a_right_jacobian_and_names_a_wrong_column():
+    u = np.array([0.3, -0.2])
+    r = _linear_residuals(u)
+    jac = np.array([[1.0 + 0.2 * u[0], 2.0], [0.5 + 0.2 * u[0], -1.0], [3.0 + 0.2 * u[0], 0.0]])
+    cols, probes = probe_columns(_linear_residuals, u, r, jac, np.eye(2))
+    check_columns(cols, probes, ["a", "b"], "test")  # passes
+    assert max(column_disagreement(c, p) for c, p in zip(cols, probes)) < 1.01
+    wrong = jac.copy()
+    wrong[:, 1] *= 1e3
+    cols, probes = probe_columns(_linear_residuals, u, r, wrong, np.eye(2))
+    with pytest.raises(e.EpvaError, match=r"column for b is .*x off .*rtol 1e-08"):
+        check_columns(cols, probes, ["a", "b"], "batched solver, rtol 1e-08")
+    nan = jac.copy()
+    nan[0, 0] = np.nan
+    cols, probes = probe_columns(_linear_residuals, u, r, nan, np.eye(2))
+    with pytest.raises(e.EpvaError, match="column for a is not finite"):
+        check_columns(cols, probes, ["a", "b"], "test")
+    # 5x off passes the 10x test, 20x does not (both ways)
+    p = np.array([1.0, 2.0])
+    assert column_disagreement(5.0 * p, p) < PROBE_FACTOR < column_disagreement(20.0 * p, p)
+    assert column_disagreement(p / 20.0, p) > PROBE_FACTOR
+
+
+P = e.default_params("bench")
+OP = e.OperatingPoint(80.0, 24.0, 0.25, 5.0)
+BUDGET = e.level_one.step_budget(3, 1e-11, 1e-11)
+#: Tolerances checked here, a loose and a tight one, both of which were wrong before the
+#: tangents' error control (forward, 1e-8) and the stability cap (reverse, 1e-5); the
+#: experiment sweeps 1e-5 .. 1e-10.
+RTOLS = (1e-5, 1e-8)
+
+
+def _loss(x, rtol, adjoint):
+    p = e.replace_params(P, c_f=80.0 * x[0], cd_in=P.cd_in * x[1])
+    tr = e.simulate(p, OP, cycles=3, rtol=rtol, atol=rtol, adjoint=adjoint, max_steps=BUDGET)
+    return jnp.sum(tr.lift**2)
+
+
+@pytest.mark.slow
+def test_forward_and_reverse_agree_with_central_differences_over_three_cycles():
+    x0 = jnp.array([1.02, 1.02])
+    v = jnp.array(np.random.default_rng(3).normal(size=2))
+    h = 2e-3
+    fd = float(_loss(x0 + h * v, 1e-11, "reverse") - _loss(x0 - h * v, 1e-11, "reverse")) / (
+        2 * h)
+    errs = []
+    for rtol in RTOLS:
+        jvp = float(jax.jvp(lambda x: _loss(x, rtol, "forward"), (x0,), (v,))[1])
+        vjp = float(jnp.dot(jax.grad(lambda x: _loss(x, rtol, "reverse"))(x0), v))
+        for d in (jvp, vjp):
+            assert abs(d - fd) < 1e-2 * abs(fd), (rtol, d, fd)
+        errs.append(abs(jvp - fd))
+    assert errs[-1] <= errs[0]
