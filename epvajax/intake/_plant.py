@@ -23,7 +23,16 @@ import jax
 import jax.numpy as jnp
 
 from .._operating import Drive
-from ..level_one import cycle_metrics, rest_state, simulate_cycle
+from ..level_one import (
+    VELOCITY_INDEX,
+    Supply,
+    cycle_metrics,
+    head_rest_state,
+    head_timing,
+    rest_state,
+    simulate_cycle,
+    simulate_head,
+)
 from ..level_two import LevelTwoParams, cycle_trace, level_two_cycle
 from ._current import CurrentShape, solenoid_current
 
@@ -189,4 +198,62 @@ class LevelOnePlant(eqx.Module):
             true_integral=integral,
             supply_dev=supply,
             ok=ok,
+        )
+
+
+class HeadPlant(eqx.Module):
+    """The level-one head on its shared supply as the plant (thesis Sec. 5.2.1, L1783).
+
+    Both intake actuators run the loop's commands in phase (the same delay jitter), the
+    exhaust actuator its fixed drive ``exhaust`` ``EXHAUST_LEAD_DEG`` earlier, all three
+    on the plenum and regulator of ``supply`` (:func:`epvajax.level_one.simulate_head`);
+    the lift is intake actuator 0's. The variation's supply deviation (its slow drift and,
+    if nonzero, ``plenum_sigma``) moves the regulator's set point; the plenum itself sags
+    with the draw. State carried from cycle to cycle: the noise and the head's state.
+    """
+
+    params: object  # epvajax.Params, shared by the three actuators
+    drive: Drive  # nominal intake drive (oil, period); on_time and lag come per cycle
+    exhaust: Drive  # the exhaust actuator's drive (its supply is unused)
+    supply: Supply
+    variation: Variation
+    n_samples: int = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+
+    def init(self, key):
+        timing = head_timing(self.drive, self.exhaust)
+        return (initial_noise_state(key, self.variation),
+                head_rest_state(self.params, self.supply, timing))
+
+    def step(self, state, cmd: Command, key):
+        noise, y = state
+        noise, dev, j1, j2, sensor, ci1, ci2 = _draws(key, self.variation, noise,
+                                                      self.n_samples)
+        t = jnp.arange(self.n_samples) * self.dt
+        on_time = cmd.t_off1 - cmd.t_on1
+        intake = eqx.tree_at(lambda d: (d.on_time, d.lag), self.drive,
+                             (on_time - j1, cmd.lag + j2 - j1))
+        sup = eqx.tree_at(lambda s: s.set_point, self.supply, self.supply.set_point + dev)
+        tr, y_end = simulate_head(self.params, sup, head_timing(intake, self.exhaust), y,
+                                  self.n_samples, self.dt)
+        shift = cmd.t_on1 + j1
+        col = lambda i: tr.states[:, i]  # noqa: E731
+
+        def place(x):
+            x = jnp.where(jnp.isfinite(x), x, x[0])
+            return jnp.interp(t - shift, tr.t, x, left=x[0], right=x[-1])
+
+        lift = jnp.maximum(place(tr.lift(0)), 0.0)
+        vel = place(col(VELOCITY_INDEX))
+        peak, opening, closing, integral = _true_metrics(t, lift, vel)
+        return (noise, y_end), Measurement(
+            lift=lift + sensor,
+            i1=place(col(0)) + ci1,
+            i2=place(col(1)) + ci2,
+            true_peak=peak,
+            true_opening=opening,
+            true_closing=closing,
+            true_integral=integral,
+            supply_dev=jnp.nanmean(tr.p_ports[:, 0]) - self.supply.set_point,
+            ok=(tr.result == 0) & jnp.isfinite(peak),
         )

@@ -15,11 +15,12 @@ import numpy as np
 
 from .._errors import EpvaError
 from .._operating import OperatingPoint
-from ..units import BENCH_DT, MM, MS, rpm_to_period_s
+from ..level_one import Supply
 from ..level_two import air_fraction_for_lift, level_two_params
+from ..units import BENCH_DT, MM, MS, rpm_to_period_s
 from ._current import CurrentShape
 from ._loop import IntakeSettings, Schedule, run_loop
-from ._plant import LevelOnePlant, LevelTwoPlant, Variation
+from ._plant import HeadPlant, LevelOnePlant, LevelTwoPlant, Variation
 
 #: The bench point of Table 5.1 that calibrates the level-two plant's air force:
 #: 80 psi air, 90 psi oil, 100 ms period (1200 rpm), 25 % duty, 5 ms lag -> 9 mm.
@@ -69,8 +70,8 @@ def _check_run(rpm, supply_psi, oil_psi, duty, lag_ms, noise_mm, references_mm, 
         raise EpvaError("give either cycles_per_step or cycles, not both")
     if cycles is None and cycles_per_step is None:
         cycles_per_step = 20
-    if plant not in ("level_two", "level_one"):
-        raise EpvaError(f"plant must be 'level_two' or 'level_one', got {plant!r}")
+    if plant not in ("level_two", "level_one", "head"):
+        raise EpvaError(f"plant must be 'level_two', 'level_one' or 'head', got {plant!r}")
     return refs, cycles_per_step
 
 
@@ -86,9 +87,16 @@ def _cycle_counts(cycles, cycles_per_step, open_budget, n_refs):
     return open_budget + n_refs * cycles_per_step, cycles_per_step
 
 
-def _make_plant(plant, params, drive, p2, fr, var, n_samples):
-    """The :class:`LevelTwoPlant` (level-two parameters ``p2``, air fraction ``fr``) or the
-    :class:`LevelOnePlant` (``params`` at ``drive``), with the variation ``var``."""
+def _make_plant(plant, params, drive, p2, fr, var, n_samples, supply=None):
+    """The :class:`LevelTwoPlant` (level-two parameters ``p2``, air fraction ``fr``), the
+    :class:`LevelOnePlant` (``params`` at ``drive``) or the :class:`HeadPlant` (``params``
+    at ``drive`` on ``supply``, default :class:`epvajax.level_one.Supply` at the drive's
+    supply pressure; the exhaust actuator on the intake's nominal drive), with the
+    variation ``var``."""
+    if plant == "head":
+        sup = Supply(set_point=drive.supply) if supply is None else supply
+        return HeadPlant(params=params, drive=drive, exhaust=drive, supply=sup, variation=var,
+                         n_samples=n_samples, dt=BENCH_DT)
     if plant == "level_two":
         return LevelTwoPlant(p2=p2, a_p=params.a_p, air_fraction=jnp.float64(fr),
                              variation=var, shape=CurrentShape(), n_samples=n_samples,
@@ -136,6 +144,7 @@ def intake_run(
     model=None,
     air_fraction: float | None = None,
     open_budget: int = OPEN_BUDGET,
+    supply=None,
 ):
     """Run the adaptive intake loop (Secs. 3.3-3.5, 5.3); returns ``(result_dict, records)``.
 
@@ -149,7 +158,9 @@ def intake_run(
     ``variation`` ask; the level-one plant gets ``variation`` (default none). ``model``: the
     estimator's level-two parameters (default: the level-two plant's own structure; for the
     level-one plant pass :func:`level_one_model`'s); ``air_fraction`` the level-two plant's
-    (default :func:`bench_air_fraction`).
+    (default :func:`bench_air_fraction`). ``plant="head"``: the level-one head on its
+    shared supply (:class:`HeadPlant`; `supply` a :class:`epvajax.level_one.Supply`, default
+    the bench's at ``supply_psi``).
 
     **Returns:** the JSON-ready result of :func:`summarize` and the per-cycle records of
     :func:`~epvajax.intake.run_loop` as numpy arrays (SI).
@@ -170,7 +181,7 @@ def intake_run(
         var = eqx.tree_at(lambda v: v.noise, var, jnp.float64(noise_mm * MM))
     fr = bench_air_fraction(params) if air_fraction is None else air_fraction
     p2 = level_two_params(params, drive, air_fraction=fr)
-    pl = _make_plant(plant, params, drive, p2, fr, var, n_samples)
+    pl = _make_plant(plant, params, drive, p2, fr, var, n_samples, supply)
     est = p2 if model is None else model
     sched = _schedule(refs, opening_ms, closing_ms, per)
     rec = _run(pl, est, settings, sched, jax.random.PRNGKey(seed), drive.on_time, n_total)
@@ -247,8 +258,8 @@ def _cycle_row(rec, k, closed, d1o, d1o_fo, d2o, d2o_fo):
 def _step_summary(rec, a, b):
     """The closed-loop cycles ``a:b`` at one reference: cycles to within 0.5 mm, the
     error of the first cycle (reference minus peak), the steady (second-half) maximum error
-    and the maximum error after the first five cycles, mean and 3 sigma of the peak (mm) and the 3 sigma
-    of the lift integral (% of its mean)."""
+    and the maximum error after the first five cycles, mean and 3 sigma of the peak (mm)
+    and the 3 sigma of the lift integral (% of its mean)."""
     ref = rec["reference"]
     err = ref[a:b] - rec["peak"][a:b]
     within = np.where(np.abs(err) <= 0.5e-3)[0]

@@ -4,7 +4,7 @@ Solenoids, spool valves, inlet and outlet port valves, the actuator chamber's ma
 energy balance with choked and unchoked flow (:mod:`._flow`, Eqs. (2.20)-(2.27)), heat
 loss, piston and valve, hydraulic latch and damper (:func:`level_one_derivatives`); its
 integration (:func:`simulate` and its batched forms), lift metrics, an exported ODE for
-other solvers, and plots.
+other solvers, and plots; the 3-valve head of Sec. 5.2.1 on its shared supply (:mod:`._supply`).
 """
 
 from . import _metrics as metrics
@@ -48,6 +48,20 @@ from ._simulate import simulate_matrix as simulate_matrix
 from ._simulate import simulate_with_steps as simulate_with_steps
 from ._simulate import solve_batch as solve_batch
 from ._simulate import thesis_matrix as thesis_matrix
+from ._supply import EXHAUST_LEAD_DEG as EXHAUST_LEAD_DEG
+from ._supply import HEAD_INDEX as HEAD_INDEX
+from ._supply import N_HEAD as N_HEAD
+from ._supply import HeadTiming as HeadTiming
+from ._supply import HeadTrace as HeadTrace
+from ._supply import Supply as Supply
+from ._supply import head_derivatives as head_derivatives
+from ._supply import head_rest_state as head_rest_state
+from ._supply import head_timing as head_timing
+from ._supply import recovery_time as recovery_time
+from ._supply import simulate_head as simulate_head
+from ._supply import supply_pressures as supply_pressures
+from ._supply import supply_rates as supply_rates
+from ._supply import supply_rest as supply_rest
 from ._table import format_matrix_table as format_matrix_table
 from ._table import matrix_table as matrix_table
 from ._thesis import CH2_REPORTED as CH2_REPORTED
