@@ -50,6 +50,10 @@ def add_parsers(control_subparsers) -> None:
                    help="sensor white-noise sigma at the 40 us sample period, mm "
                    "(default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (back pressure, noise)")
+    p.add_argument("--gains", metavar="FILE",
+                   help="a gains file (JSON, `epvajax tune`) for the exhaust valve: its "
+                   "settings replace the hand settings (PI gains, estimator noise densities, "
+                   "feedforward correction)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.add_argument("--plot", metavar="FILE", help="write a plot (PNG/PDF) of lift and error")
     add_quiet_arg(p)
@@ -67,18 +71,31 @@ def add_parsers(control_subparsers) -> None:
     q.set_defaults(func=_run_lags)
 
 
+def _gains_settings(path):
+    """The exhaust settings of a gains file: one-line error for a file of the other valve
+    or a setting the exhaust loop does not have."""
+    from epvajax.tune import exhaust_settings_with, read_gains
+
+    valve, values, _ = read_gains(path)
+    if valve != "exhaust":
+        raise EpvaError(f"--gains {path}: gains for the {valve} valve, not the exhaust")
+    return exhaust_settings_with(values, source=f"--gains {path}")
+
+
 def _run_exhaust(args) -> int:
     from epvajax.exhaust import control_exhaust
 
     refs = _floats(args.reference, "reference")
     if args.cycles_per_step < 1:
         raise EpvaError(f"--cycles-per-step must be >= 1, got {args.cycles_per_step}")
+    gains = getattr(args, "gains", None)
+    settings = _gains_settings(gains) if gains else None
     with busy(args, f"{args.plant} plant, {len(refs) * args.cycles_per_step} cycles"):
         result, out = control_exhaust(
             rpm=args.rpm, supply_psi=args.supply_psi, reference_mm=refs,
             cycles_per_step=args.cycles_per_step, plant=args.plant,
             back_pressure=args.back_pressure, noise_mm=args.noise_mm, seed=args.seed,
-            feedforward=args.feedforward,
+            feedforward=args.feedforward, settings=settings,
         )  # fmt: skip
     if args.plot:
         import matplotlib

@@ -17,7 +17,9 @@ from ._api import exhaust_lags as exhaust_lags
 from ._api import summarize as summarize
 from ._config import ExhaustConfig as ExhaustConfig
 from ._config import chamber_settings as chamber_settings
+from ._config import with_settings as with_settings
 from ._cylinder import chamber_gas as chamber_gas
+from ._cylinder import draw_chamber_drop as draw_chamber_drop
 from ._cylinder import draw_p_evo as draw_p_evo
 from ._identify import fit_model as fit_model
 from ._identify import identify_level_one as identify_level_one
@@ -47,6 +49,7 @@ from ._make import make_config as make_config
 from ._piecewise import SegmentModel as SegmentModel
 from ._piecewise import fit_segments as fit_segments
 from ._plant_l1 import level_one_open_loop as level_one_open_loop
+from ._settings import FF_PIVOT as FF_PIVOT
 from ._settings import SETTINGS_INFO as SETTINGS_INFO
 from ._settings import ExhaustSettings as ExhaustSettings
 from ._settings import default_settings as default_settings

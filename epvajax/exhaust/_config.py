@@ -76,11 +76,32 @@ class ExhaustConfig(eqx.Module):
     #: from the solenoid-1 off command to closing; ``None``: solenoid 1 off at ``on_time``
     closing_ref: jnp.ndarray | None = None
     table_delta2: jnp.ndarray | None = None
+    #: the loop's hard decisions smoothed so that it is differentiable in its settings
+    #: (``docs/TUNING.md``, "Exhaust"): the predictive firing time
+    #: interpolated between the two samples whose predicted peaks bracket the threshold,
+    #: the table's lag not rounded to the grid, the air pulse and the solenoid-2 command
+    #: as the fraction of each substep or sample they cover, the level-one solves in
+    #: forward mode. False (the default): the real-time loop, firing on the 40 us grid.
+    smooth: bool = eqx.field(static=True, default=False)
+    #: the chamber opens every cycle from its recovered pressure (:func:`nominal_chamber_mass`,
+    #: less the cycle's drop) instead of from what the simulated refill over the rest of the
+    #: last period left: with ``full_cycle`` False, a cheap stand-in of the chamber plant for
+    #: tuning (the window alone is simulated). False (the default): the refill as simulated.
+    chamber_recovered: bool = eqx.field(static=True, default=False)
 
 
 def with_fields(cfg: ExhaustConfig, **fields) -> ExhaustConfig:
     """A copy of ``cfg`` with the named fields (static ones included) replaced."""
     return dataclasses.replace(cfg, **fields)
+
+
+def with_settings(cfg: ExhaustConfig, settings: ExhaustSettings) -> ExhaustConfig:
+    """``cfg`` run with ``settings`` (the gains, the estimator's noise densities, the
+    feedforward's correction): the Kalman observers redesigned for them (Eqs. 4.29-4.30).
+    The model, the operating point and the lag tables stay ``cfg``'s. Traceable: the
+    settings may carry tangents."""
+    cfg = eqx.tree_at(lambda c: c.settings, cfg, settings)
+    return eqx.tree_at(lambda c: c.observers, cfg, observers_for(cfg.model, settings))
 
 
 def open_loop_variant(cfg: ExhaustConfig, full_cycle: bool) -> ExhaustConfig:

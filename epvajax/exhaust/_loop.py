@@ -24,6 +24,12 @@ Between cycles a PI on the measured peak (the maximum of the estimate over the w
 trims the reference: ``trim = kp e_n + ki sum e``, clamped to +-``trim_max`` with
 conditional integration (no wind-up).
 
+With ``cfg.smooth`` (off by default) the loop's hard decisions are smoothed so that it
+is differentiable in its settings (``docs/TUNING.md``, "Exhaust"): the firing time
+interpolated between the samples whose predicted peaks bracket the set point
+(:func:`_fire_time`), the table's lag not rounded, the pulse and the solenoid-2 command
+as the fraction of a substep or sample they cover.
+
 Everything is ``lax.scan``: samples within a cycle (the controlled window, then the rest
 of the period with the plant alone), cycles within a run; a run vmaps over keys or
 settings. Errors are measured against the plant's true, noise-free state: the Kalman
@@ -95,7 +101,7 @@ class _CycleConsts(NamedTuple):
     tr: Transitions | None  # the sampled predictor's transitions
     gas: CycleGas
     noise: jnp.ndarray  # (n_window,) sensor noise, m
-    r_eff: jnp.ndarray  # reference plus trim, m
+    r_eff: jnp.ndarray  # m: the set point fired for, reference plus trim (ff_setpoint)
     lag_cmd: jnp.ndarray  # s: the fixed lag (open loop) or lag_max (fallback)
     release: jnp.ndarray  # s: solenoid-1 release, on_time + dt_off
 
@@ -186,7 +192,8 @@ def kalman_step(cfg: ExhaustConfig, model: SegmentModel, observers, xhat, y, pul
 
     **Arguments:** `model` the segment model, `observers` its three stacked observers
     (:func:`._config.observers_for`), `xhat` the estimate (x m, v m/s), `y` the measured
-    lift (m), `pulse` whether the air force acts over this sample. The input force is that
+    lift (m), `pulse` whether the air force acts over this sample (or, in the smooth
+    loop, the fraction of the sample it acts over). The input force is that
     of the estimate's segment, ``f_air 1_pulse + f_oil - K_p delta_p - q_j`` (the actuator
     ``cfg.p2``), with the pulse-on stiffness also after the pulse, as identified on the rise
     (an observer of the post-pulse k_off read the level-one peak 0.3-0.9 mm low).
@@ -196,7 +203,7 @@ def kalman_step(cfg: ExhaustConfig, model: SegmentModel, observers, xhat, y, pul
     p2 = cfg.p2
     j = model.index(xhat[0])
     _, q_j, _ = model.by_index(j)
-    u = jnp.where(pulse, p2.f_air, 0.0) + p2.f_oil - p2.k_p * p2.delta_p - q_j
+    u = p2.f_air * pulse + p2.f_oil - p2.k_p * p2.delta_p - q_j
     return observer_step(select_observer(observers, j), xhat, u, y)
 
 
@@ -210,21 +217,59 @@ def _plant_output(cfg: ExhaustConfig, st, t, t_fire):
     return st.x, st.v, f_act
 
 
+def _overlap(t, dt, t_on, t_off):
+    """The fraction of the sample [t, t + dt] inside [t_on, t_off] (smooth loop)."""
+    return jnp.clip((jnp.minimum(t + dt, t_off) - jnp.maximum(t, t_on)) / dt, 0.0, 1.0)
+
+
 def _plant_advance(cfg: ExhaustConfig, st, t, fired, t_fire, tm: Timing, gas):
     """The plant over one sample: the level-one solve with the solenoid commands held, or
-    the level-two RK4 substeps. Returns the new state and the gas pressure (Pa abs) at t."""
+    the level-two RK4 substeps. Returns the new state and the gas pressure (Pa abs) at t.
+    In the smooth loop the solenoid-2 command over the sample is the fraction of it after
+    ``t_fire`` (level one) and the air pulse that of each substep (level two)."""
     params, s, dt = cfg.params, cfg.settings, cfg.settings.dt
     if cfg.plant == "level_one":
         p_gas = l1.pressure(cfg.kind, t, st, gas, params, s)
         c1 = t < cfg.on_time - EPS_T
         c2 = fired & (t >= t_fire - EPS_T) & (t < t_fire + cfg.on_time - EPS_T)
-        return l1.step(cfg.kind, st, t, dt, c1, c2, params, cfg.drive, gas, s), p_gas
-    return plant_step(cfg.kind, st, t, dt, N_SUB, tm, cfg.p2, gas, params, s)
+        if cfg.smooth:
+            c2 = _overlap(t, dt, t_fire, t_fire + cfg.on_time)
+        st_new = l1.step(cfg.kind, st, t, dt, c1, c2, params, cfg.drive, gas, s,
+                         forward=cfg.smooth)  # fmt: skip
+        return st_new, p_gas
+    return plant_step(cfg.kind, st, t, dt, N_SUB, tm, cfg.p2, gas, params, s,
+                      smooth=cfg.smooth)  # fmt: skip
+
+
+#: m: the smooth loop's cap on the firing margin (a PDC of +inf, "never stops", counts
+#: as this far above the set point when the firing time is interpolated)
+MARGIN_CAP = 20e-3
+
+
+def _fire_time(cfg: ExhaustConfig, cc, t, g, g_prev, hit):
+    """The solenoid-2 command time of a sample that fires, s. Real-time loop: the sample
+    time t. Smooth loop, fired by prediction: ``t + (lead - lam) dt`` with ``lam =
+    g / (g - g_prev)`` the linear interpolation of the firing margin g (predicted peak less
+    set point) to its zero between this sample and the last: continuous in the settings (a
+    one-sample-wide smoothing). ``lead`` is 1/2 on the level-two plant (on average the
+    real-time loop's time) and 1 on the level-one plant, whose command must start within
+    the deciding sample (on average half a sample, 20 us, later than the real-time loop).
+    Smooth loop, fallback: the commanded lag itself (not rounded)."""
+    if not cfg.smooth:
+        return t
+    gk = jnp.clip(g, -MARGIN_CAP, MARGIN_CAP)
+    gp = jnp.clip(g_prev, -MARGIN_CAP, MARGIN_CAP)
+    ok = (gp < 0.0) & (gk - gp > 0.0)
+    lam = jnp.where(ok, gk / jnp.where(ok, gk - gp, 1.0), 0.0)
+    # level two: the pulse ends dt2 after the command, so the command may sit half a sample
+    # before the sample that decides it (unbiased); level one: the command starts in it
+    lead = 1.0 if cfg.plant == "level_one" else 0.5
+    return jnp.where(hit, t + (lead - lam) * cfg.settings.dt, jnp.maximum(t, cc.lag_cmd))
 
 
 def _sample(cfg: ExhaustConfig, cc: _CycleConsts, c, k):
     """One 40 us sample of the window: measure, predict (ICP, PDC), fire, plant, estimate."""
-    st, xhat, fired, t_fire = c
+    st, xhat, fired, t_fire, g_prev = c
     dt, dt1, dt2 = cfg.settings.dt, cfg.p2.dt1, cfg.p2.dt2
     t = k * dt
     x_true, v_true, f_act = _plant_output(cfg, st, t, t_fire)
@@ -233,11 +278,13 @@ def _sample(cfg: ExhaustConfig, cc: _CycleConsts, c, k):
     xs, vs = (xhat[0], xhat[1]) if cfg.source == "kalman" else (x_true, v_true)
     xq, vq = predict_pulse_end(cfg, cc.model, xs, vs, cc.tr)
     if cfg.closed and cfg.feedforward == "predictive":
-        hit = predict_peak(cfg, cc.model, xq, vq, cc.tr) >= cc.r_eff
+        g = predict_peak(cfg, cc.model, xq, vq, cc.tr) - cc.r_eff
+        hit = g >= 0.0
     else:
-        hit = jnp.asarray(False)
-    fire = ~fired & active & (hit | (t >= cc.lag_cmd - EPS_T))
-    t_fire = jnp.where(fire, t, t_fire)
+        g, hit = jnp.asarray(-jnp.inf), jnp.asarray(False)
+    late = t + dt > cc.lag_cmd + EPS_T if cfg.smooth else t >= cc.lag_cmd - EPS_T
+    fire = ~fired & active & (hit | late)
+    t_fire = jnp.where(fire, _fire_time(cfg, cc, t, g, g_prev, hit), t_fire)
     by_pred = fire & hit
     fired = fired | fire
     tm = Timing(pulse_on=dt1, pulse_off=t_fire + dt2, release=cc.release)
@@ -245,11 +292,13 @@ def _sample(cfg: ExhaustConfig, cc: _CycleConsts, c, k):
     # estimator: input force of the segment of the estimate over this sample
     tmid = t + 0.5 * dt
     pulse = (tmid >= tm.pulse_on) & (tmid < tm.pulse_off)
+    if cfg.smooth:
+        pulse = _overlap(t, dt, tm.pulse_on, tm.pulse_off)
     xh_new = kalman_step(cfg, cc.model, cc.observers, xhat, y, pulse)
     xh_new = jnp.where(t + dt >= dt1 - EPS_T, xh_new, jnp.zeros(2))
     out = dict(x=x_true, v=v_true, xhat=xhat[0], vhat=xhat[1], xpred=xq, vpred=vq,
                p=p_gas, y=y, by_pred=by_pred, f_air=f_act)  # fmt: skip
-    return (st_new, xh_new, fired, t_fire), out
+    return (st_new, xh_new, fired, t_fire, g), out
 
 
 def _rest_level_one(cfg: ExhaustConfig, st_w, t_fire, gas):
@@ -258,7 +307,8 @@ def _rest_level_one(cfg: ExhaustConfig, st_w, t_fire, gas):
     params, s, dt = cfg.params, cfg.settings, cfg.settings.dt
     ks = jnp.arange(cfg.n_window, cfg.n_cycle)
     st_r, ys = l1.rest(cfg.kind, st_w, cfg.n_window * dt, cfg.period, ks * dt, cfg.on_time,
-                       t_fire + cfg.on_time, params, cfg.drive, gas, s)  # fmt: skip
+                       t_fire + cfg.on_time, params, cfg.drive, gas, s,
+                       forward=cfg.smooth)  # fmt: skip
     p_r = jax.vmap(lambda t, y: l1.pressure(cfg.kind, t, l1.L1State(
         u=y / l1.SCALE, h=st_r.h, fail=st_r.fail), gas, params, s))(ks * dt, ys)  # fmt: skip
     return st_r, dict(x=ys[:, l1.Y], p=p_r)
@@ -272,7 +322,7 @@ def _rest_level_two(cfg: ExhaustConfig, st_w, t_fire, gas, release):
     def rest(st, k):
         t = k * dt
         st2, p_gas = plant_step(cfg.kind, st, t, dt, N_SUB, tm, p2, gas, cfg.params,
-                                cfg.settings)  # fmt: skip
+                                cfg.settings, smooth=cfg.smooth)  # fmt: skip
         return st2, dict(x=st.x, p=p_gas)
 
     return jax.lax.scan(rest, st_w, jnp.arange(cfg.n_window, cfg.n_cycle))
@@ -304,6 +354,8 @@ def _cycle_end(cfg: ExhaustConfig, st_w, w, y_act, t_fire, gas, release):
         m_end = st_r.m
     if level_one and not cfg.full_cycle:  # the next cycle starts at rest
         y_end = y_act
+    if cfg.chamber_recovered:
+        m_end = nominal_chamber_mass(cfg)
     return peak, m_end, y_end, failed, traces
 
 
@@ -396,13 +448,15 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
     s1_off = s1_off_command(cfg, ref)
     release = s1_off + cfg.settings.dt_off
     tr = transitions(model, cfg.settings.dt) if cfg.predictor == "sampled" else None
+    r_eff = cfg.settings.ff_setpoint(ref + trim)
     if cfg.closed and cfg.feedforward == "table":  # commanded on the sample grid
         dt = cfg.settings.dt
-        lag_cmd = jnp.round(table_lag(cfg, ref + trim) / dt) * dt
+        lag_cmd = table_lag(cfg, r_eff)
+        lag_cmd = lag_cmd if cfg.smooth else jnp.round(lag_cmd / dt) * dt
     cc = _CycleConsts(model=model, observers=observers, tr=tr, gas=gas, noise=noise,
-                      r_eff=ref + trim, lag_cmd=lag_cmd, release=release)  # fmt: skip
-    c0 = (st0, jnp.zeros(2), jnp.asarray(False), jnp.asarray(jnp.inf))
-    (st_w, _, fired, t_fire), w = jax.lax.scan(
+                      r_eff=r_eff, lag_cmd=lag_cmd, release=release)  # fmt: skip
+    c0 = (st0, jnp.zeros(2), jnp.asarray(False), jnp.asarray(jnp.inf), jnp.asarray(-jnp.inf))
+    (st_w, _, fired, t_fire, _), w = jax.lax.scan(
         lambda c, k: _sample(cfg, cc, c, k), c0, jnp.arange(cfg.n_window)
     )
     t_fire = jnp.where(fired, t_fire, jnp.inf)

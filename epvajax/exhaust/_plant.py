@@ -60,7 +60,7 @@ def _accel(kind, x, v, m, y_i, locked, pulse, released, t, p2, gas: CycleGas, pa
     f_seat = jnp.where(pen > 0.0, jnp.maximum(params.k_seat * pen - params.c_seat * v, 0.0), 0.0)
     f_damp = jnp.where(released, damper_excess_force(p2, x, v), 0.0)
     f = (
-        jnp.where(pulse, p2.f_air, 0.0)
+        p2.f_air * pulse  # pulse: a flag, or the substep's covered fraction (smooth)
         + f_oil
         - p2.k_p * (x + p2.delta_p)
         - c * v
@@ -71,11 +71,15 @@ def _accel(kind, x, v, m, y_i, locked, pulse, released, t, p2, gas: CycleGas, pa
     return f / p2.mass, dm, p_gas
 
 
-def plant_step(kind, st: PlantState, t, h, n_sub, tm: Timing, p2, gas, params, s):
+def plant_step(kind, st: PlantState, t, h, n_sub, tm: Timing, p2, gas, params, s,
+               smooth: bool = False):  # fmt: skip
     """Advance the plant from t to t + h by n_sub RK4 substeps (static n_sub).
 
     The pulse and release flags are taken at each substep's start: the switching times
-    lie on the substep grid when dt1, dt2, dt_off and the solenoid commands do.
+    lie on the substep grid when dt1, dt2, dt_off and the solenoid commands do. With
+    ``smooth`` (static) the air force of a substep is ``f_air`` times the fraction of the
+    substep before ``pulse_off`` (its mean over the substep), so the state is continuous
+    and piecewise differentiable in a pulse end off the grid.
     Returns the new state and the gas pressure at t (Pa abs).
     """
     hs = h / n_sub
@@ -85,6 +89,8 @@ def plant_step(kind, st: PlantState, t, h, n_sub, tm: Timing, p2, gas, params, s
     for i in range(n_sub):
         t0 = t + i * hs
         pulse = (t0 >= tm.pulse_on - 1e-12) & (t0 < tm.pulse_off - 1e-12)
+        if smooth:
+            pulse = (t0 >= tm.pulse_on - 1e-12) * jnp.clip((tm.pulse_off - t0) / hs, 0.0, 1.0)
         rel = t0 >= tm.release - 1e-12
 
         def f(x, v, m, tt, pulse=pulse, rel=rel):

@@ -92,15 +92,22 @@ def _term(kind, params, drive, gas, s):
     return diffrax.ODETerm(vf)
 
 
-def step(kind: str, st: L1State, t, h, c1, c2, params, drive, gas, s):
-    """Advance from t to t + h with the solenoid commands (c1, c2) held."""
+def _adjoint(forward: bool):
+    """diffrax's forward-mode adjoint where the solve is differentiated by ``jax.jvp``
+    (the smooth loop, :attr:`ExhaustConfig.smooth`), else its default."""
+    return diffrax.ForwardMode() if forward else diffrax.RecursiveCheckpointAdjoint()
+
+
+def step(kind: str, st: L1State, t, h, c1, c2, params, drive, gas, s, forward=False):
+    """Advance from t to t + h with the solenoid commands (c1, c2) held (a command may be
+    a fraction: the mean voltage over the sample); ``forward`` (static): forward mode."""
     ctrl = diffrax.PIDController(rtol=RTOL, atol=ATOL, pcoeff=0.4, icoeff=0.3)
     sol = diffrax.diffeqsolve(
         _term(kind, params, drive, gas, s), diffrax.Tsit5(), t, t + h,
         dt0=jnp.minimum(st.h, h), y0=st.u,
         args=(jnp.asarray(c1, jnp.float64), jnp.asarray(c2, jnp.float64)),
         saveat=diffrax.SaveAt(t1=True), stepsize_controller=ctrl,
-        max_steps=MAX_STEPS_SAMPLE, throw=False,
+        max_steps=MAX_STEPS_SAMPLE, throw=False, adjoint=_adjoint(forward),
     )  # fmt: skip
     # next start: the mean accepted step of this sample, a little longer (the controller
     # corrects it; diffrax does not return the step it proposed last)
@@ -110,9 +117,11 @@ def step(kind: str, st: L1State, t, h, c1, c2, params, drive, gas, s):
     return L1State(u=sol.ys[-1], h=h_next, fail=st.fail | ~ok)
 
 
-def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas, s):
+def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas, s,
+         forward=False):  # fmt: skip
     """One solve over the rest of the period [t0, t1] with solenoid 1 on before ``on_time``
-    and solenoid 2 on before ``t2_off`` (edges as jump times); saves the states at ``ts``.
+    and solenoid 2 on before ``t2_off`` (edges as jump times); saves the states at ``ts``;
+    ``forward`` (static): forward mode.
 
     Returns (final state, saved SI states (len(ts), N_STATES + 1)).
     """
@@ -129,6 +138,7 @@ def rest(kind: str, st: L1State, t0, t1, ts, on_time, t2_off, params, drive, gas
         diffrax.ODETerm(vf), diffrax.Tsit5(), t0, t1, dt0=st.h, y0=st.u,
         saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]),
         stepsize_controller=ctrl, max_steps=MAX_STEPS_REST, throw=False,
+        adjoint=_adjoint(forward),
     )  # fmt: skip
     ys, yend = sol.ys
     out = L1State(u=yend[-1], h=st.h, fail=st.fail | (sol.result != diffrax.RESULTS.successful))

@@ -50,7 +50,14 @@ SETTINGS_INFO: dict[str, tuple[float, str, str]] = {
     "kp": (0.2, "-", "per-cycle PI proportional gain on the peak-lift error (low, so the feedforward dominates: Sec. 5.4.1)"),
     "ki": (0.3, "-", "per-cycle PI integral gain"),
     "trim_max": (2.0 * MM, "m", "anti-windup clamp of the PI trim of the reference"),
+    # --- affine correction of the feedforward's set point (0: none; found by tuning)
+    "ff_offset": (0.0, "m", "offset added to the set point the feedforward fires for (the PDC threshold, or the table's lookup): none by hand; a tunable (epvajax.tune)"),
+    "ff_slope": (0.0, "-", "correction of that set point per metre of reference above FF_PIVOT (8 mm): none by hand; a tunable (epvajax.tune)"),
 }
+
+#: m: the reference about which ``ff_slope`` turns the feedforward's set point (the middle
+#: of the thesis's 6-11 mm references).
+FF_PIVOT = 8.0 * MM
 
 
 class ExhaustSettings(eqx.Module):
@@ -84,11 +91,18 @@ class ExhaustSettings(eqx.Module):
     kp: jnp.ndarray
     ki: jnp.ndarray
     trim_max: jnp.ndarray
+    ff_offset: jnp.ndarray
+    ff_slope: jnp.ndarray
 
     @property
     def a_cyl(self):
         """Cylinder bore area, m^2: pi (bore/2)^2 = 6.39e-3 m^2 (the print's 0.0401 is wrong)."""
         return jnp.pi * (0.5 * self.bore) ** 2
+
+    def ff_setpoint(self, r):
+        """The set point (m) the feedforward fires for at the (PI-trimmed) reference r:
+        ``r + ff_offset + ff_slope (r - FF_PIVOT)`` (r itself with the hand settings)."""
+        return r + self.ff_offset + self.ff_slope * (r - FF_PIVOT)
 
     @property
     def v_clearance(self):
