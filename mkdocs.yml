@@ -18,6 +18,7 @@ nav:
   - Formats: FORMATS.md
   - Sweeps: SWEEP.md
   - Design: DESIGN.md
+  - Tuning: TUNING.md
   - Results: RESULTS.md
   - API:
       - epvajax: api/epvajax.md
@@ -29,6 +30,7 @@ nav:
       - epvajax.sweeps: api/sweeps.md
       - epvajax.fitting: api/fitting.md
       - epvajax.design: api/design.md
+      - epvajax.tune: api/tune.md
       - epvajax.units: api/units.md
       - epvajax.lsq: api/lsq.md
 plugins:

@@ -28,13 +28,14 @@ from . import (
     _simulate,
     _sweep,
     _synth,
+    _tune,
     _validate,
 )
 from ._common import check_outputs
 
 # Subcommand modules, in the order they appear in --help.
 _COMMANDS = (_demo, _simulate, _matrix, _synth, _fit, _validate, _control, _identify, _sweep,
-             _design)
+             _design, _tune)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -77,6 +77,8 @@ def add_parser(sub):
     q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     q.add_argument("--json", action="store_true", help="print the result as JSON")
     q.add_argument("--plot", metavar="FILE.png", help="plot lift, parameters and inputs")
+    q.add_argument("--gains", metavar="GAINS.json",
+                   help="settings from a gains file of `epvajax tune intake` (intake valve)")
     add_quiet_arg(q)
     q.set_defaults(func=run_intake)
     try:
@@ -99,9 +101,10 @@ def run_intake(args):
     if variation_kind == "bench" and args.plant != "level_one":
         raise EpvaError("--variation bench is calibrated on the level-one plant; use "
                         "--plant level_one (the level-two plant takes --noise-mm)")
+    gains = _read_intake_gains(args.gains) if args.gains else None
     params = resolve_params(args)
     with busy(args, f"{args.plant} plant, {args.rpm:g} rpm"):
-        result, meta = _run(args, params, refs, variation_kind)
+        result, meta = _run(args, params, refs, variation_kind, gains)
     result["meta"].update(preset=resolve_preset(args), variation=variation_kind,
                           feedforward=args.feedforward, **meta)
     if args.plot:
@@ -113,9 +116,22 @@ def run_intake(args):
     return 0
 
 
-def _run(args, params, refs, variation_kind):
+def _read_intake_gains(path):
+    """The settings of an intake gains file (refused, one line: another valve's file, or a
+    setting :class:`IntakeSettings` does not have). **Returns** ``(overrides, meta)``."""
+    from epvajax.tune import apply_gains, read_gains
+
+    valve, overrides, meta = read_gains(path)
+    apply_gains(IntakeSettings(), overrides, valve=valve, expected_valve="intake",
+                source=f"--gains {path}")
+    return overrides, dict(meta, path=str(path))
+
+
+def _run(args, params, refs, variation_kind, gains=None):
     """The closed-loop run of ``control intake``: ``(result, meta)``, ``meta`` the model
-    reduction (level-one plant) and the variation's calibration (bench variation)."""
+    reduction (level-one plant), the variation's calibration (bench variation) and the
+    gains file's record (``--gains``)."""
+    from epvajax.tune import apply_gains
     meta = {}
     settings = IntakeSettings(lag_init=args.lag_ms * 1e-3, feedforward=args.feedforward)
     variation = None
@@ -129,6 +145,10 @@ def _run(args, params, refs, variation_kind):
         meta["model_reduction"] = info
         settings = level_one_settings(info, lag_init=args.lag_ms * 1e-3,
                                       feedforward=args.feedforward)
+    if gains is not None:
+        settings = apply_gains(settings, gains[0], valve="intake", expected_valve="intake",
+                               source=f"--gains {gains[1]['path']}")
+        meta["gains"] = dict(gains[1], settings=gains[0])
     result, rec = intake_run(
         params, rpm=args.rpm, supply_psi=args.supply_psi, oil_psi=args.oil_psi,
         duty=args.duty, lag_ms=args.lag_ms, references_mm=refs,

@@ -27,10 +27,12 @@ from ._loop import IntakeSettings as IntakeSettings
 from ._loop import Reference as Reference
 from ._loop import Schedule as Schedule
 from ._loop import controller_update as controller_update
+from ._loop import initial_controller as initial_controller
 from ._loop import run_loop as run_loop
 from ._mit import WindowResult as WindowResult
 from ._mit import mit_window as mit_window
 from ._plant import Command as Command
+from ._plant import HeadPlant as HeadPlant
 from ._plant import LevelOnePlant as LevelOnePlant
 from ._plant import LevelTwoPlant as LevelTwoPlant
 from ._plant import Measurement as Measurement

@@ -63,8 +63,22 @@ def delta1_exact(p2: LevelTwoParams, c_f1, y_des):
     a bisection over the whole range can run to its upper end. Held at the rise time, the
     search returns the rise time for a lift the model cannot reach (its largest peak) and
     is unchanged for any pulse within it.
+
+    Derivatives by the implicit function theorem on ``peak(w; c_f1, p2) = y_des`` (the
+    bisection's own derivative is zero): ``dw = (dy_des - d_p peak) / (d peak / d w)``, or
+    the rise time's derivative where the width is held at it.
     """
-    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.asarray(c_f1, dtype=jnp.float64))
+    return _delta1_solve(p2, jnp.asarray(c_f1, dtype=jnp.float64),
+                         jnp.asarray(y_des, dtype=jnp.float64))
+
+
+def _peak_at(p2, c_f1, w):
+    return peak_after_pulse(eqx.tree_at(lambda q: q.c_f1, p2, c_f1), w)[0]
+
+
+@jax.custom_jvp
+def _delta1_solve(p2, c_f1, y_des):
+    q = eqx.tree_at(lambda q: q.c_f1, p2, c_f1)
     t_rise = rise_time(q, q.c_f1)
 
     def body(_, b):
@@ -75,6 +89,20 @@ def delta1_exact(p2: LevelTwoParams, c_f1, y_des):
 
     lo, hi = jax.lax.fori_loop(0, _BISECT, body, (jnp.float64(0.0), jnp.float64(MAX_PULSE)))
     return jnp.minimum(0.5 * (lo + hi), t_rise)
+
+
+@_delta1_solve.defjvp
+def _delta1_solve_jvp(primals, tangents):
+    p2, c, y = primals
+    dp2, dc, dy = tangents
+    w = _delta1_solve(p2, c, y)
+    _, g_w = jax.jvp(lambda w_: _peak_at(p2, c, w_), (w,), (jnp.ones_like(w),))
+    _, g_p = jax.jvp(lambda p_, c_: _peak_at(p_, c_, w), (p2, c), (dp2, dc))
+    dw_free = (dy - g_p) / jnp.where(jnp.abs(g_w) > 0, g_w, 1.0)
+    t_rise, dt_rise = jax.jvp(lambda p_, c_: rise_time(p_, c_), (p2, c), (dp2, dc))
+    held = (w >= t_rise) & jnp.isfinite(t_rise)
+    dw = jnp.where(held, dt_rise, dw_free)
+    return w, dw
 
 
 def delta2_first_order(p2: LevelTwoParams, c_f2, y_max):

@@ -118,7 +118,16 @@ class IntakeSettings(eqx.Module):
     # (0: at the return point from rest, as the thesis; a level-one return is first held by
     # the chamber's residual air until the outlet port valve opens)
     close_start_drop: float = 0.0
+    # smoothing for gradients through the loop (off by default: the hard loop, unchanged).
+    # With ``smooth`` on: the open/closed switch becomes a weight q in [0, 1] that blends the
+    # gains and commands of the two modes; each window's tolerance test a sigmoid of width
+    # ``switch_width`` in log(rms / tol) (and of the settling test in the relative change);
+    # the count of converged cycles a sigmoid of width ``count_width`` cycles about
+    # ``conv_cycles - 1/2``; the MIT windows' end a linear ramp over one sample (docs/TUNING.md)
+    switch_width: float = 0.1  # -, in log(rms / tol)
+    count_width: float = 0.1  # cycles
     # static
+    smooth: bool = eqx.field(static=True, default=False)
     feedforward: str = eqx.field(static=True, default="exact")
     n_open_window: int = eqx.field(static=True, default=400)
     n_close_window: int = eqx.field(static=True, default=250)
@@ -134,6 +143,8 @@ class ControllerState(eqx.Module):
     good: jnp.ndarray  # consecutive converged cycles
     n_cycles: jnp.ndarray
     n_closed: jnp.ndarray  # closed-loop cycles run
+    q: jnp.ndarray  # closed-loop weight in [0, 1] (smooth settings; else closed as 0/1)
+    good_soft: jnp.ndarray  # smoothed count of converged cycles (smooth settings)
     per: jnp.ndarray  # closed-loop cycles per reference step (set at the switch)
     i_lift: jnp.ndarray  # integrator outputs, s
     i_close: jnp.ndarray
@@ -188,6 +199,8 @@ def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) ->
         good=jnp.asarray(0),
         n_cycles=jnp.asarray(0),
         n_closed=jnp.asarray(0),
+        q=f(0.0),
+        good_soft=f(0.0),
         per=jnp.asarray(1),
         i_lift=f(0.0),
         i_close=f(0.0),
@@ -208,6 +221,13 @@ def _pi(integ, err, kp, ki, windup, frozen):
     windup`` and held while ``frozen``. **Returns** ``(integrator, output)``."""
     new = jnp.clip(integ + ki * err, -windup, windup)
     new = jnp.where(frozen, integ, new)
+    return new, kp * err + new
+
+
+def _pi_weighted(integ, err, kp, ki, windup, weight):
+    """:func:`_pi` with the hold as a weight (smooth settings): the integrator moves by
+    ``weight`` (0 held, 1 free) of its clamped step. **Returns** ``(integrator, output)``."""
+    new = integ + weight * (jnp.clip(integ + ki * err, -windup, windup) - integ)
     return new, kp * err + new
 
 
@@ -263,7 +283,7 @@ def _opening_window(s: IntakeSettings, model: LevelTwoParams, state: ControllerS
     return dict(
         t0=det.t_start, t_end=det.pts.t_peak, t_pulse_end=state.cmd_on1 + state.cmd_lag + det.dt2,
         y0=jnp.float64(0.0), c0=state.c1, f_pulse=model.f_pulse, f_free=model.f_free,
-        n_window=s.n_open_window, mass=model.mass, k_p=model.k_p,
+        n_window=s.n_open_window, mass=model.mass, k_p=model.k_p, ramp=s.smooth,
     )
 
 
@@ -283,13 +303,17 @@ def _closing_window(s: IntakeSettings, model: LevelTwoParams, state: ControllerS
     return dict(
         t0=tc0, t_end=pts.t_point4, t_pulse_end=tc0, y0=yc0, v0=vc0,
         c0=state.c2, f_pulse=model.f_free, f_free=model.f_free, n_window=s.n_close_window,
-        mass=model.mass, k_p=model.k_p,
+        mass=model.mass, k_p=model.k_p, ramp=s.smooth,
     )
 
 
-def _window_energy(w, dt):
-    """The window's sensitivity energy ``integral of p^2 dt`` (the MIT gain's normaliser)."""
-    return jnp.maximum(jnp.nansum(w.sensitivity**2) * dt, 1e-30)
+def _window_energy(w, dt, smooth=False):
+    """The window's sensitivity energy ``integral of p^2 dt`` (the MIT gain's normaliser;
+    `smooth`: weighted by the window's sample weights)."""
+    p = jnp.where(jnp.isnan(w.sensitivity), 0.0, w.sensitivity)  # NaN outside: no NaN grad
+    if smooth:
+        return jnp.maximum(jnp.sum(w.weight * p**2) * dt, 1e-30)
+    return jnp.maximum(jnp.sum(p**2) * dt, 1e-30)
 
 
 class _Identification(NamedTuple):
@@ -310,13 +334,18 @@ def identify_cycle(s: IntakeSettings, model: LevelTwoParams, state: ControllerSt
     gains normalised by each window's sensitivity energy, high in open loop and low in
     closed loop; the estimates are kept in ``[c_min, c_max]`` and held on a failed cycle.
     **Returns** an :class:`_Identification`."""
-    g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
-    g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
+    if s.smooth:
+        g1 = state.q * s.gamma1_closed + (1.0 - state.q) * s.gamma1_open
+        g2 = state.q * s.gamma2_closed + (1.0 - state.q) * s.gamma2_open
+    else:
+        g1 = jnp.where(state.closed, s.gamma1_closed, s.gamma1_open)
+        g2 = jnp.where(state.closed, s.gamma2_closed, s.gamma2_open)
     dt = t[1] - t[0]
     open_w = _opening_window(s, model, state, det)
     close_w = _closing_window(s, model, state, t, meas, det)
-    e1 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **open_w), dt)
-    e2 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **close_w), dt)
+    e1 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **open_w), dt, s.smooth)
+    e2 = _window_energy(mit_window(t, meas.lift, gamma=0.0, adapt=False, **close_w), dt,
+                        s.smooth)
     w1 = mit_window(t, meas.lift, gamma=g1 / e1, **open_w)
     w2 = mit_window(t, meas.lift, gamma=g2 / e2, **close_w)
     ok = meas.ok & jnp.isfinite(w1.c) & jnp.isfinite(w2.c)
@@ -343,6 +372,44 @@ def detect_convergence(s: IntakeSettings, state: ControllerState, meas, idf: _Id
     n_cycles = state.n_cycles + 1
     closed = state.closed | ((good >= s.conv_cycles) & (n_cycles >= s.min_open_cycles))
     return good, n_cycles, closed
+
+
+def _soft_above(x, w):
+    """``sigmoid(x / w)``: a smoothed ``x > 0`` of width ``w``."""
+    return jax.nn.sigmoid(x / w)
+
+
+def detect_convergence_smooth(s: IntakeSettings, state: ControllerState, meas,
+                              idf: _Identification):
+    """Step 3 smoothed (``smooth`` settings): each tolerance test ``rms < tol`` a sigmoid
+    of width ``switch_width`` in ``log(tol / rms)``, the settling test likewise in the
+    relative change (``conv_rate`` > 0), "and"/"or" as product and probabilistic sum; the
+    count of converged cycles ``good_soft = conv (good_soft + 1)``; the switch weight
+    ``q`` grows by ``(1 - q) sigmoid((good_soft - conv_cycles + 1/2) / count_width)`` once
+    ``min_open_cycles`` have run; the hard switch (references, records) is ``q >= 1/2``.
+    **Returns** ``(good, n_cycles, closed, q, good_soft)``."""
+    w = s.switch_width
+    c1, c2 = idf.c1, idf.c2
+    noise2 = jnp.var(meas.lift[-50:])
+    tol = jnp.sqrt(s.conv_tol**2 + s.noise_factor**2 * noise2)
+    tiny = 1e-30
+    p1 = _soft_above(jnp.log(tol / jnp.maximum(idf.opening.rms_error, tiny)), w)
+    p2 = _soft_above(jnp.log(tol / jnp.maximum(idf.closing.rms_error, tiny)), w)
+    rate = jnp.maximum(s.conv_rate, tiny)
+    r1 = jnp.abs(c1 - state.c1) / c1
+    r2 = jnp.abs(c2 - state.c2) / c2
+    steady = jnp.where(s.conv_rate > 0, _soft_above(jnp.log(rate / jnp.maximum(r1, tiny)), w)
+                       * _soft_above(jnp.log(rate / jnp.maximum(r2, tiny)), w), 0.0)
+    both = p1 * p2
+    conv = (both + steady - both * steady) * idf.ok
+    good_soft = conv * (state.good_soft + 1.0)
+    n_cycles = state.n_cycles + 1
+    fire = _soft_above(good_soft - s.conv_cycles + 0.5, s.count_width)
+    fire = jnp.where(n_cycles >= s.min_open_cycles, fire, 0.0)
+    q = state.q + (1.0 - state.q) * fire
+    closed = state.closed | (q >= 0.5)
+    good = jnp.where(conv >= 0.5, state.good + 1, 0)
+    return good, n_cycles, closed, q, good_soft
 
 
 def _select(c, a, b):
@@ -436,22 +503,28 @@ def _lift_gain(m1, w_next):
 
 
 def lift_command(s: IntakeSettings, state: ControllerState, m1, ff1, ref_now: Reference,
-                 ref_next: Reference, det: _Detection, d1o_next, closed, slope):
+                 ref_next: Reference, det: _Detection, d1o_next, closed, slope, q=None):
     """Step 4, the lift: ``delta1_hat = delta1o(y_ref) + K_p e + K_i sum(e)`` with ``e = y_ref -
     y_measured`` normalised by the model's lift sensitivity, the integrator frozen in open
     loop and while the lag is at a limit and the error would push it further (conditional
-    integration); at a reference step the integrator moves by ``slope`` times the step.
-    **Returns** ``(i_lift, lag_closed)`` (s)."""
+    integration); at a reference step the integrator moves by ``slope`` times the step
+    (``smooth`` settings: the holds and the step weighted by the switch weights ``state.q``
+    and ``q``). **Returns** ``(i_lift, lag_closed)`` (s)."""
     e_lift = ref_now.lift - det.pts.y_peak
     g = _lift_gain(m1, ff1(ref_next.lift))
     e_lift = e_lift / jnp.maximum(g, 0.1)  # m -> s of pulse width
     lag_ff = d1o_next
     at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
-    i_lift, u_lift = _pi(
-        state.i_lift, e_lift, s.kp_lift, s.ki_lift, s.windup_lift,
-        ~state.closed | (at_limit & (jnp.sign(e_lift) == jnp.sign(state.i_lift))),
-    )
-    shift = jnp.where(closed & state.closed, slope * (ref_next.lift - ref_now.lift), 0.0)
+    held = at_limit & (jnp.sign(e_lift) == jnp.sign(state.i_lift))
+    if s.smooth:
+        i_lift, u_lift = _pi_weighted(state.i_lift, e_lift, s.kp_lift, s.ki_lift,
+                                      s.windup_lift, state.q * (1.0 - held))
+        both = q * state.q
+    else:
+        i_lift, u_lift = _pi(state.i_lift, e_lift, s.kp_lift, s.ki_lift, s.windup_lift,
+                             ~state.closed | held)
+        both = closed & state.closed
+    shift = jnp.where(both, slope * (ref_next.lift - ref_now.lift), 0.0)
     shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
     i_lift = jnp.clip(i_lift + shift, -s.windup_lift, s.windup_lift)
     u_lift = u_lift + shift
@@ -465,9 +538,13 @@ def closing_command(s: IntakeSettings, state: ControllerState, ref_now: Referenc
     (s), solenoid 1 off at ``t_close_ref - delta_2``. **Returns** ``(i_close, delta2)``."""
     e_close = jnp.where(jnp.isfinite(ref_now.closing), det.pts.closing_time - ref_now.closing,
                         0.0)
-    i_close, u_close = _pi(
-        state.i_close, e_close, s.kp_close, s.ki_close, s.windup_close, ~state.closed
-    )
+    if s.smooth:
+        i_close, u_close = _pi_weighted(state.i_close, e_close, s.kp_close, s.ki_close,
+                                        s.windup_close, state.q)
+    else:
+        i_close, u_close = _pi(
+            state.i_close, e_close, s.kp_close, s.ki_close, s.windup_close, ~state.closed
+        )
     return i_close, d2o_next + det.dt_off + u_close
 
 
@@ -479,7 +556,12 @@ def opening_command(s: IntakeSettings, state: ControllerState, ref_now: Referenc
     has_open = jnp.isfinite(ref_next.opening)
     e_open = jnp.where(jnp.isfinite(ref_now.opening), det.pts.opening_time - ref_now.opening,
                        0.0)
-    i_open, u_open = _pi(state.i_open, e_open, s.kp_open, s.ki_open, s.windup_open, ~state.closed)
+    if s.smooth:
+        i_open, u_open = _pi_weighted(state.i_open, e_open, s.kp_open, s.ki_open, s.windup_open,
+                                      state.q)
+    else:
+        i_open, u_open = _pi(state.i_open, e_open, s.kp_open, s.ki_open, s.windup_open,
+                             ~state.closed)
     on_closed = jnp.where(has_open, jnp.maximum(ref_next.opening - det.dt1 - u_open, 0.0), 0.0)
     return i_open, on_closed
 
@@ -559,25 +641,34 @@ def controller_update(
     s = settings
     det = detect_cycle(s, model, state, t, meas)
     idf = identify_cycle(s, model, state, t, meas, det)
-    good, n_cycles, closed = detect_convergence(s, state, meas, idf)
+    if s.smooth:
+        good, n_cycles, closed, q, good_soft = detect_convergence_smooth(s, state, meas, idf)
+    else:
+        good, n_cycles, closed = detect_convergence(s, state, meas, idf)
+        q, good_soft = closed.astype(jnp.float64), state.good_soft
     ref_now, ref_next, n_closed, per = select_references(schedule, state, closed, n_cycles,
                                                          n_total)
     m1, ff1, ff2 = feedforward_laws(s, model, idf.c1, idf.c2)
     ff = feedforwards(model, m1, ff1, ff2, idf.c1, idf.c2, ref_next, det)
     fe, slope = feedforward_slope(s, state, state.cmd_lag, det, ff.d1o_meas, idf.ok)
     i_lift, lag_closed = lift_command(s, state, m1, ff1, ref_now, ref_next, det, ff.d1o_next,
-                                      closed, slope)
+                                      closed, slope, q)
     i_close, delta2 = closing_command(s, state, ref_now, det, ff.d2o_next)
     i_open, on_closed = opening_command(s, state, ref_now, ref_next, det)
     off_closed = _off_command(s, ref_next, on_closed, lag_closed, delta2, on_time_default)
     # the switch: the first closed-loop cycle is the one after the detector fires
+    if s.smooth:  # the commands blended by the switch weight
+        mix = lambda a, b: q * a + (1.0 - q) * b  # noqa: E731
+    else:
+        mix = lambda a, b: jnp.where(closed, a, b)  # noqa: E731
     new = ControllerState(
         c1=idf.c1, c2=idf.c2, closed=closed, good=good, n_cycles=n_cycles, n_closed=n_closed,
+        q=q, good_soft=good_soft,
         per=per, i_lift=i_lift, i_close=i_close, i_open=i_open, fe=fe, dt1=det.dt1,
         dt2=det.dt2, dt1_lift=det.dt1_lift, dt_off=det.dt_off,
-        cmd_lag=jnp.where(closed, lag_closed, s.lag_init),
-        cmd_on1=jnp.where(closed, on_closed, 0.0),
-        cmd_off1=jnp.where(closed, off_closed, on_time_default),
+        cmd_lag=mix(lag_closed, s.lag_init),
+        cmd_on1=mix(on_closed, 0.0),
+        cmd_off1=mix(off_closed, on_time_default),
     )
     record = _record(state, meas, det, idf, ff, ref_now, ref_next, i_lift, slope, delta2)
     return new, record

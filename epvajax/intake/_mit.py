@@ -39,6 +39,7 @@ class WindowResult(eqx.Module):
     c_trace: jnp.ndarray  # C_m after each sample
     sensitivity: jnp.ndarray  # p (or q) = de/dC_m on the window's samples, m/(N s/m)
     t: jnp.ndarray  # the window's sample times, s
+    weight: jnp.ndarray  # each sample's weight in the window: 1 inside, 0 outside (ramp: end)
 
 
 def _rhs(s, c, mass, k_p, force, y0):
@@ -73,6 +74,7 @@ def mit_window(
     f_free,
     n_window: int,
     adapt=True,
+    ramp: bool = False,
 ):
     """Run the MIT rule over one window of a measured lift trace.
 
@@ -89,29 +91,45 @@ def mit_window(
     - `mass`, `k_p`: the model's M, K_p; `f_pulse`, `f_free`: its constant force during and
       after the pulse, N (preload included, Eq. 3.1).
     - `n_window`: static number of samples scanned (the longest window).
+    - `ramp`: static; False (default) a sample is in the window or not; True the window's end
+      is a linear ramp of one sample, weight ``clip((t_end - t_j) / dt + 1/2, 0, 1)`` on the
+      adaptation step and the error, so that the estimate is continuous in ``t_end`` (for
+      gradients through the loop; docs/TUNING.md).
     """
     dt = t[1] - t[0]
     k0 = jnp.floor((t0 - t[0]) / dt).astype(jnp.int32) + 1
     k0 = jnp.clip(k0, 0, t.shape[0] - n_window)
     y_w = jax.lax.dynamic_slice(lift, (k0,), (n_window,))
     t_w = t[0] + (k0 + jnp.arange(n_window)) * dt
-    inside = (t_w <= t_end) & (t_w > t0)
+    if ramp:
+        wgt = jnp.where(t_w > t0, jnp.clip((t_end - t_w) / dt + 0.5, 0.0, 1.0), 0.0)
+        inside = wgt > 0.0
+    else:
+        inside = (t_w <= t_end) & (t_w > t0)
+        wgt = inside.astype(jnp.float64)
     s0 = jnp.stack([jnp.asarray(y0, dtype=jnp.float64), jnp.asarray(v0, dtype=jnp.float64),
                     jnp.float64(0.0), jnp.float64(0.0)])
 
     def step(carry, xs):
         s, c, t_prev = carry
-        tj, yj, inj = xs
+        tj, yj, inj, wj = xs
         split = jnp.clip(t_pulse_end, t_prev, tj)
         s1 = _rk4(s, split - t_prev, c, mass, k_p, f_pulse, y0)
         s2 = _rk4(s1, tj - split, c, mass, k_p, f_free, y0)
         e = yj - s2[0]
-        c_new = jnp.where(inj & adapt, c - gamma * s2[3] * e * dt, c)
+        if ramp:
+            c_new = c - gamma * s2[3] * e * dt * wj * adapt
+        else:
+            c_new = jnp.where(inj & adapt, c - gamma * s2[3] * e * dt, c)
         return (s2, c_new, tj), (s2[0], e, c_new, s2[3])
 
-    (_, c_end, _), (ym, e, c_tr, sens) = jax.lax.scan(step, (s0, c0, t0), (t_w, y_w, inside))
+    (_, c_end, _), (ym, e, c_tr, sens) = jax.lax.scan(step, (s0, c0, t0),
+                                                      (t_w, y_w, inside, wgt))
     n = jnp.sum(inside)
-    rms = jnp.sqrt(jnp.sum(jnp.where(inside, e * e, 0.0)) / jnp.maximum(n, 1))
+    if ramp:
+        rms = jnp.sqrt(jnp.sum(wgt * e * e) / jnp.maximum(jnp.sum(wgt), 1.0))
+    else:
+        rms = jnp.sqrt(jnp.sum(jnp.where(inside, e * e, 0.0)) / jnp.maximum(n, 1))
     nan = jnp.nan
     return WindowResult(
         c=c_end,
@@ -122,4 +140,5 @@ def mit_window(
         c_trace=c_tr,
         sensitivity=jnp.where(inside, sens, nan),
         t=t_w,
+        weight=wgt,
     )

@@ -1,0 +1,219 @@
+"""``tune_intake``: the intake loop's settings tuned by gradients through the closed loop,
+and ``evaluate_intake``: the hard loop judged on evaluation seeds (>= 10000)."""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import EpvaError
+from .._operating import OperatingPoint
+from ..intake import CurrentShape, LevelOnePlant, LevelTwoPlant, Schedule, level_one_settings
+from ..units import BENCH_DT, MM, MS, rpm_to_period_s
+from ._cost import IntakeTuneSettings, _bench_case, cost_terms, intake_cost
+from ._intake import IntakeProblem, from_unconstrained, rollout, to_unconstrained
+from ._optimize import optimize, plot_cost_history
+from ._seeds import evaluation_seeds
+
+
+def _schedule(refs_mm, per, opening_ms=None, closing_ms=None):
+    n = len(refs_mm)
+    nan = jnp.full(n, jnp.nan)
+    return Schedule(
+        lift=jnp.asarray(refs_mm, dtype=jnp.float64) * MM,
+        opening=nan if opening_ms is None else jnp.full(n, opening_ms * MS),
+        closing=nan if closing_ms is None else jnp.full(n, closing_ms * MS),
+        per=jnp.asarray(per), open_lift=jnp.float64(refs_mm[0] * MM))
+
+
+def intake_problem(ts: IntakeTuneSettings, *, plant: str | None = None, params=None,
+                   variation=None, cycles_per_step: int | None = None) -> IntakeProblem:
+    """The :class:`IntakeProblem` of the bench case at ``ts.rpm`` (Sec. 5.3): the bench
+    preset, its calibrated variation (:func:`~epvajax.intake.calibrate_variation`) and the
+    level-one model reduction as the estimator's model, the hand settings
+    :func:`~epvajax.intake.level_one_settings`.
+
+    `plant` (default ``ts.tune_plant``): ``"level_one"`` the level-one plant;
+    ``"level_two"`` the stand-in, the level-two plant of the reduced model (its coil
+    currents end the pulse at the valley, so ``pulse_end_extra`` is 0 there). `params` a
+    level-one :class:`epvajax.Params` in place of the bench preset (the reduction and the
+    calibration stay the preset's); `variation` in place of the calibrated one;
+    `cycles_per_step` in place of ``ts.cycles_per_step``.
+    """
+    plant = ts.tune_plant if plant is None else plant
+    p0, var, vinfo, model, minfo = _bench_case(float(ts.rpm), float(ts.supply_psi),
+                                               float(ts.oil_psi), float(ts.duty))
+    params = p0 if params is None else params
+    var = var if variation is None else variation
+    lag = vinfo["lag"]
+    period_ms = rpm_to_period_s(ts.rpm) / MS
+    drive = OperatingPoint(ts.supply_psi, period_ms, ts.duty, lag / MS,
+                           oil_psi=ts.oil_psi).drive()
+    n_samples = int(round(period_ms * MS / BENCH_DT))
+    if plant == "level_one":
+        pl = LevelOnePlant(params=params, drive=drive, variation=var, n_samples=n_samples,
+                           dt=BENCH_DT)
+        settings = level_one_settings(minfo, lag_init=lag)
+    else:
+        pl = LevelTwoPlant(p2=model, a_p=params.a_p, air_fraction=jnp.float64(
+            minfo["air_fraction"]), variation=var, shape=CurrentShape(), n_samples=n_samples,
+            dt=BENCH_DT)
+        settings = level_one_settings(minfo, lag_init=lag, pulse_end_extra=0.0)
+    per = ts.cycles_per_step if cycles_per_step is None else cycles_per_step
+    n_open = settings.min_open_cycles + 10 if ts.open_cycles is None else ts.open_cycles
+    return IntakeProblem(plant=pl, model=model, settings=settings,
+                         schedule=_schedule(ts.references_mm, per, ts.opening_ms,
+                                            ts.closing_ms),
+                         on_time=jnp.float64(drive.on_time),
+                         n_cycles=n_open + len(ts.references_mm) * per, per=per)
+
+
+def seed_keys(seeds):
+    """The PRNG keys of a batch of seeds (``jax.random.PRNGKey(seed)``, as
+    :func:`~epvajax.intake.intake_run` draws them)."""
+    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+
+
+class TuneResult(NamedTuple):
+    """What :func:`tune_intake` returns: the tuned :class:`~epvajax.intake.IntakeSettings`
+    (hard loop), the tuned values and the hand values (SI), the cost's history (index 0 the
+    hand settings, smoothed cost), the wall time after each evaluation (s), the compile time
+    (s), the hard cost before and after, the gains file's ``tuned_for`` record."""
+
+    settings: object
+    values: dict
+    hand: dict
+    history: np.ndarray
+    wall_s: np.ndarray
+    compile_s: float
+    cost_before: float
+    cost_after: float
+    tuned_for: dict
+
+    def plot(self, ax=None):
+        """The cost against iteration (:func:`~epvajax.tune.plot_cost_history`)."""
+        return plot_cost_history({"gradient (Adam)": self.history}, ax=ax,
+                                 title="intake tuning: smoothed cost")
+
+
+def _value_and_jacfwd(f):
+    """``x -> (f(x), grad f(x))`` by forward mode (one tangent per tuned value)."""
+
+    def vg(th, *args):
+        return f(th, *args), jax.jacfwd(f)(th, *args)
+
+    return vg
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_cost(weights: tuple, smooth: bool, mode: str):
+    """The jitted ``(theta, problem, keys) -> (cost, grad)`` and ``-> cost``, one pair per
+    weights, smoothing and mode: the same function objects for every problem and batch, so
+    that a second problem of the same shapes reuses the compiled program (minutes for the
+    differentiated loop)."""
+    f = lambda th, pr, k: intake_cost(th, pr, k, weights, smooth=smooth)[0]  # noqa: E731
+    vg = eqx.filter_jit(_value_and_jacfwd(f) if mode == "forward" else jax.value_and_grad(f))
+    return vg, eqx.filter_jit(f)
+
+
+def make_cost(problem: IntakeProblem, keys, weights, *, smooth=True, mode="forward"):
+    """The jitted ``theta -> (cost, grad)`` and ``theta -> cost`` of :func:`intake_cost`
+    for one problem and batch; `mode` ``"forward"`` (default: a dozen tuned values, and a
+    forward pass compiles and runs faster than the reverse pass through the loop) or
+    ``"reverse"``. Compiled programs are shared between calls with the same weights,
+    smoothing, mode, tuned names and shapes. **Returns** ``(value_and_grad, value)``."""
+    if mode not in ("forward", "reverse"):
+        raise EpvaError(f"make_cost: mode must be 'forward' or 'reverse', got {mode!r}")
+    vg, v = _jitted_cost(tuple(float(w) for w in weights), bool(smooth), mode)
+    return (lambda th: vg(th, problem, keys)), (lambda th: v(th, problem, keys))
+
+
+def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
+                progress: bool | None = None) -> TuneResult:
+    """Tune the intake loop's settings by clipped Adam on the closed-loop cost.
+
+    **Arguments:** `settings` an :class:`IntakeTuneSettings` (default: 1200 rpm, for the
+    level-one plant, tuned on the level-two stand-in); `problem` an
+    :class:`IntakeProblem` in place of :func:`intake_problem`'s; `progress` the progress
+    line (``None``: :class:`epvajax.Progress`'s rule).
+
+    **Returns:** a :class:`TuneResult`: the best point of the run (smoothed cost), the hard
+    cost before and after on the same tuning seeds.
+    """
+    ts = IntakeTuneSettings() if settings is None else settings
+    problem = intake_problem(ts) if problem is None else problem
+    keys = seed_keys(ts.seed_list)
+    names = ts.free_names
+    theta0 = to_unconstrained(problem.settings, names)
+    vg, _ = make_cost(problem, keys, ts.weights, smooth=True)
+    _, hard = make_cost(problem, keys, ts.weights, smooth=False)
+    t0 = time.perf_counter()
+    res = optimize(vg, theta0, iters=ts.iters, learning_rate=ts.learning_rate, clip=ts.clip,
+                   desc="tune intake", progress=progress)
+    cost_before, cost_after = float(hard(theta0)), float(hard(res.best))
+    if not cost_after <= cost_before:  # the smoothed optimum is worse on the hard loop
+        best = theta0
+    else:
+        best = res.best
+    tuned = from_unconstrained(best, problem.settings, smooth=False)
+    values = {k: float(getattr(tuned, k)) for k in names}
+    hand = {k: float(getattr(problem.settings, k)) for k in names}
+    tuned_for = dict(
+        references_mm=list(ts.references_mm), cycles_per_step=problem.per, runs=ts.runs,
+        cycles=problem.n_cycles, seeds=list(ts.seed_list),
+        weights=dict(steady=ts.weights[0], first_cycle=ts.weights[1], effort=ts.weights[2]),
+        iterations=ts.iters, learning_rate=ts.learning_rate, tune_plant=ts.tune_plant,
+        cost_before=cost_before, cost_after=min(cost_after, cost_before),
+        smoothed_cost_history=[float(c) for c in res.history],
+        wall_s=time.perf_counter() - t0, hand=hand)
+    return TuneResult(settings=tuned, values=values, hand=hand, history=res.history,
+                      wall_s=res.wall_s, compile_s=res.compile_s, cost_before=cost_before,
+                      cost_after=min(cost_after, cost_before), tuned_for=tuned_for)
+
+
+def evaluate_intake(problem: IntakeProblem, settings, seeds) -> dict:
+    """The hard loop at ``settings`` on evaluation ``seeds`` (each >= 10000, else
+    :class:`~epvajax.EpvaError`).
+
+    **Returns:** a dict (mm): ``first_errors`` ``(seeds, changes)`` the first closed-loop
+    cycle's error after each reference change; ``max_abs_steady`` per seed the largest
+    steady error (second half of every step); ``three_sigma_9mm`` 3 sigma of the steady
+    peaks at the 9 mm steps about each run's mean, pooled; ``switched``; the cost's terms.
+    """
+    seeds = evaluation_seeds(seeds)
+    keys = seed_keys(seeds)
+    s = settings if not settings.smooth else from_unconstrained({}, settings, smooth=False)
+    rec = jax.device_get(eqx.filter_jit(lambda p, q, k: rollout(p, q, k, checkpoint=False))(
+        problem, s, keys))
+    per, lifts = problem.per, np.asarray(problem.schedule.lift) / MM
+    n_steps = lifts.size
+    closed = np.asarray(rec["closed"]).astype(bool)
+    err = (np.asarray(rec["reference"]) - np.asarray(rec["peak"])) / MM
+    first, steady, dev9 = [], [], []
+    for r in range(closed.shape[0]):
+        cl = np.where(closed[r])[0]
+        row, ss = [], []
+        for i in range(n_steps):
+            idx = cl[i * per:(i + 1) * per]
+            if i >= 1:
+                row.append(float(err[r, idx[0]]) if idx.size else np.nan)
+            tail = idx[per // 2:]
+            if tail.size:
+                ss.append(np.max(np.abs(err[r, tail])))
+                if abs(lifts[i] - 9.0) < 1e-9:
+                    pk = np.asarray(rec["peak"])[r, tail] / MM
+                    dev9.extend(pk - pk.mean())
+        first.append(row)
+        steady.append(float(np.max(ss)) if ss else np.nan)
+    dev9 = np.asarray(dev9)
+    terms = cost_terms({k: jnp.asarray(v) for k, v in rec.items()}, per, n_steps)
+    return dict(first_errors=np.asarray(first), max_abs_steady=np.asarray(steady),
+                three_sigma_9mm=float(3 * dev9.std(ddof=1)) if dev9.size > 1 else np.nan,
+                switched=closed.any(axis=1), seeds=list(seeds),
+                terms={k: float(v) for k, v in terms._asdict().items()})
