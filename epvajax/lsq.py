@@ -5,6 +5,12 @@ Written as optax-style pure functions over a NamedTuple state (``lm_init``, ``lm
 problems (the bench fit in :mod:`epvajax.fitting`, the exhaust actuator's identification)
 all step it. The caller supplies the residuals and the Jacobian.
 
+``lm_propose`` and ``lm_update`` are jitted (one compiled program each per problem shape):
+called from a Python loop they would otherwise run op by op, each operation compiled on
+its first use and dispatched on every call (about 1.5 s of a default bench fit on 2 CPU
+cores); inside a traced loop (``lax.scan``, ``jit``) they inline as before. Their results
+equal the unjitted functions' to the last bit or within it (comment in ``lm_propose``).
+
 Why not ``optimistix.LevenbergMarquardt`` by default: on the level-one model it damps with
 a multiple of the identity, which is not invariant to the scale of the parameters; on a
 4-parameter, 4-cycle fit of noise-free data it took 39-48 steps where this scaled variant
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 
@@ -38,13 +45,20 @@ class LMState(NamedTuple):
 def lm_init(u, r, jac, lam0=1e-3) -> LMState:
     """The state at the start point ``u`` (P,) with its residuals ``r`` (N,) and Jacobian
     ``jac`` (N, P); ``lam0`` is the initial damping factor (relative to diag(J^T J))."""
-    return LMState(u, r, jac, jnp.asarray(lam0), jnp.asarray(2.0))
+    dtype = jnp.result_type(jnp.asarray(u).dtype, float)  # strong, so no retrace later
+    return LMState(u, r, jac, jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype))
 
 
+@jax.jit
 def lm_propose(state: LMState):
     """The damped Gauss-Newton step and its predicted loss reduction."""
-    a = state.jac.T @ state.jac
-    g = state.jac.T @ state.r
+    # the transpose materialised, as op by op: fused, XLA folds it into the dot and sums
+    # J^T J in another order (the step off in its last bits, and near an optimum a fit's
+    # path with it); so the step equals the unjitted one bit for bit on the default fit's
+    # shape (15500 x 26; on small ones the solve still differs in the last bit)
+    jt = jax.lax.optimization_barrier(state.jac.T)
+    a = jt @ state.jac
+    g = jt @ state.r
     d = jnp.diag(a)
     d = jnp.maximum(d, 1e-12 * jnp.max(d))
     step = jnp.linalg.solve(a + state.lam * jnp.diag(d), -g)
@@ -52,6 +66,7 @@ def lm_propose(state: LMState):
     return step, predicted
 
 
+@jax.jit
 def lm_update(state: LMState, step, predicted, r_new, jac_new) -> tuple[LMState, jnp.ndarray]:
     """Accept or reject the step given the residuals (and Jacobian) at ``u + step``.
 

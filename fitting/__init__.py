@@ -35,6 +35,10 @@ from ._problem import Selection as Selection
 from ._problem import build_groups as build_groups
 from ._problem import group_lift_raw as group_lift_raw
 from ._problem import select_cycles as select_cycles
+from ._profile import CHI2_95 as CHI2_95
+from ._profile import ProfileInterval as ProfileInterval
+from ._profile import profile_intervals as profile_intervals
+from ._profile import profile_problem as profile_problem
 from ._properties import DEFAULT_FREE as DEFAULT_FREE
 from ._properties import ParameterProperties as ParameterProperties
 from ._properties import bounds_bijectors as bounds_bijectors

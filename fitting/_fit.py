@@ -7,6 +7,7 @@ import dataclasses
 import time
 from typing import NamedTuple
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -16,6 +17,7 @@ from epvajax.units import MM
 
 from ._driver import DriveResult, lm_drive, optax_drive, optimistix_drive
 from ._model import _RES_JIT, FitModel, evaluate_full
+from ._probe import check_fit_start
 from ._problem import (
     CYCLE_NUISANCE_KINDS,
     NUISANCE_KINDS,
@@ -25,6 +27,7 @@ from ._problem import (
     label_of,
     select_cycles,
 )
+from ._profile import profile_intervals
 from ._properties import (
     DEFAULT_FREE,
     bounds_bijectors,
@@ -61,6 +64,9 @@ class FitSettings:
     loss: str = "l2"
     robust_scale: float = 0.05e-3  # m, Huber threshold
     covariance: str = "gauss-newton"
+    #: the 95 % intervals: "gauss-newton" (value +- 1.96 se) or "profile" (profile
+    #: likelihood, :func:`profile_intervals`, beside the Gauss-Newton ones; re-fits)
+    intervals: str = "gauss-newton"
     max_iter: int = 50
     xtol: float = 1e-8  # stop when the step is below this relative to |u|
     ftol: float = 1e-10  # ... or the loss fell by less than this fraction in a step
@@ -87,6 +93,8 @@ def _validate(s: FitSettings):
         raise EpvaError(f"unknown loss {s.loss!r}; choose 'l2' or 'huber'")
     if s.covariance not in ("gauss-newton", "cluster"):
         raise EpvaError(f"unknown covariance {s.covariance!r}; choose 'gauss-newton' or 'cluster'")
+    if s.intervals not in ("gauss-newton", "profile"):
+        raise EpvaError(f"unknown intervals {s.intervals!r}; choose 'gauss-newton' or 'profile'")
     for k in s.nuisance:
         if k not in NUISANCE_KINDS:
             raise EpvaError(f"unknown nuisance parameter {k!r}; "
@@ -187,14 +195,21 @@ def _memo_full(model):
     return full_fn
 
 
+#: ``(model, u, names) -> values (len(names),)`` of physical parameters, one compiled program
+#: (op by op, the split of ``u`` took a dispatch per leaf at every recorded iterate)
+PHYS_VALUES = eqx.filter_jit(
+    lambda m, u, names: jnp.stack([jnp.asarray(getattr(m.split(u)[0], n), u.dtype)
+                                   for n in names]))
+
+
 def _recorder(problem: FitProblem, t_start, callback):
     """The history list and ``record(iteration, loss, u, extra)`` appending to it (and
     calling ``callback(iteration, loss, values)``)."""
     history = []
 
     def record(it, loss, u, extra=None):
-        p = problem.model.split(u)[0]
-        vals = {n: float(getattr(p, n)) for n in problem.phys_names}
+        vals = dict(zip(problem.phys_names, np.asarray(
+            PHYS_VALUES(problem.model, u, problem.phys_names)).tolist()))
         history.append(dict(iteration=it, loss=float(loss), values=vals,
                             time_s=time.perf_counter() - t_start, **(extra or {})))
         if callback is not None:
@@ -262,9 +277,12 @@ def fit(
     full_fn = _memo_full(problem.model)
     t_start = time.perf_counter()
     history, record = _recorder(problem, t_start, callback)
+    check_fit_start(problem, full_fn, lambda v: _RES_JIT(problem.model, v))
     result = drive_problem(problem, s, full_fn, record)
     wall = time.perf_counter() - t_start
     out = summarize(problem, result, full_fn, s, history, wall, evaluate_full)
+    if s.intervals == "profile":
+        out.profile = profile_intervals(out)
     try:  # the ranges hold by the bijectors; a relation with a frozen parameter may not
         check_params(out.params, "the fitted model")
     except EpvaError as e:

@@ -11,7 +11,8 @@ from epvajax.units import MM, MS
 def report_figure(result, fig=None, max_cycles_shown: int = 3):
     """The report of a fit: per recording its measured and fitted lift (the first
     ``max_cycles_shown`` cycles) and the residuals, then the convergence history (loss
-    ``0.5 sum r^2``, mm^2, per iteration) and a text summary of the estimates.
+    ``0.5 sum r^2``, mm^2, per iteration) and a text summary of the estimates (with their
+    profile-likelihood intervals where the fit has them, an end at a bound marked ``|``).
 
     **Arguments:** `result` a :class:`FitResult`; `fig` a matplotlib Figure to draw into
     (cleared first; default a new one, 11 x 2.6 (recordings + 1) inches);
@@ -65,9 +66,13 @@ def report_figure(result, fig=None, max_cycles_shown: int = 3):
     axt.axis("off")
     lines = [f"{'converged' if result.converged else 'NOT converged'} ({result.reason}), "
              f"{result.iterations} iterations"]
-    for n, e in result.parameters.items():
+    for n, e, p in result.interval_rows()[: len(result.parameters)]:
         lines.append(f"{n} = {e.value:.5g} +- {e.stderr:.2g}  "
                      f"(95%: {e.ci95[0]:.5g} .. {e.ci95[1]:.5g})")
+        if p is not None:  # the profile-likelihood interval, ends at a bound marked "|"
+            marks = ["|" if b else "" for b in p.at_bound]
+            lines.append(f"{'':{len(n) + 3}s}profile 95%: {marks[0]}{p.interval[0]:.5g} .. "
+                         f"{p.interval[1]:.5g}{marks[1]}")
     lines.append(f"RMSE {result.rmse_mm * 1e3:.2f} um over "
                  f"{result.residual_stats['n_samples']} samples")
     for w in result.warnings[:3]:

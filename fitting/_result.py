@@ -67,6 +67,16 @@ class FitResult:
     _model: Any = None
     _u: Any = None
     _evaluate: Any = None  # (model, u) -> (r, J, residual blocks, solver results)
+    #: ``{name: ProfileInterval}`` of the physical parameters where profile intervals were
+    #: asked for (``FitSettings(intervals="profile")``, :func:`profile_intervals`), else None
+    profile: Any = None
+
+    def interval_rows(self) -> list[tuple[str, ParamEstimate, Any]]:
+        """``(name, estimate, profile interval or None)`` of every physical parameter, then
+        every nuisance (never profiled)."""
+        prof = self.profile or {}
+        return ([(n, e, prof.get(n)) for n, e in self.parameters.items()]
+                + [(n, e, None) for n, e in self.nuisance.items()])
 
     @property
     def rmse_mm(self) -> float:
@@ -87,6 +97,10 @@ class FitResult:
         (:meth:`model_parameters`; JSON numbers round-trip float64 exactly), so that
         :func:`epvajax.bench.load_params_file` restores the fitted model bit for bit;
         ``"settings"`` the :class:`FitSettings` used (free set, bounds, nuisances, ...).
+        Each parameter's ``"ci95"`` is its Gauss-Newton interval; with profile intervals
+        (``"intervals": "profile"``) ``"profile95"`` is beside it, ``"profile_at_bound"``
+        saying per end whether it is a bound the profile did not cross the threshold
+        before (:class:`ProfileInterval`).
         """
         nuis = {}
         for k, v in self.nuisance.items():
@@ -98,8 +112,13 @@ class FitResult:
                 d["value_psi"] = v.value / PSI
                 d["stderr_psi"] = v.stderr / PSI
             nuis[k] = d
+        params = {k: v.as_dict() for k, v in self.parameters.items()}
+        for k, p in (self.profile or {}).items():
+            params[k]["profile95"] = list(p.interval)
+            params[k]["profile_at_bound"] = list(p.at_bound)
         doc = {
-            "parameters": {k: v.as_dict() for k, v in self.parameters.items()},
+            "parameters": params,
+            "intervals": "profile" if self.profile is not None else "gauss-newton",
             "model_parameters": self.model_parameters(),
             "nuisance": nuis,
             "cycle_nuisance": self.cycle_nuisance,

@@ -23,6 +23,14 @@ import numpy as np
 MAX_REJECTIONS = 10
 
 
+def normal_equations(jac, r) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(J^T J (P, P), J^T r (P,), r^T r)`` as host arrays, by NumPy (in XLA the products
+    sum in another order: the stopping rules and the Gauss-Newton trial step would move in
+    their last bits, and a fit's path near its optimum with them)."""
+    jac, r = np.asarray(jac), np.asarray(r)
+    return jac.T @ jac, jac.T @ r, float(r @ r)
+
+
 def gauss_newton_distance(jac, r, n_obs: int) -> tuple[float, np.ndarray]:
     """Distance from the current point to the optimum of the local Gauss-Newton model, in
     standard errors (Mahalanobis), and the standard errors themselves (optimiser units).
@@ -38,12 +46,9 @@ def gauss_newton_distance(jac, r, n_obs: int) -> tuple[float, np.ndarray]:
 
     **Returns:** ``(distance, standard errors (P,))``.
     """
-    jac = np.asarray(jac)
-    r = np.asarray(r)
-    a = jac.T @ jac
-    g = jac.T @ r
+    a, g, rr = normal_equations(jac, r)
     a_pinv = np.linalg.pinv(a)
-    s2 = float(r @ r) / max(n_obs - jac.shape[1], 1)
+    s2 = rr / max(n_obs - a.shape[0], 1)
     d2 = float(g @ a_pinv @ g) / max(s2, 1e-300)
     se = np.sqrt(np.maximum(s2 * np.diag(a_pinv), 1e-300))
     return math.sqrt(max(d2, 0.0)), se
@@ -51,8 +56,8 @@ def gauss_newton_distance(jac, r, n_obs: int) -> tuple[float, np.ndarray]:
 
 def gauss_newton_step(jac, r):
     """The undamped Gauss-Newton step ``-(J^T J)^+ J^T r`` (optimiser units), a jnp array."""
-    jac = np.asarray(jac)
-    return jnp.asarray(-np.linalg.pinv(jac.T @ jac) @ (jac.T @ np.asarray(r)))
+    a, g, _ = normal_equations(jac, r)
+    return jnp.asarray(-np.linalg.pinv(a) @ g)
 
 
 def is_small_step(step, u, xtol: float) -> bool:

@@ -238,5 +238,15 @@ def summarize(problem, drive, full_fn, settings, history, wall, evaluate) -> Fit
         params=model.split(u)[0],
         _model=model,
         _u=u,
-        _evaluate=evaluate,
+        _evaluate=_memo_evaluate(model, full_fn, evaluate),
     )
+
+
+def _memo_evaluate(model, full_fn, evaluate):
+    """``evaluate(m, u)``, through the fit's memo ``full_fn`` for the fit's own model (the
+    report's :meth:`FitResult.predicted` at the fitted point is then no new evaluation)."""
+
+    def ev(m, u):
+        return full_fn(u) if m is model else evaluate(m, u)
+
+    return ev

@@ -27,12 +27,14 @@ from epvajax.cli import (
     _control,
     _control_exhaust,
     _demo,
+    _design,
     _fit,
     _identify,
     _matrix,
     _simulate,
     _sweep,
     _synth,
+    _tune,
     _validate,
     build_parser,
     main,
@@ -119,7 +121,8 @@ def _stop_work(monkeypatch):
     for mod, name in ((_simulate, "run"), (_matrix, "run"), (_synth, "run"), (_fit, "run"),
                       (_demo, "run"), (_control, "run_intake"),
                       (_control_exhaust, "_run_exhaust"), (_identify, "run"),
-                      (_validate, "run"), (_sweep, "load_grid")):
+                      (_validate, "run"), (_sweep, "load_grid"), (_tune, "run_intake"),
+                      (_tune, "run_exhaust"), (_design, "run")):
         monkeypatch.setattr(mod, name, boom)
 
 
@@ -139,6 +142,11 @@ OUTPUTS = [
     (["sweep", "grid.toml"], "--plot", "s.png"),
     (["validate", "rec.csv", "--params", "fit.json"], "--out", "v.csv"),
     (["validate", "rec.csv", "--params", "fit.json"], "--plot", "v.png"),
+    (["tune", "intake"], "--out", "g.json"),
+    (["tune", "intake"], "--plot", "c.png"),
+    (["tune", "exhaust"], "--out", "g.json"),
+    (["tune", "exhaust"], "--plot", "c.png"),
+    (["design", "grid.toml", "--budget", "4"], "--out", "plan.csv"),
 ]
 
 
@@ -280,6 +288,7 @@ def _stand_in_fit(converged: bool, calls: list):
             parameters={"c_f": _Estimate()}, nuisance={}, warnings=[],
             residual_stats=dict(rmse_mm=0.01, sigma_mm=0.01, n_samples=10,
                                 lag1_autocorrelation=0.0),
+            profile=None, interval_rows=lambda: [("c_f", _Estimate(), None)],
             to_json=lambda: dict(doc))
 
     return fit

@@ -87,6 +87,11 @@ def add_parser(sub):
     p.add_argument("--covariance", default="gauss-newton", choices=["gauss-newton", "cluster"],
                    help="standard errors from the Gauss-Newton matrix (default) or "
                    "cluster-robust with cycles as clusters")
+    p.add_argument("--intervals", default="gauss-newton", choices=["gauss-newton", "profile"],
+                   help="95%% intervals: gauss-newton (value +- 1.96 standard errors, default) "
+                   "or profile (profile likelihood beside them: each physical parameter held "
+                   "along a search while the others are re-fitted; several times the fit's "
+                   "time)")
     p.add_argument("--max-iter", type=int, default=50,
                    help="most iterations (default 50); stopping there exits with status 3")
     p.add_argument("--out", default=None, help="write the result JSON here (atomically)")
@@ -322,7 +327,8 @@ def _settings(args, metas):
         free=free, nuisance=nuisance, cycle_nuisance=cycle_nuisance, method=args.method,
         max_cycles=max_cycles, warmup=args.warmup, loss=args.loss,
         robust_scale=args.robust_scale_mm * 1e-3, covariance=args.covariance,
-        max_iter=args.max_iter, lead_periods=lead, **_bounds_kw(args, free),
+        max_iter=args.max_iter, lead_periods=lead,
+        intervals=getattr(args, "intervals", "gauss-newton"), **_bounds_kw(args, free),
     )
 
 
@@ -369,14 +375,35 @@ def run(args):
     return 0
 
 
+def _end(value, at_bound):
+    return f"{value:.6g}" + (" (bound)" if at_bound else "")
+
+
+def interval_table(result) -> list[str]:
+    """The estimates table of the text summary: value, standard error, the Gauss-Newton
+    95 % interval, and with profile intervals the profile one beside it where it differs
+    (each end at a bound marked ``(bound)``)."""
+    prof = result.profile is not None
+    head = f"{'parameter':28s} {'value':>12s} {'std err':>10s}   95% interval"
+    lines = [head + ("   (Gauss-Newton; profile likelihood)" if prof else "")]
+    for n, e, p in result.interval_rows():
+        line = f"{n:28s} {e.value:12.6g} {e.stderr:10.3g}   [{e.ci95[0]:.6g}, {e.ci95[1]:.6g}]"
+        if p is not None:
+            same = all(f"{a:.3g}" == f"{b:.3g}" for a, b in zip(p.interval, e.ci95))
+            line += ("; profile the same" if same and not any(p.at_bound) else
+                     f"; profile [{_end(p.interval[0], p.at_bound[0])}, "
+                     f"{_end(p.interval[1], p.at_bound[1])}]")
+        lines.append(line)
+    return lines
+
+
 def _print_summary(result, files, preset):
     """Print the fit's outcome, estimates with standard errors and intervals, residuals."""
     print(f"fit of {len(files)} recording(s), preset {preset}: "
           f"{'converged' if result.converged else 'NOT converged'} ({result.reason}), "
           f"{result.iterations} iterations, {result.wall_time_s:.1f} s")
-    print(f"{'parameter':28s} {'value':>12s} {'std err':>10s}   95% interval")
-    for n, e in list(result.parameters.items()) + list(result.nuisance.items()):
-        print(f"{n:28s} {e.value:12.6g} {e.stderr:10.3g}   [{e.ci95[0]:.6g}, {e.ci95[1]:.6g}]")
+    for line in interval_table(result):
+        print(line)
     st = result.residual_stats
     print(f"residual RMSE {st['rmse_mm'] * 1e3:.2f} um "
           f"(noise estimate {st['sigma_mm'] * 1e3:.2f} um) over {st['n_samples']} samples; "
@@ -393,7 +420,8 @@ def demo(out_dir: str, quiet: bool = False) -> int:
         nuisance="offset",
         cycle_nuisance="shift,lag",
         method="lm", max_cycles="5", warmup="recording", loss="l2", robust_scale_mm=0.05,
-        covariance="gauss-newton", max_iter=50, json=False, quiet=quiet, lead_periods=None,
+        covariance="gauss-newton", intervals="gauss-newton", max_iter=50, json=False,
+        quiet=quiet, lead_periods=None,
         no_compile_cache=False,
         out=os.path.join(out_dir, "fit_result.json"),
         plot=os.path.join(out_dir, "fit_report.png"),
