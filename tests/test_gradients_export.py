@@ -25,6 +25,9 @@ def _loss_fn(adjoint):
     return loss
 
 
+# ~18 s (the level-one model under the stability-capped reverse pass): slow tier; the
+# adjoint's logic is covered on stand-ins in tests/test_adjoint_standin.py.
+@pytest.mark.slow
 def test_level_one_reverse_mode_matches_central_differences():
     """The level-one wiring of the stored-step adjoint (scaled state, segment commands):
     d loss / d c_f by jax.grad (adjoint="reverse", default tolerance) against central

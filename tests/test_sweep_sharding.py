@@ -65,6 +65,9 @@ SHARDED = _PRELUDE + textwrap.dedent(
 )
 
 
+# ~12 s (the level-one model compiled for several devices): slow tier; the sharding
+# logic itself is covered by the stand-in tests above.
+@pytest.mark.slow
 def test_sharded_sweep_equals_unsharded():
     out = run_json(SHARDED, n_devices=N_DEVICES, what="sharded sweep")
     one, four = out["1"], out["4"]
