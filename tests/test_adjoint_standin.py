@@ -68,12 +68,11 @@ def test_values_are_the_diffrax_solve():
 
 def test_parameter_and_initial_state_gradients_equal_diffrax_checkpointed_adjoint():
     """The discrete adjoint of the recorded steps is the gradient of the computed trace, as
-    diffrax's RecursiveCheckpointAdjoint (which recomputes the steps) gives it: the trace of
-    the stability-capped steps, which a differentiated call takes."""
+    diffrax's RecursiveCheckpointAdjoint (which recomputes the steps) gives it."""
     u0 = jnp.array([1e-3, 0.0])
     g_new = jax.jit(jax.grad(lambda p, u: loss_stored(p, DRIVE, u)[0], argnums=(0, 1)))(
         PARAMS, u0)
-    g_rca = jax.jit(jax.grad(lambda p, u: loss_diffrax(p, DRIVE, u, cap=True), argnums=(0, 1)))(
+    g_rca = jax.jit(jax.grad(lambda p, u: loss_diffrax(p, DRIVE, u), argnums=(0, 1)))(
         PARAMS, u0)
     for a, b in zip(jax.tree.leaves(g_new), jax.tree.leaves(g_rca)):
         assert abs(float(jnp.max(jnp.abs(b)))) > 0.0
@@ -152,7 +151,7 @@ def _stiff_grad(cap):
 def test_stability_cap_keeps_the_adjoint_of_a_stiff_mode_at_rest_right():
     """dz(T)/dc = 1 - exp(-L T). The state's error estimate is zero for z, so the plain
     steps follow x alone, far past Tsit5's limit 3.3 / L, and the discrete adjoint over them
-    explodes; with the stability cap (the default) it is right."""
+    explodes; with the stability cap (``stability_cap=True``) it is right."""
     exact = 1.0 - np.exp(-L_STIFF * T_STIFF)
     g_cap, n_cap = _stiff_grad(True)
     g_plain, n_plain = _stiff_grad(False)

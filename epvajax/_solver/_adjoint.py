@@ -150,7 +150,7 @@ def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, 
 
 @functools.cache
 def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
-                      stability_cap: bool = True):
+                      stability_cap: bool = False):
     """Build ``solve(params, drive, u0, ts, edges, t1, rtol, atol) -> (us, u_end, result,
     num_steps)``, one diffrax solve from 0 to ``t1`` with the ``edges`` as jump times.
 
@@ -166,10 +166,13 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
     ``t1``. Differentiable in reverse mode with respect to ``params``, ``drive``, ``u0``,
     ``edges`` and ``t1``; ``max_steps`` bounds the accepted and rejected steps.
 
-    ``stability_cap`` (default): the forward pass of a differentiated call steps with
-    :class:`StabilityCap`, so the recorded steps, and the discrete adjoint over them, stay
-    inside Tsit5's stability limit; its values are those of that solve. Undifferentiated
-    calls are the plain solve.
+    ``stability_cap`` (off by default): the forward pass of a differentiated call steps
+    with :class:`StabilityCap`, so the recorded steps, and the discrete adjoint over them,
+    stay inside Tsit5's stability limit; its values are those of that solve.
+    Undifferentiated calls are the plain solve. Off by default because on the level-one
+    model it is not uniformly better: it removes the blow-up at loose tolerances, but at
+    the default tolerance it moved some components further from the derivative
+    (docs/MODEL.md "Integration").
     """
 
     def primal(params, drive, u0, ts, edges, t1, rtol, atol):

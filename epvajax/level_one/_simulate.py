@@ -265,10 +265,8 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1.
 
     ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
-    steps (the solver layer's stored-step adjoint; undifferentiated, the values are the
-    plain diffrax solve; differentiated, the solve's steps are also held inside Tsit5's
-    stability limit, ``StabilityCap``); a diffrax adjoint instance is used as given, with
-    the same stability-capped steps (it is asked for to differentiate).
+    steps (the solver layer's stored-step adjoint; the values are the plain diffrax
+    solve); a diffrax adjoint instance is used as given.
     """
     if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
         solve = stored_step_solve(
@@ -282,7 +280,6 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
     sol = diffrax_solve(
         _vector_field_scaled, (params, drive), y0 / _SCALE, t1, ts, jump_ts, rtol, atol,
         max_steps, t0=t0, adjoint=_adjoint(adjoint),
-        stability_cap=isinstance(adjoint, diffrax.AbstractAdjoint),
     )
     ys, yend = sol.ys
     return ys * _SCALE[None, :], yend[-1] * _SCALE, sol.result._value, sol.stats["num_steps"]
