@@ -25,8 +25,9 @@ demo: $(STAMP)
 # Whole suite, slow tests included (what CI runs): one pytest process per group of test
 # files (the longest first), two at a time (tests/run_groups.py says why; each group prints its summary and the
 # target fails if any group fails).
-TEST_GROUPS := "tests/test_f*.py" "tests/test_[a-e]*.py" "tests/test_[g-l]*.py" \
-	"tests/test_t*.py" "tests/test_[m-s]*.py" "tests/test_[u-z]*.py"
+TEST_GROUPS := "tests/test_fit_recovery.py" "tests/test_[a-e]*.py" "tests/test_[g-l]*.py" \
+	"tests/test_t*.py" "tests/test_fit.py tests/test_fit_standin.py tests/test_flow.py" \
+	"tests/test_[m-s]*.py" "tests/test_[u-z]*.py"
 TEST_JOBS ?= 2
 test: $(STAMP)
 	$(BIN)/python tests/run_groups.py --jobs $(TEST_JOBS) $(TEST_GROUPS)

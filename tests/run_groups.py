@@ -6,8 +6,9 @@ did not reproduce on their own). Why a few at a time: most of the suite's time i
 compilation and small kernels run on the calling thread, so two processes on two cores
 take about half the wall time of one after the other.
 
-Usage: ``python tests/run_groups.py [--jobs N] GLOB [GLOB ...]``; each glob is one pytest
-process (``-m "slow or not slow"``), started in the order given (put the longest first).
+Usage: ``python tests/run_groups.py [--jobs N] GROUP [GROUP ...]``; each group (one glob,
+or several separated by spaces) is one pytest process (``-m "slow or not slow"``),
+started in the order given (put the longest first).
 Each group's output is printed whole when it ends; the exit status is non-zero if any
 group failed.
 """
@@ -23,7 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 
 def _run(pattern: str) -> tuple[str, int, str, float]:
-    files = sorted(glob.glob(pattern))
+    files = sorted({f for part in pattern.split() for f in glob.glob(part)})
     if not files:
         return pattern, 1, f"no test files match {pattern}\n", 0.0
     start = time.perf_counter()
