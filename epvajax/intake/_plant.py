@@ -18,6 +18,8 @@ calibration of the mix is in :mod:`._variation` and ``docs/CONTROL.md``.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -144,6 +146,13 @@ class LevelTwoPlant(eqx.Module):
         )
 
 
+def _place(t_rel, t_trace, x):
+    """A trace channel ``x`` on ``t_trace`` resampled at the cycle's times ``t_rel`` (each
+    relative to the cycle's first solenoid edge), non-finite samples held at the first."""
+    x = jnp.where(jnp.isfinite(x), x, x[0])
+    return jnp.interp(t_rel, t_trace, x, left=x[0], right=x[-1])
+
+
 class LevelOnePlant(eqx.Module):
     """The level-one model (``epvajax.simulate_cycle``) as the plant.
 
@@ -180,9 +189,7 @@ class LevelOnePlant(eqx.Module):
         tr, y_end = simulate_cycle(self.params, drive, y, self.n_samples, self.dt)
         shift = cmd.t_on1 + j1
 
-        def place(x):
-            x = jnp.where(jnp.isfinite(x), x, x[0])
-            return jnp.interp(t - shift, tr.t, x, left=x[0], right=x[-1])
+        place = functools.partial(_place, t - shift, tr.t)
 
         lift = jnp.maximum(place(tr.lift), 0.0)
         vel = place(tr.velocity)
@@ -239,9 +246,7 @@ class HeadPlant(eqx.Module):
         shift = cmd.t_on1 + j1
         col = lambda i: tr.states[:, i]  # noqa: E731
 
-        def place(x):
-            x = jnp.where(jnp.isfinite(x), x, x[0])
-            return jnp.interp(t - shift, tr.t, x, left=x[0], right=x[-1])
+        place = functools.partial(_place, t - shift, tr.t)
 
         lift = jnp.maximum(place(tr.lift(0)), 0.0)
         vel = place(col(VELOCITY_INDEX))
