@@ -121,7 +121,7 @@ def _one_error_line(err):
     (["--budget", "4"], GRID.replace("supply_psi", "suply_psi"), "unknown input"),
     (["--budget", "4"], GRID + "k_p = [2e4, 3e4]\n", "parameter axis"),
     (["--budget", "3", "--free", "c_f,cd_in,cd_out,alpha_p"], GRID, "--budget 3"),
-    (["--budget", "4", "--free", "c_f,cd_inn"], GRID, "unknown free parameter 'cd_inn'"),
+    (["--budget", "4", "--free", "c_f,cd_inn"], GRID, "unknown parameter 'cd_inn' in the free"),
     (["--budget", "4", "--sigma-mm", "0"], GRID, "--sigma-mm"),
 ])
 def test_cli_errors_are_one_line_exit_2(tmp_path, capsys, argv, text, needle):

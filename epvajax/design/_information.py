@@ -97,15 +97,14 @@ def _profiled(jac_i: np.ndarray, p: int) -> np.ndarray:
 
 
 def _check_free(free):
+    """The free names, checked as the fit checks them (one line, prefixed ``design:``)."""
     free = tuple(free)
     if not free:
         raise EpvaError("design: the free set is empty")
-    for n in free:
-        if n not in PARAM_NAMES:
-            raise EpvaError(f"design: unknown free parameter {n!r}; valid names: "
-                            f"{', '.join(sorted(PARAM_NAMES))}")
-    if len(set(free)) != len(free):
-        raise EpvaError(f"design: a parameter is named twice in the free set: {', '.join(free)}")
+    try:
+        fitting.default_properties(free)
+    except EpvaError as e:
+        raise EpvaError(f"design: {e}") from None
     return free
 
 
