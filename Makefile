@@ -22,27 +22,28 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/epvajax demo --out out
 
-# Whole suite, slow tests included (what CI runs): one pytest process per group of test
+# Whole suite, slow tests included, the `check` tier left out (what CI runs): one pytest process per group of test
 # files (the longest first), two at a time (tests/run_groups.py says why; each group prints its summary and the
 # target fails if any group fails).
-TEST_GROUPS := "tests/test_fit_recovery.py" "tests/test_[a-e]*.py" "tests/test_[g-l]*.py" \
-	"tests/test_t*.py" "tests/test_fit.py tests/test_fit_standin.py tests/test_flow.py" \
-	"tests/test_[m-s]*.py" "tests/test_[u-z]*.py"
+TEST_GROUPS := "tests/test_[g-l]*.py" "tests/test_[c-e]*.py" "tests/test_[a-b]*.py" \
+	"tests/test_f*.py" "tests/test_[m-s]*.py" "tests/test_[u-z]*.py" "tests/test_t*.py"
 TEST_JOBS ?= 2
 test: $(STAMP)
 	$(BIN)/python tests/run_groups.py --jobs $(TEST_JOBS) $(TEST_GROUPS)
 
-# Default developer loop: everything but the slow marker.
+# Default developer loop: everything but the slow and check markers.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow and not check"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/level_one.py
 
-# Nightly-style checks too long for `make test` (the fit's Jacobian against central
-# differences at rtol 1e-11, the 95 % interval coverage over 30 seeds); each exits non-zero
-# when its assertion fails. Figures in docs/RESULTS.md.
+# Checks too long for `make test`: the tests marked `check` (known-truth fits and end-to-end
+# closed loops on the level-one model, gradient checks of the tuned loops), then the fit's
+# Jacobian against central differences at rtol 1e-11 and the 95 % interval coverage over 30
+# seeds; each exits non-zero when an assertion fails. Figures in docs/RESULTS.md.
 checks: $(STAMP)
+	$(BIN)/python -m pytest -q -m check
 	$(BIN)/python benchmarks/fit_checks.py jacobian coverage
 
 # The documentation and API reference (mkdocs + mkdocstrings) into site/; warnings fail it.

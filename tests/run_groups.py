@@ -7,7 +7,8 @@ compilation and small kernels run on the calling thread, so two processes on two
 take about half the wall time of one after the other.
 
 Usage: ``python tests/run_groups.py [--jobs N] GROUP [GROUP ...]``; each group (one glob,
-or several separated by spaces) is one pytest process (``-m "slow or not slow"``),
+or several separated by spaces) is one pytest process (``-m "not check"``: the slow
+tests included, the ``check`` tier of ``make checks`` left out),
 started in the order given (put the longest first).
 Each group's output is printed whole when it ends; the exit status is non-zero if any
 group failed.
@@ -29,7 +30,7 @@ def _run(pattern: str) -> tuple[str, int, str, float]:
         return pattern, 1, f"no test files match {pattern}\n", 0.0
     start = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-m", "slow or not slow", *files],
+        [sys.executable, "-m", "pytest", "-q", "-m", "not check", *files],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     return pattern, proc.returncode, proc.stdout, time.perf_counter() - start

@@ -147,7 +147,7 @@ def _stiff_grad(cap):
     return jax.grad(z_end, has_aux=True)(jnp.asarray(0.5))
 
 
-@pytest.mark.slow  # two compilations of the stored-step solve and its backward pass
+@pytest.mark.check  # two compilations of the stored-step solve and its backward pass
 def test_stability_cap_keeps_the_adjoint_of_a_stiff_mode_at_rest_right():
     """dz(T)/dc = 1 - exp(-L T). The state's error estimate is zero for z, so the plain
     steps follow x alone, far past Tsit5's limit 3.3 / L, and the discrete adjoint over them

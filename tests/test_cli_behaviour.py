@@ -341,7 +341,7 @@ def test_compile_note_from_the_cache_state(tmp_path):
     assert _fit.FIRST_EVALUATION_WARM_S < _fit.FIRST_EVALUATION_COLD_S
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_fit_stopped_at_max_iter_exits_3_real_fit(tmp_path, capsys):
     """A real fit (one shipped recording, one cycle, two free parameters from the bench
     preset, which is not the data's truth) cannot converge in one iteration."""

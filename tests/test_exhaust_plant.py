@@ -87,7 +87,7 @@ def test_level_one_plant_sample_by_sample_matches_one_solve():
     assert np.max(np.abs(np.asarray(pg) - P_ATM)) < 1.0  # no back pressure
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_level_one_closed_loop_runs_and_reports():
     from epvajax.exhaust import control_exhaust
 

@@ -1,6 +1,8 @@
 """Fitting on synthetic data with known truth: all bench imperfections with the nuisances
 fitted, a joint fit over operating points, and the optax and optimistix methods end to end.
-All ODE-heavy, so all ``slow`` (the interval coverage over 30 noise seeds is in
+All ODE-heavy: the noise-free recovery is ``slow`` (``make test``); the fits with every
+imperfection, the joint fit and the optax/optimistix runs take minutes each and are in the
+``check`` tier (``make checks``, with the interval coverage over 30 noise seeds of
 benchmarks/fit_checks.py)."""
 
 import dataclasses
@@ -44,7 +46,7 @@ def all_imperfections_fit():
     return fitting.fit([rec], START, FitSettings(max_cycles=3))
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_all_imperfections_with_nuisances_fitted(all_imperfections_fit):
     """Residuals at the noise level, the physical parameters within 3 standard errors of
     the truth (the 99.7 % intervals; four 95 % intervals all hold only 81 % of the time),
@@ -59,7 +61,7 @@ def test_all_imperfections_with_nuisances_fitted(all_imperfections_fit):
     assert abs(off.value - 0.040 * MM) < 3 * off.stderr + 1e-7
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_all_imperfections_shifts_follow_the_jitter(all_imperfections_fit):
     """The fitted shifts equal the synthetic solenoid-1 jitter (same generator, same draws)
     within 3 of their own standard errors.
@@ -102,7 +104,7 @@ def test_all_imperfections_noise_free_recovers_the_truth():
     assert np.all(np.abs(shifts - j1) < 0.3e-6), (shifts, j1)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_joint_fit_over_operating_points():
     """The two bench points (24 and 100 ms at 80 psi), one cycle each with 15 um noise,
     fitted jointly: converged, the parameters within 3 standard errors of the truth, each
@@ -135,7 +137,7 @@ def test_joint_fit_over_operating_points():
         assert res.parameters[n].stderr < alone.parameters[n].stderr, n
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_optimistix_and_adam_end_to_end(clean_rec):
     """The selectable optimisers reach the same optimum as LM on noise-free data (one free
     parameter, start 5 % off): optimistix's LM to 0.5 %, optax's Adam to 1 %."""

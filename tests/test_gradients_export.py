@@ -89,7 +89,7 @@ def test_scipy_integration_agrees_with_simulate():
     assert np.max(lift) == pytest.approx(float(np.max(tr.lift)), rel=1e-3)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
     """The stored-step discrete adjoint (adjoint="reverse") is the gradient of the same
     computed trace as diffrax's RecursiveCheckpointAdjoint: equal to rounding, alone and
@@ -120,7 +120,7 @@ def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
     np.testing.assert_allclose(float(m_new), float(m_rca), rtol=1e-9)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_reverse_mode_switching_time_derivative():
     """jax.grad with respect to the lag (a solenoid edge) in reverse mode: the discrete
     sensitivity the batched solver propagates in forward mode, and central differences."""
@@ -146,7 +146,7 @@ def test_reverse_mode_switching_time_derivative():
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-3)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_reverse_mode_over_two_periods_matches_central_differences():
     """Over two periods (jumps at the period boundary as well): the stored-step adjoint
     against central differences."""

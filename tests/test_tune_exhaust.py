@@ -131,7 +131,7 @@ def test_level_two_smoothed_cost_gradient_matches_central_differences():
     assert np.all(np.abs(g - fd) <= 0.05 * np.linalg.norm(g)), (g, fd)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_level_one_smoothed_loop_gradient_matches_central_differences():
     """Two cycles (8 -> 10 mm) of one run on the level-one chamber plant: the forward-mode
     derivative of the summed squared peak errors along the PI, estimator and feedforward
@@ -168,7 +168,7 @@ def test_level_one_smoothed_loop_gradient_matches_central_differences():
     assert np.all(np.abs(g - fd) <= 0.05 * np.linalg.norm(g)), (g, fd)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_smooth_loop_fires_within_a_sample_of_the_real_time_loop_and_settings_reach_it():
     """The smooth loop's firing times stay within about a sample of the real-time loop's
     (same draws), and a feedforward offset put in by :func:`with_settings` raises the lift."""

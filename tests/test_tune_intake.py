@@ -1,6 +1,6 @@
 """Gradient tuning of the intake loop: the seed rule, gains files, the smoothed pieces of the
 loop, the cost's masks, the CLI's error paths (fast); the closed-loop gradient against
-central differences and a real tune (slow)."""
+central differences and a real tune (the ``check`` tier: ``make checks``)."""
 
 import json
 
@@ -166,7 +166,7 @@ def test_control_intake_refuses_foreign_gains_files(tmp_path, capsys):
         assert len(err) == 1 and msg in err[0], err
 
 
-# ----------------------------------------------------------------------------- slow tier
+# ---------------------------------------------------------------------------- check tier
 
 def _level_two_problem(per=3, n_open=9, refs=(9.0, 6.0, 10.0)):
     """A cheap stand-in: the level-two plant of the bench preset at 1200 rpm with a small
@@ -212,7 +212,7 @@ def l2_cost():
     return pr, th, float(c), {k: float(x) for k, x in g.items()}, v
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_closed_loop_gradient_matches_central_differences_level_two(l2_cost):
     pr, th, c, g, v = l2_cost
     assert float(v(th)) == pytest.approx(c, rel=1e-12)
@@ -225,7 +225,7 @@ def test_closed_loop_gradient_matches_central_differences_level_two(l2_cost):
         assert abs(g[k] - fd) <= 0.05 * norm, (k, g[k], fd, norm)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_tiny_tune_writes_gains_that_control_reads(l2_cost, tmp_path, capsys):
     from epvajax.tune import tune_intake
 

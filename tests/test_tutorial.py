@@ -1,9 +1,9 @@
 """The tutorial (docs/tutorial.md, a jupytext Markdown notebook) runs top to bottom.
 
 The fast tests read it as a notebook and check that every code cell is plain Python that
-compiles and that every shipped file it names exists; the slow test executes the code
-cells in order in one namespace (matplotlib's Agg backend, in a temporary folder, as a
-reader's kernel would) and checks what the tutorial tells the reader it shows.
+compiles and that every shipped file it names exists; the ``check`` test (``make checks``)
+executes the code cells in order in one namespace (matplotlib's Agg backend, in a temporary
+folder, as a reader's kernel would) and checks what the tutorial tells the reader it shows.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def test_tutorial_names_shipped_files():
         assert epvajax.shipped_data(name).is_file()
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_tutorial_runs_top_to_bottom(tmp_path, monkeypatch):
     import matplotlib
 

@@ -390,7 +390,7 @@ def test_cli_reads_the_fit_files_noise_settings_and_sources(tmp_path):
 # ------------------------------------------------------------------ end to end (slow)
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_cli_fit_1200_validate_5000_end_to_end(tmp_path, capsys):
     """Fit the shipped 1200 rpm recording cheaply (2 cycles), validate on the held-out
     5000 rpm one through the CLI with --plot, --out and --json: the held-out RMSE is within

@@ -2,8 +2,9 @@
 
 Fast tests check the accessor of the shipped data (``epvajax.shipped_data``) and that the
 package-data configuration of ``pyproject.toml`` ships every file of ``data/``. The slow
-tests build the wheel from a copy of the source tree, install it with the pinned versions
-(``constraints.txt``) into a new venv outside the checkout, and from a folder outside the
+tests (the demo: the ``check`` tier) build the wheel from a copy of the source tree,
+install it with the pinned versions (``constraints.txt``) into a new venv outside the
+checkout, and from a folder outside the
 checkout run ``epvajax --version``, the whole ``epvajax demo`` (the chapter-2 matrix and the
 default fit of the shipped recordings) and a short ``epvajax fit`` on a shipped recording:
 what breaks when the package finds its files next to a source checkout, or when a module
@@ -175,7 +176,7 @@ def test_installed_package_runs_outside_the_checkout(installed):
     assert out[3] == "False"  # matplotlib is imported only to plot
 
 
-@pytest.mark.slow
+@pytest.mark.check
 def test_installed_demo(installed):
     _, bin_, work, env = installed
     out = work / "demo"
