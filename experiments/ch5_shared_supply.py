@@ -13,8 +13,12 @@ slow drift moves the regulator's set point, the solenoid jitter and the sensor n
    loop with the same random numbers at the closed loop's mean lag; 3 sigma of the peak and
    of the lift integral and their reduction (thesis: 29 % and 19 %, L1810).
 
+``--reg-tau-ms``, ``--band-psi``: a slower or softer regulator than the default (2 ms,
+5 psi), the test of the thesis's "recovers slowly" (L1783); the result keys carry them.
+
 Run: .venv/bin/python experiments/ch5_shared_supply.py --steps --volumes-l 0.5 1000
      .venv/bin/python experiments/ch5_shared_supply.py --groups 3 --volumes-l 0.5
+     .venv/bin/python experiments/ch5_shared_supply.py --steps --per-step 10 --reg-tau-ms 100
 Writes experiments/out/ch5_shared_supply.json (keys merged).
 """
 
@@ -26,12 +30,13 @@ import os
 import time
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ej
 from epvajax.intake import calibrate_variation, intake_run, level_one_model, level_one_settings
-from epvajax.level_one import Supply
+from epvajax.level_one import Supply, recovery_time
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
 RPM = 5000.0
@@ -56,11 +61,23 @@ def setup(p, plenum_white=False):
     return var, vinfo, model, minfo, settings
 
 
-def steps(p, volume_l, per_step, seed, ctx, plant="head"):
-    """The reference steps on the head with a plenum of ``volume_l`` litres: each step's
-    first three closed-loop errors (reference minus peak, mm) and the mean port dip."""
+def make_supply(volume_l, reg_tau_ms=None, band_psi=None):
+    """The head's Supply: plenum ``volume_l`` litres, the regulator's time constant (ms) and
+    band (psi) where given, else the defaults."""
+    kw = dict(volume=jnp.float64(volume_l * 1e-3))
+    if reg_tau_ms is not None:
+        kw["reg_tau"] = jnp.float64(reg_tau_ms * 1e-3)
+    if band_psi is not None:
+        kw["band"] = jnp.float64(band_psi * ej.units.PSI)
+    return Supply(**kw)
+
+
+def steps(p, volume_l, per_step, seed, ctx, plant="head", supply=None):
+    """The reference steps on the head with a plenum of ``volume_l`` litres (or ``supply``):
+    each step's first three closed-loop errors (reference minus peak, mm) and the mean
+    port dip."""
     var, vinfo, model, _, settings = ctx
-    sup = Supply(volume=jnp.float64(volume_l * 1e-3))
+    sup = Supply(volume=jnp.float64(volume_l * 1e-3)) if supply is None else supply
     res, rec = intake_run(p, rpm=RPM, lag_ms=vinfo["lag"] * 1e3, plant=plant, variation=var,
                           model=model, settings=settings, seed=seed, supply=sup,
                           references_mm=[9, 6, 10, 7, 9], cycles_per_step=per_step)
@@ -73,14 +90,18 @@ def steps(p, volume_l, per_step, seed, ctx, plant="head"):
                         cycles_to_0p5mm=s["cycles_to_0p5mm"],
                         max_abs_error_after_5_mm=s["max_abs_error_after_5_mm"],
                         supply_dev_psi=float(np.mean(rec["supply_dev"][a:a + per_step])
-                                             / ej.units.PSI)))
-    return dict(volume_l=volume_l, plant=plant, switch_cycle=res["switch_cycle"], steps=out)
+                                             / ej.units.PSI),
+                        supply_dev_first_psi=[round(float(d) / ej.units.PSI, 3)
+                                              for d in rec["supply_dev"][a:a + 3]]))
+    return dict(volume_l=volume_l, plant=plant, switch_cycle=res["switch_cycle"], steps=out,
+                reg_tau_ms=float(sup.reg_tau) * 1e3, band_psi=float(sup.band) / ej.units.PSI,
+                recovery_time_ms=float(jax.jit(recovery_time)(sup, p)) * 1e3)
 
 
-def group(p, volume_l, n_stats, seed, ctx):
+def group(p, volume_l, n_stats, seed, ctx, supply=None):
     """One data group: closed loop at 9 mm, then open loop at its mean lag, same draws."""
     var, vinfo, model, minfo, settings = ctx
-    sup = Supply(volume=jnp.float64(volume_l * 1e-3))
+    sup = Supply(volume=jnp.float64(volume_l * 1e-3)) if supply is None else supply
     common = dict(rpm=RPM, plant="head", variation=var, model=model, seed=seed, supply=sup)
     res, rc = intake_run(p, lag_ms=vinfo["lag"] * 1e3, references_mm=[9.0], settings=settings,
                          cycles_per_step=n_stats, **common)
@@ -123,6 +144,10 @@ def main():
     ap.add_argument("--stats", type=int, default=200)
     ap.add_argument("--volumes-l", type=float, nargs="+", default=[0.5])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reg-tau-ms", type=float, default=None,
+                    help="regulator time constant, ms (default Supply's, 2)")
+    ap.add_argument("--band-psi", type=float, default=None,
+                    help="regulator band, psi (default Supply's, 5)")
     ap.add_argument("--plenum-white", action="store_true",
                     help="keep the variation's white plenum term (default: removed)")
     a = ap.parse_args()
@@ -132,23 +157,29 @@ def main():
     path = os.path.join(OUT, "ch5_shared_supply.json")
     results = json.load(open(path)) if os.path.exists(path) else {}
     tag = "_white" if a.plenum_white else ""
+    tag += "" if a.reg_tau_ms is None else f"_tau{a.reg_tau_ms:g}ms"
+    tag += "" if a.band_psi is None else f"_band{a.band_psi:g}psi"
     for v in a.volumes_l:
         t0 = time.time()
+        sup = make_supply(v, a.reg_tau_ms, a.band_psi)
         if a.steps:
-            r = steps(p, v, a.per_step, a.seed + 1, ctx)
+            r = steps(p, v, a.per_step, a.seed + 1, ctx, supply=sup)
             r["wall_s"] = time.time() - t0
             results[f"steps_{v:g}L{tag}"] = r
             print(json.dumps(r), flush=True)
         if a.groups:
             grp = []
             for k in range(a.groups):
-                grp.append(group(p, v, a.stats, a.seed + 2 + 10 * k, ctx))
+                grp.append(group(p, v, a.stats, a.seed + 2 + 10 * k, ctx, supply=sup))
                 print(json.dumps(grp[-1]), flush=True)
             r = dict(volume_l=v, groups=grp, **summary(grp), wall_s=time.time() - t0,
                      thesis=THESIS)
             results[f"groups_{v:g}L_{a.stats}{tag}"] = r
             print(json.dumps({k: r[k] for k in r if k != "groups"}), flush=True)
-        ej.atomic_write_text(path, json.dumps(results, indent=2))
+        # merge into the file as it is now (another run may have written it meanwhile)
+        merged = json.load(open(path)) if os.path.exists(path) else {}
+        merged.update(results)
+        ej.atomic_write_text(path, json.dumps(merged, indent=2))
 
 
 if __name__ == "__main__":

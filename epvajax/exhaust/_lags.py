@@ -128,9 +128,10 @@ def with_closing(cfg: ExhaustConfig, closing_ms, lifts=TABLE_LIFTS) -> ExhaustCo
     """``cfg`` with closing-timing control by a predetermined delta_2 per lift (L987):
     solenoid 1 is commanded off delta_2(reference) before ``closing_ms`` (ms from the
     solenoid-1 command). The delta_2 table is :func:`realtime_table`'s (computed here
-    unless ``cfg`` has one). Level-two plant, full cycles only."""
-    if cfg.plant != "level_two" or not cfg.full_cycle:
-        raise EpvaError("closing-timing control needs the level-two plant over full cycles")
+    unless ``cfg`` has one). Full cycles only; on the level-one plant solenoid 1 must go
+    off after the controlled window (the window holds it on)."""
+    if not cfg.full_cycle:
+        raise EpvaError("closing-timing control needs full cycles")
     closing = float(closing_ms) * MS
     if not (np.isfinite(closing) and float(cfg.settings.window) < closing < float(cfg.period)):
         raise EpvaError(f"closing_ms must lie between the controlled window "
@@ -140,4 +141,8 @@ def with_closing(cfg: ExhaustConfig, closing_ms, lifts=TABLE_LIFTS) -> ExhaustCo
         table_lift, _, delta2 = realtime_table(cfg, lifts)
         cfg = with_fields(cfg, table_lift=jnp.asarray(table_lift),
                           table_delta2=jnp.asarray(delta2))
+    if cfg.plant == "level_one" and closing - float(np.nanmax(cfg.table_delta2)) \
+            <= float(cfg.settings.window):
+        raise EpvaError(f"closing_ms {closing_ms}: solenoid 1 would go off inside the "
+                        f"controlled window for the longest delta_2 of the table")
     return with_fields(cfg, closing_ref=jnp.asarray(closing))

@@ -301,12 +301,14 @@ def _sample(cfg: ExhaustConfig, cc: _CycleConsts, c, k):
     return (st_new, xh_new, fired, t_fire, g), out
 
 
-def _rest_level_one(cfg: ExhaustConfig, st_w, t_fire, gas):
+def _rest_level_one(cfg: ExhaustConfig, st_w, t_fire, gas, s1_off=None):
     """The level-one plant over the rest of the period: one solve with the command edges
-    as jump times. Returns (final state, rest traces)."""
+    (solenoid 1 off at ``s1_off``, default ``on_time``) as jump times. Returns (final
+    state, rest traces)."""
     params, s, dt = cfg.params, cfg.settings, cfg.settings.dt
+    s1_off = cfg.on_time if s1_off is None else s1_off
     ks = jnp.arange(cfg.n_window, cfg.n_cycle)
-    st_r, ys = l1.rest(cfg.kind, st_w, cfg.n_window * dt, cfg.period, ks * dt, cfg.on_time,
+    st_r, ys = l1.rest(cfg.kind, st_w, cfg.n_window * dt, cfg.period, ks * dt, s1_off,
                        t_fire + cfg.on_time, params, cfg.drive, gas, s,
                        forward=cfg.smooth)  # fmt: skip
     p_r = jax.vmap(lambda t, y: l1.pressure(cfg.kind, t, l1.L1State(
@@ -328,9 +330,10 @@ def _rest_level_two(cfg: ExhaustConfig, st_w, t_fire, gas, release):
     return jax.lax.scan(rest, st_w, jnp.arange(cfg.n_window, cfg.n_cycle))
 
 
-def _cycle_end(cfg: ExhaustConfig, st_w, w, y_act, t_fire, gas, release):
+def _cycle_end(cfg: ExhaustConfig, st_w, w, y_act, t_fire, gas, release, s1_off=None):
     """The peak over the cycle and the state the next cycle starts from: (peak, chamber gas
-    mass, level-one actuator states, solver failed, traces)."""
+    mass, level-one actuator states, solver failed, traces); ``s1_off`` the solenoid-1 off
+    command of the level-one rest solve (default ``on_time``)."""
     level_one = cfg.plant == "level_one"
     traces = dict(window=w)
     peak = jnp.max(w["x"])
@@ -343,7 +346,7 @@ def _cycle_end(cfg: ExhaustConfig, st_w, w, y_act, t_fire, gas, release):
         m_end = st_w.m
         y_end = y_act
     if cfg.full_cycle and level_one:
-        st_r, traces["rest"] = _rest_level_one(cfg, st_w, t_fire, gas)
+        st_r, traces["rest"] = _rest_level_one(cfg, st_w, t_fire, gas, s1_off)
         peak = jnp.maximum(peak, jnp.max(traces["rest"]["x"]))
         m_end = st_r.u[-1] * l1.SCALE[-1]
         y_end = st_r.u[:-1] * l1.SCALE[:-1]
@@ -460,7 +463,8 @@ def _cycle(cfg: ExhaustConfig, carry, inputs):
         lambda c, k: _sample(cfg, cc, c, k), c0, jnp.arange(cfg.n_window)
     )
     t_fire = jnp.where(fired, t_fire, jnp.inf)
-    peak, m_end, y_end, failed, traces = _cycle_end(cfg, st_w, w, y_act, t_fire, gas, release)
+    peak, m_end, y_end, failed, traces = _cycle_end(cfg, st_w, w, y_act, t_fire, gas, release,
+                                                    s1_off)
     ex, ev, px, pv = _window_errors(cfg, w, t_fire)
     measured = jnp.max(w["xhat"]) if cfg.source == "kalman" else peak
     bp = w["p"][min(cfg.n_dt1, cfg.n_window - 1)] - cfg.params.p_atm
