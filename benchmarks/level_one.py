@@ -13,7 +13,9 @@ What it measures, in one run on this machine:
    solver; and, for comparison, ``jax.vmap`` over diffrax) against SciPy point by point
    (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
-   reverse mode (jax.grad) and forward mode (jax.jacfwd), against one forward solve.
+   reverse mode (jax.grad; also over steps chosen with one tangent in the error norm,
+   ``stored_step_solve(..., held_steps="one")``, not a ``simulate`` option) and forward
+   mode (jax.jacfwd), against one forward solve.
 
 Compile times are reported on their own; every timed call is run after a warm-up, best of
 several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]``.
@@ -22,6 +24,7 @@ several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 
@@ -31,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as e
+from epvajax._solver import stored_step_solve
 from epvajax.level_one import RTOL, rest_state, simulate_with_steps
+from epvajax.level_one import _simulate as sim
 
 P = e.default_params()
 OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
@@ -152,13 +157,30 @@ def matrix(reps, best):
               f"ratio {t_sp / t_mat:.1f}x (vmapped diffrax: {t_sp / t_vmap:.1f}x)")
 
 
+def held_lift(p, op=OP):
+    """The lift of ``simulate(p, op)`` through the stored-step adjoint whose forward pass
+    steps with one tangent in the error norm (``held_steps="one"``)."""
+    drive = op.drive()
+    solve = stored_step_solve(sim._vector_field_scaled, sim._segment_field,
+                              sim._segment_commands, e.level_one.step_budget(1),
+                              held_steps="one")
+    n = sim._sample_count(op.period_ms * 1e-3, e.units.BENCH_DT)
+    ts = jnp.minimum(jnp.arange(n, dtype=jnp.float64) * e.units.BENCH_DT, drive.period)
+    us, _, _, _ = solve(p, drive, rest_state(p, drive) / sim._SCALE, ts, sim._edges(drive, 1),
+                        jnp.asarray(drive.period, jnp.float64), jnp.asarray(RTOL),
+                        jnp.asarray(RTOL))
+    return us[:, sim.LIFT_INDEX] * sim._SCALE[sim.LIFT_INDEX]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
     ap.add_argument("--gradients-only", action="store_true",
                     help="only section 4 (value and gradient against one forward solve)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="timed repeats (default 5, --quick 2; section 4 runs 3x as many rounds)")
     args = ap.parse_args()
-    reps = 2 if args.quick else 5
+    reps = args.repeats or (2 if args.quick else 5)
     print(f"# level-one benchmark ({platform.processor() or platform.machine()}, "
           f"jax {jax.__version__}, {jax.device_count()} device(s) {jax.devices()[0].platform})")
 
@@ -174,12 +196,15 @@ def main():
 
     def loss(x, adjoint, control=True):
         p = e.replace_params(P, **dict(zip(NAMES, x)))
+        if adjoint == "held":
+            return jnp.mean((held_lift(p) - ref_lift) ** 2)
         tr = e.simulate(p, OP, adjoint=adjoint, sensitivity_error_control=control)
         return jnp.mean((tr.lift - ref_lift) ** 2)
 
     fwd = jax.jit(lambda x: loss(x, None))
     fwd_b = jax.jit(lambda x: loss(x, "forward"))
     vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
+    vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "held")))
     rca = diffrax.RecursiveCheckpointAdjoint()
     vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
@@ -188,8 +213,10 @@ def main():
     fm = diffrax.ForwardMode()
     jac_fm = jax.jit(lambda x: (loss(x, fm), jax.jacfwd(lambda z: loss(z, fm))(x)))
     print("\n## value and gradient of a trace loss (4 parameters)\n")
+    print(f"load average at the start: {os.getloadavg()[0]:.1f}")
     calls = (("forward solve", fwd), ("forward solve (batched segment solver)", fwd_b),
              ("value+grad, reverse (stored-step discrete adjoint)", vg_rev),
+             ("value+grad, reverse over held steps (one tangent in the error norm)", vg_held),
              ("value+grad, reverse (diffrax RecursiveCheckpointAdjoint)", vg_rca),
              ("value+jacfwd, forward (batched segment solver)", jac_fwd),
              ("value+jacfwd, forward (batched, tangents not error-controlled)", jac_off),
@@ -214,6 +241,7 @@ def main():
     print("|---|---|---|---|---|")
     for name, dt, comp in rows:
         print(f"| {name} | {dt * 1e3:.1f} | {dt / base:.2f} | {dt / base_b:.2f} | {comp:.1f} |")
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,8 @@
 """Derivatives a user can trust at every tolerance: the error-controlled forward
 sensitivities of the batched solver (``solve_segments(..., sensitivity_error_control=)``)
-and the fit's finite-difference probe of its Jacobian.
+and the fit's finite-difference probe of its Jacobian; reverse mode over held steps
+(``stored_step_solve(..., held_steps=)``: the forward pass steps with a tangent in the
+error norm).
 
 Fast: the tangents' error ratio (scaling, worst tangent, non-finite); the probe on a
 stand-in residual with a deliberately wrong Jacobian. Slow: a stiff stand-in whose state
@@ -10,6 +12,8 @@ and reverse against central differences over three bench cycles of the level-one
 (the full sweep of tolerances:
 ``experiments/solver_checks/forward_sensitivity_tolerance.py``, docs/RESULTS.md).
 """
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -96,9 +100,9 @@ P = e.default_params("bench")
 OP = e.OperatingPoint(80.0, 24.0, 0.25, 5.0)
 BUDGET = e.level_one.step_budget(3, 1e-11, 1e-11)
 #: Tolerances checked here, a loose and a tight one: forward mode was wrong at both before
-#: the tangents' error control (the experiment sweeps 1e-5 .. 1e-10). Reverse mode is not
-#: asserted: over plain steps it blows up at 1e-5 and 1e-8 for this direction, and the
-#: stability cap that removes that is not the default (docs/MODEL.md "Integration").
+#: the tangents' error control (the experiment sweeps 1e-5 .. 1e-10). Reverse mode over
+#: plain steps (the default) is not asserted: it blows up at 1e-5 along this direction;
+#: over held steps (not the default, docs/MODEL.md "Integration") it is, below.
 RTOLS = (1e-5, 1e-8)
 
 
@@ -108,16 +112,88 @@ def _loss(x, rtol, adjoint):
     return jnp.sum(tr.lift**2)
 
 
+X0 = jnp.array([1.02, 1.02])
+V = jnp.array(np.random.default_rng(3).normal(size=2))
+
+
+@functools.cache
+def _central_difference(h=2e-3):
+    """The derivative of ``_loss`` at X0 along V by central differences at rtol 1e-11."""
+    return float(_loss(X0 + h * V, 1e-11, "reverse") - _loss(X0 - h * V, 1e-11, "reverse")) / (
+        2 * h)
+
+
 @pytest.mark.slow
 def test_forward_mode_agrees_with_central_differences_over_three_cycles():
-    x0 = jnp.array([1.02, 1.02])
-    v = jnp.array(np.random.default_rng(3).normal(size=2))
-    h = 2e-3
-    fd = float(_loss(x0 + h * v, 1e-11, "reverse") - _loss(x0 - h * v, 1e-11, "reverse")) / (
-        2 * h)
+    x0, v = X0, V
+    fd = _central_difference()
     errs = []
     for rtol in RTOLS:
         jvp = float(jax.jvp(lambda x: _loss(x, rtol, "forward"), (x0,), (v,))[1])
         assert abs(jvp - fd) < 1e-2 * abs(fd), (rtol, jvp, fd)
         errs.append(abs(jvp - fd))
+    assert errs[-1] <= errs[0]
+
+
+def test_held_step_directions_are_relative_and_span_the_leaves():
+    from epvajax._solver._held_steps import tangent_directions
+
+    leaves = [jnp.asarray(80.0), jnp.array([0.5, 0.0])]
+    (one,) = tangent_directions(leaves, "one")
+    w = np.concatenate([np.ravel(np.asarray(v) / np.where(np.asarray(x) == 0, 1.0, x))
+                        for v, x in zip(one, leaves)])
+    assert np.max(np.abs(w)) == 1.0 and np.all(np.abs(w) >= 0.5)  # |v| / |x| <= 1
+    each = tangent_directions(leaves, "each")
+    assert len(each) == 3  # one per scalar, each nonzero in one place only
+    flat = np.array([np.concatenate([np.ravel(np.asarray(v)) for v in d]) for d in each])
+    assert np.count_nonzero(flat) == 3 and np.all(np.count_nonzero(flat, axis=1) == 1)
+    with pytest.raises(ValueError, match="held-step directions"):
+        tangent_directions(leaves, "all")
+
+
+def _stiff_t(t, u, args):
+    return _stiff(u, args[0]["c"], None)
+
+
+@pytest.mark.slow  # one compilation of the held-step solve and its backward pass
+def test_held_steps_keep_the_adjoint_of_a_stiff_mode_at_rest_right():
+    """Reverse mode over steps chosen with a tangent in the error norm
+    (``stored_step_solve(..., held_steps="one")``): dz(T)/dc = 1 - exp(-L T), where the
+    plain steps (the state's error only) explode the discrete adjoint (asserted in
+    tests/test_adjoint_standin.py, on the same stand-in)."""
+    from epvajax._solver import stored_step_solve
+
+    exact = 1.0 - np.exp(-L_STIFF * T_END)
+
+    def grad(kind):
+        solve = stored_step_solve(_stiff_t, lambda u, a, cmd: _stiff_t(0.0, u, a),
+                                  lambda ts, a: ts[..., None], 4000, held_steps=kind)
+
+        def z_end(c):
+            u0 = jnp.stack([1.0, jax.lax.stop_gradient(c)])
+            _, u_end, _, n = solve({"c": c}, {}, u0, jnp.zeros(1), jnp.array([0.5 * T_END]),
+                                   jnp.asarray(T_END), jnp.asarray(1e-6), jnp.asarray(1e-6))
+            return u_end[1], n
+
+        return jax.grad(z_end, has_aux=True)(jnp.asarray(0.5))
+
+    g_held, n_held = grad("one")
+    np.testing.assert_allclose(float(g_held), exact, rtol=1e-5)
+    # the tangent's error keeps h L near Tsit5's limit 3.3: about L T / 3 steps (the
+    # plain steps: about 12)
+    assert 0.2 * L_STIFF * T_END < int(n_held) < L_STIFF * T_END
+
+
+@pytest.mark.check  # 135 s on the shared 2-core machine (load 8): past the slow tier's margin
+def test_reverse_mode_over_held_steps_agrees_with_central_differences_over_three_cycles():
+    """``simulate(..., adjoint="reverse_held")`` along the mixed direction: over steps
+    chosen with a tangent in the error norm it is right at 1e-5 and 1e-8
+    (the experiment sweeps 1e-5 .. 1e-10, docs/RESULTS.md)."""
+    fd = _central_difference()
+    grad = jax.jit(jax.grad(_loss), static_argnums=2)
+    errs = []
+    for rtol in RTOLS:
+        vjp = float(jnp.dot(grad(X0, rtol, "reverse_held"), V))
+        assert abs(vjp - fd) < 1e-2 * abs(fd), (rtol, vjp, fd)
+        errs.append(abs(vjp - fd))
     assert errs[-1] <= errs[0]

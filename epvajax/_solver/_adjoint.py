@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
+from ._held_steps import held_steps_solve
 from ._stiffness import StabilityCap
 from ._tableau import A_PAD, dense_weights
 
@@ -150,7 +151,7 @@ def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, 
 
 @functools.cache
 def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
-                      stability_cap: bool = False):
+                      stability_cap: bool = False, held_steps: str | None = None):
     """Build ``solve(params, drive, u0, ts, edges, t1, rtol, atol) -> (us, u_end, result,
     num_steps)``, one diffrax solve from 0 to ``t1`` with the ``edges`` as jump times.
 
@@ -173,6 +174,14 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
     model it is not uniformly better: it removes the blow-up at loose tolerances, but at
     the default tolerance it moved some components further from the derivative
     (docs/MODEL.md "Integration").
+
+    ``held_steps`` (None by default; ``"one"`` or ``"each"``): the forward pass of a
+    differentiated call integrates the state with tangents along fixed directions in the
+    differentiated parameters and drive leaves in the error norm (``_held_steps``, CVODES
+    ``errconS`` as in forward mode), and the backward pass differentiates the discrete
+    solve over the steps it accepted; its values are those of that solve. Without
+    differentiated parameter or drive leaves it is the plain forward pass; with them it
+    takes the place of ``stability_cap``.
     """
 
     def primal(params, drive, u0, ts, edges, t1, rtol, atol):
@@ -186,14 +195,10 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
         flags = (_flags(params), _flags(drive), u0.perturbed, (edges.perturbed, t1.perturbed))
         params, drive, u0 = _value(params), _value(drive), u0.value
         ts, edges, t1, rtol, atol = ts.value, edges.value, t1.value, rtol.value, atol.value
-        sol = diffrax_solve(
-            field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, steps=True,
-            stability_cap=stability_cap,
-        )
-        us, uend, ustep = sol.ys
-        _, _, tstep = sol.ts
-        out = (us, uend[-1], sol.result._value, sol.stats["num_steps"])
-        naccepted = sol.stats["num_accepted_steps"]
+        steps = _forward_steps(field_t, params, drive, flags, u0, t1, ts, edges, rtol, atol,
+                               max_steps, stability_cap, held_steps)
+        us, uend, ustep, tstep, result, nsteps, naccepted = steps
+        out = (us, uend, result, nsteps)
         return out, (flags, params, drive, u0, ts, edges, t1, tstep, ustep, naccepted)
 
     def bwd(res, cts):
@@ -230,6 +235,30 @@ def stored_step_solve(field_t, field_seg, segment_arg, max_steps: int,
 
     solve.defvjp(fwd, bwd, symbolic_zeros=True)
     return solve
+
+
+def _forward_steps(field_t, params, drive, flags, u0, t1, ts, edges, rtol, atol, max_steps,
+                   stability_cap, held_steps):
+    """The differentiated call's forward pass: ``(us, u_end, ustep, tstep, result,
+    num_steps, num_accepted)``, from diffrax's solve (plain or stability-capped) or, with
+    ``held_steps``, from :func:`held_steps_solve` over the differentiated leaves."""
+    diff_p, merge_p, _ = _split(params, flags[0])
+    diff_d, merge_d, _ = _split(drive, flags[1])
+    if held_steps is not None and (diff_p or diff_d):
+        n_p = len(diff_p)
+
+        def merge(diff):
+            return merge_p(diff[:n_p]), merge_d(diff[n_p:])
+
+        return held_steps_solve(field_t, merge, diff_p + diff_d, u0, t1, ts, edges, rtol,
+                                atol, max_steps, held_steps)
+    sol = diffrax_solve(
+        field_t, (params, drive), u0, t1, ts, edges, rtol, atol, max_steps, steps=True,
+        stability_cap=stability_cap,
+    )
+    us, uend, ustep = sol.ys
+    return (us, uend[-1], ustep, sol.ts[2], sol.result._value, sol.stats["num_steps"],
+            sol.stats["num_accepted_steps"])
 
 
 def _output_cotangents(cts, ts, u0):

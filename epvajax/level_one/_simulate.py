@@ -105,14 +105,20 @@ def _vector_field_scaled(t, u, args):
     return level_one_derivatives(t, u * _SCALE, params, drive) / _SCALE
 
 
+#: The reverse modes of the stored-step adjoint: plain (the steps the state's error chose)
+#: and held (the steps a tangent's error chose as well; docs/MODEL.md "Integration").
+_REVERSE_MODES = ("reverse", "reverse_held")
+
+
 def _adjoint(adjoint):
-    if adjoint is None or adjoint == "reverse":
+    if adjoint is None or adjoint in _REVERSE_MODES:
         return diffrax.RecursiveCheckpointAdjoint()
     if adjoint == "forward":
         return diffrax.ForwardMode()
     if isinstance(adjoint, diffrax.AbstractAdjoint):
         return adjoint
-    raise EpvaError(f"adjoint must be 'reverse', 'forward' or a diffrax adjoint, got {adjoint!r}")
+    raise EpvaError(f"adjoint must be 'reverse', 'reverse_held', 'forward' or a diffrax "
+                    f"adjoint, got {adjoint!r}")
 
 
 def _edges(drive: Drive, cycles: int):
@@ -266,11 +272,16 @@ def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_step
 
     ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
     steps (the solver layer's stored-step adjoint; the values are the plain diffrax
-    solve); a diffrax adjoint instance is used as given.
+    solve); ``"reverse_held"``: the same adjoint over the steps of a forward pass that
+    keeps one tangent's error within the tolerance too (``held_steps="one"``); a diffrax
+    adjoint instance is used as given.
     """
-    if (adjoint is None or adjoint == "reverse") and isinstance(t0, float) and t0 == 0.0:
+    reverse = adjoint is None or (isinstance(adjoint, str) and adjoint in _REVERSE_MODES)
+    if reverse and isinstance(t0, float) and t0 == 0.0:
+        held = "one" if adjoint == "reverse_held" else None
         solve = stored_step_solve(
-            _vector_field_scaled, _segment_field, _segment_commands, int(max_steps)
+            _vector_field_scaled, _segment_field, _segment_commands, int(max_steps),
+            held_steps=held,
         )
         us, uend, result, nsteps = solve(
             params, drive, jnp.asarray(y0) / _SCALE, ts, jump_ts, jnp.asarray(t1, jnp.float64),
@@ -395,7 +406,13 @@ def simulate(
       switching times), a ``diffrax.AbstractAdjoint`` used as given, or ``"forward"`` (the
       batched segment solver, the same Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``;
       it also carries derivatives with respect to the switching times ``drive.lag`` and
-      ``drive.on_time``).
+      ``drive.on_time``). ``"reverse_held"``: reverse mode over the steps of a forward
+      pass that keeps one tangent (along a fixed direction in the differentiated inputs)
+      within the tolerance as well, so that the discrete adjoint is right at every
+      tolerance, where the plain steps can sit past a stiff contact's stability limit and
+      blow it up (docs/MODEL.md "Integration"); about 2.5x the plain reverse pass. Under
+      ``jax.grad`` its values are those of the held-step solve (within the tolerance of
+      the plain one); undifferentiated it is the plain solve.
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
     - `max_steps`: solver step budget (default :func:`step_budget`: ``MAX_STEPS`` per

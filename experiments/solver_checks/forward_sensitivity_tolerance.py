@@ -4,8 +4,8 @@ Over three bench cycles (80 psi, 24 ms period, 25 % duty, 5 ms lag, ``bench`` pr
 ``simulate(..., cycles=3)``), d sum(lift^2) / d c_f by: the batched solver's forward mode
 with the tangents in the step's error norm (``adjoint="forward"``, the default), the same
 without (``sensitivity_error_control=False``: the state's error only), the reverse path
-(``jax.grad``, ``adjoint="reverse"``: the stored-step adjoint, its forward pass's steps
-held inside Tsit5's stability limit), and the central difference of a tight solve
+(``jax.grad``, ``adjoint="reverse"``: the stored-step adjoint over diffrax's plain steps;
+over held steps: ``held_steps_reverse.py``), and the central difference of a tight solve
 (rtol 1e-11, c_f +- 0.5 N s/m). One step budget for every tolerance (one compilation per
 path). See docs/MODEL.md "Integration".
 
@@ -63,7 +63,7 @@ def main(argv=None):
         f"at rtol 1e-11, {fd:.6e}",
         "",
         ("| rtol | " if a.reverse_only else head)
-        + "reverse (stored steps, stability-capped) | rel. error |",
+        + "reverse (stored steps, plain) | rel. error |",
         "|---|---|---|" + ("" if a.reverse_only else "---|---|---|---|"),
     ]
     print("\n".join(lines), flush=True)
