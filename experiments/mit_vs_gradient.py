@@ -24,9 +24,13 @@ to within 0.5 mm, maximum steady error, 3 sigma.
 
 ``--tracking-level-one``: the same on the level-one plant at 1200 rpm (model mismatch), with
 the bench-calibrated variation (docs/CONTROL.md), the estimator's model from the model
-reduction, the gradient fit on a 20-cycle open-loop recording at the 9 mm lag.
+reduction, the gradient fit on a 20-cycle open-loop recording at the 9 mm lag. With ``--gains
+FILE`` (an intake gains file of ``epvajax tune intake``) also the tuned MIT rule: the MIT rule
+with the file's tuned adaptation gains (gamma1/gamma2, open and closed loop), the rest as the
+hand MIT run: tuned adaptation against hand gains against the offline fit, same plant, seed.
 
-Run: .venv/bin/python experiments/mit_vs_gradient.py [--tracking] [--tracking-level-one]
+Run: .venv/bin/python experiments/mit_vs_gradient.py [--tracking] [--tracking-level-one
+[--gains FILE]]
 (a few min each part).
 Writes experiments/out/mit_vs_gradient.json and .png (accuracy), mit_vs_gradient_tracking.json
 and .png (tracking), mit_vs_gradient_tracking_level_one.json.
@@ -63,6 +67,7 @@ from epvajax.intake import (
     level_one_settings,
 )
 from epvajax.level_two import level_two_params
+from epvajax.tune import read_gains
 
 OUT = os.path.join(os.path.dirname(__file__), "out")
 K = 40
@@ -131,9 +136,23 @@ def tracking(n_open=20, per_step=20, noise=15e-6, seed=3):
     return out
 
 
-def tracking_level_one(n_open=20, per_step=20, seed=1):
+#: The MIT rule's adaptation gains a gains file's tuned values put in (``--gains``).
+MIT_GAINS = ("gamma1_open", "gamma2_open", "gamma1_closed", "gamma2_closed")
+
+
+def tuned_mit_gains(path):
+    """The tuned MIT gains (``MIT_GAINS``) of an intake gains file of ``epvajax tune``."""
+    valve, values, meta = read_gains(path)
+    if valve != "intake":
+        raise ej.EpvaError(f"{path}: gains for the {valve} valve, not the intake")
+    return {k: values[k] for k in MIT_GAINS if k in values}, meta
+
+
+def tracking_level_one(n_open=20, per_step=20, seed=1, gains=None):
     """The same comparison on the level-one plant (model mismatch), 1200 rpm, with the
-    bench-calibrated variation; the estimator's model from the model reduction."""
+    bench-calibrated variation; the estimator's model from the model reduction. With
+    `gains` (a gains file of ``epvajax tune intake``) also ``mit_tuned``: the MIT rule with
+    the tuned adaptation gains, everything else as ``mit``."""
     t00 = time.time()
     p = ej.default_params("bench")
     var, vinfo = calibrate_variation(p, 1200.0)
@@ -165,6 +184,10 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
                                        gamma1_open=0.0, gamma2_open=0.0, gamma1_closed=0.0,
                                        gamma2_closed=0.0),
     }
+    if gains is not None:
+        g, meta = tuned_mit_gains(gains)
+        runs["mit_tuned"] = level_one_settings(minfo, lag_init=lag, min_open_cycles=n_open,
+                                               conv_rate=1.0, **g)
     out = dict(plant="level_one", rpm=1200.0, n_open=n_open, per_step=per_step,
                model_reduction=dict(c_f1=minfo["c_f1"], c_f2=minfo["c_f2"]),
                gradient_fit=dict(c_f1=float(g1), c_f2=float(g2)), methods={})
@@ -174,6 +197,8 @@ def tracking_level_one(n_open=20, per_step=20, seed=1):
                               model=model, plant="level_one", lag_ms=lag * 1e3)
         out["methods"][name] = _tracking_summary(res, rec)
         print(name, json.dumps(out["methods"][name]), flush=True)
+    if gains is not None:
+        out.update(gains_file=gains, tuned_mit_gains=g, tuned_for_plant=meta["plant"])
     out["wall_s"] = time.time() - t00
     path = os.path.join(OUT, "mit_vs_gradient_tracking_level_one.json")
     ej.atomic_write_text(path, json.dumps(out, indent=2))
@@ -237,12 +262,15 @@ def main():
     ap.add_argument("--tracking", action="store_true", help="only the tracking comparison")
     ap.add_argument("--tracking-level-one", action="store_true",
                     help="only the tracking comparison on the level-one plant")
+    ap.add_argument("--gains", default=None,
+                    help="an intake gains file (epvajax tune): adds the tuned MIT rule to "
+                         "--tracking-level-one")
     a = ap.parse_args()
     if a.tracking or a.tracking_level_one:
         if a.tracking:
             tracking()
         if a.tracking_level_one:
-            tracking_level_one()
+            tracking_level_one(gains=a.gains)
         return
     t00 = time.time()
     p = ej.replace_params(ej.default_params("bench"), c_f1=80.0, c_f2=85.0)

@@ -22,7 +22,9 @@ def cma_tune(value, theta0: dict, *, wall_s: float, sigma0: float = 0.3, popsize
     cma's own seed.
 
     **Returns:** a dict: ``best`` (theta), ``best_cost``, ``history`` (best cost so far
-    after each evaluation), ``wall_s`` (after each evaluation), ``evaluations``.
+    after each evaluation), ``wall_s`` (after each evaluation), ``evaluations``,
+    ``improvements`` (each new best: ``wall_s``, ``cost``, ``theta`` as floats; the best
+    point at any earlier time, to compare at a shorter budget).
     """
     try:
         import cma
@@ -38,6 +40,7 @@ def cma_tune(value, theta0: dict, *, wall_s: float, sigma0: float = 0.3, popsize
     to_theta = lambda x: {k: jnp.float64(v) for k, v in zip(names, x)}  # noqa: E731
     best, best_cost = dict(theta0), float(value(theta0))
     hist, wall = [best_cost], [0.0]
+    imp = [dict(wall_s=0.0, cost=best_cost, theta={k: float(v) for k, v in theta0.items()})]
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < wall_s and not es.stop():
         xs = es.ask()
@@ -46,10 +49,12 @@ def cma_tune(value, theta0: dict, *, wall_s: float, sigma0: float = 0.3, popsize
             c = float(value(to_theta(x)))
             c = c if np.isfinite(c) else 1e30
             fs.append(c)
+            hist.append(min(c, best_cost))
+            wall.append(time.perf_counter() - t0)
             if c < best_cost:
                 best, best_cost = to_theta(x), c
-            hist.append(best_cost)
-            wall.append(time.perf_counter() - t0)
+                imp.append(dict(wall_s=wall[-1], cost=c,
+                                theta={k: float(v) for k, v in zip(names, x)}))
         es.tell(xs, fs)
     return dict(best=best, best_cost=best_cost, history=np.asarray(hist),
-                wall_s=np.asarray(wall), evaluations=len(hist) - 1)
+                wall_s=np.asarray(wall), evaluations=len(hist) - 1, improvements=imp)

@@ -171,31 +171,70 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
         iterations=ts.iters, learning_rate=ts.learning_rate, tune_plant=ts.tune_plant,
         cost_before=cost_before, cost_after=min(cost_after, cost_before),
         smoothed_cost_history=[float(c) for c in res.history],
-        wall_s=time.perf_counter() - t0, hand=hand)
+        wall_s=time.perf_counter() - t0, iteration_wall_s=[float(w) for w in res.wall_s],
+        compile_s=res.compile_s, hand=hand)
     return TuneResult(settings=tuned, values=values, hand=hand, history=res.history,
                       wall_s=res.wall_s, compile_s=res.compile_s, cost_before=cost_before,
                       cost_after=min(cost_after, cost_before), tuned_for=tuned_for)
 
 
-def evaluate_intake(problem: IntakeProblem, settings, seeds) -> dict:
-    """The hard loop at ``settings`` on evaluation ``seeds`` (each >= 10000, else
-    :class:`~epvajax.EpvaError`).
+@eqx.filter_jit
+def _eval_rollout(problem, settings, keys):
+    """The hard loop's records over ``keys``; one jitted function for every evaluation, so
+    that problems and settings of the same shapes (a scaled plant, other gains passed as
+    arrays) reuse the compiled program."""
+    return rollout(problem, settings, keys, checkpoint=False)
 
-    **Returns:** a dict (mm): ``first_errors`` ``(seeds, changes)`` the first closed-loop
-    cycle's error after each reference change; ``max_abs_steady`` per seed the largest
-    steady error (second half of every step); ``three_sigma_9mm`` 3 sigma of the steady
-    peaks at the 9 mm steps about each run's mean, pooled; ``switched``; the cost's terms.
+
+@eqx.filter_jit
+def _eval_rollout_plants(problems, settings, keys):
+    """:func:`_eval_rollout` vmapped over a stack of problems (leading axis: the plant)."""
+    arrays, static = eqx.partition(problems, eqx.is_array)
+    return jax.vmap(lambda a: rollout(eqx.combine(a, static), settings, keys,
+                                      checkpoint=False))(arrays)
+
+
+def _stack_problems(problems):
+    """Problems of the same shapes stacked on a leading axis (their array leaves)."""
+    arrays = [eqx.filter(p, eqx.is_array) for p in problems]
+    static = eqx.filter(problems[0], eqx.is_array, inverse=True)
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *arrays)
+    return eqx.combine(stacked, static)
+
+
+def evaluate_intake(problem, settings, seeds):
+    """The hard loop at ``settings`` on evaluation ``seeds`` (each >= 10000, else
+    :class:`~epvajax.EpvaError`), the seeds vmapped in one call.
+
+    `problem` an :class:`IntakeProblem`, or a list of problems of the same shapes (e.g. the
+    same case on scaled plants: one compiled program, the plants vmapped in one call).
+
+    **Returns:** a dict (mm; a list of dicts for a list of problems): ``first_errors``
+    ``(seeds, changes)`` the first closed-loop cycle's error after each reference change;
+    ``max_abs_steady`` per seed the largest steady error (second half of every step);
+    ``three_sigma_9mm`` 3 sigma of the steady peaks at the 9 mm steps (the second half of
+    each), deviations about each step's own mean pooled over steps and runs (one degree of
+    freedom per step's mean); ``n_three_sigma`` the peaks it pools; ``switched``; the
+    cost's terms.
     """
     seeds = evaluation_seeds(seeds)
     keys = seed_keys(seeds)
     s = settings if not settings.smooth else from_unconstrained({}, settings, smooth=False)
-    rec = jax.device_get(eqx.filter_jit(lambda p, q, k: rollout(p, q, k, checkpoint=False))(
-        problem, s, keys))
+    if isinstance(problem, IntakeProblem):
+        return _eval_summary(problem, jax.device_get(_eval_rollout(problem, s, keys)), seeds)
+    problems = list(problem)
+    rec = jax.device_get(_eval_rollout_plants(_stack_problems(problems), s, keys))
+    return [_eval_summary(p, {k: v[i] for k, v in rec.items()}, seeds)
+            for i, p in enumerate(problems)]
+
+
+def _eval_summary(problem, rec, seeds) -> dict:
+    """The figures of :func:`evaluate_intake` from one problem's records."""
     per, lifts = problem.per, np.asarray(problem.schedule.lift) / MM
     n_steps = lifts.size
     closed = np.asarray(rec["closed"]).astype(bool)
     err = (np.asarray(rec["reference"]) - np.asarray(rec["peak"])) / MM
-    first, steady, dev9 = [], [], []
+    first, steady, dev9, groups9 = [], [], [], 0
     for r in range(closed.shape[0]):
         cl = np.where(closed[r])[0]
         row, ss = [], []
@@ -209,11 +248,14 @@ def evaluate_intake(problem: IntakeProblem, settings, seeds) -> dict:
                 if abs(lifts[i] - 9.0) < 1e-9:
                     pk = np.asarray(rec["peak"])[r, tail] / MM
                     dev9.extend(pk - pk.mean())
+                    groups9 += 1
         first.append(row)
         steady.append(float(np.max(ss)) if ss else np.nan)
     dev9 = np.asarray(dev9)
     terms = cost_terms({k: jnp.asarray(v) for k, v in rec.items()}, per, n_steps)
     return dict(first_errors=np.asarray(first), max_abs_steady=np.asarray(steady),
-                three_sigma_9mm=float(3 * dev9.std(ddof=1)) if dev9.size > 1 else np.nan,
+                three_sigma_9mm=(float(3 * np.sqrt(np.sum(dev9**2) / (dev9.size - groups9)))
+                                 if dev9.size > groups9 else np.nan),
+                n_three_sigma=int(dev9.size),
                 switched=closed.any(axis=1), seeds=list(seeds),
                 terms={k: float(v) for k, v in terms._asdict().items()})
