@@ -14,8 +14,7 @@ What it measures, in one run on this machine:
    (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
    reverse mode (jax.grad; also over steps chosen with one tangent in the error norm,
-   ``stored_step_solve(..., held_steps="one")``, not a ``simulate`` option) and forward
-   mode (jax.jacfwd), against one forward solve.
+   ``adjoint="reverse_held"``) and forward mode (jax.jacfwd), against one forward solve.
 
 Compile times are reported on their own; every timed call is run after a warm-up, best of
 several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]``.
@@ -34,9 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import epvajax as e
-from epvajax._solver import stored_step_solve
 from epvajax.level_one import RTOL, rest_state, simulate_with_steps
-from epvajax.level_one import _simulate as sim
 
 P = e.default_params()
 OP = e.OperatingPoint(30.0, 100.0, 0.30, 5.0)
@@ -157,21 +154,6 @@ def matrix(reps, best):
               f"ratio {t_sp / t_mat:.1f}x (vmapped diffrax: {t_sp / t_vmap:.1f}x)")
 
 
-def held_lift(p, op=OP):
-    """The lift of ``simulate(p, op)`` through the stored-step adjoint whose forward pass
-    steps with one tangent in the error norm (``held_steps="one"``)."""
-    drive = op.drive()
-    solve = stored_step_solve(sim._vector_field_scaled, sim._segment_field,
-                              sim._segment_commands, e.level_one.step_budget(1),
-                              held_steps="one")
-    n = sim._sample_count(op.period_ms * 1e-3, e.units.BENCH_DT)
-    ts = jnp.minimum(jnp.arange(n, dtype=jnp.float64) * e.units.BENCH_DT, drive.period)
-    us, _, _, _ = solve(p, drive, rest_state(p, drive) / sim._SCALE, ts, sim._edges(drive, 1),
-                        jnp.asarray(drive.period, jnp.float64), jnp.asarray(RTOL),
-                        jnp.asarray(RTOL))
-    return us[:, sim.LIFT_INDEX] * sim._SCALE[sim.LIFT_INDEX]
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
@@ -196,15 +178,13 @@ def main():
 
     def loss(x, adjoint, control=True):
         p = e.replace_params(P, **dict(zip(NAMES, x)))
-        if adjoint == "held":
-            return jnp.mean((held_lift(p) - ref_lift) ** 2)
         tr = e.simulate(p, OP, adjoint=adjoint, sensitivity_error_control=control)
         return jnp.mean((tr.lift - ref_lift) ** 2)
 
     fwd = jax.jit(lambda x: loss(x, None))
     fwd_b = jax.jit(lambda x: loss(x, "forward"))
     vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
-    vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "held")))
+    vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse_held")))
     rca = diffrax.RecursiveCheckpointAdjoint()
     vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
