@@ -184,7 +184,7 @@ def test_held_steps_keep_the_adjoint_of_a_stiff_mode_at_rest_right():
     assert 0.2 * L_STIFF * T_END < int(n_held) < L_STIFF * T_END
 
 
-@pytest.mark.check  # 135 s on the shared 2-core machine (load 8): past the slow tier's margin
+@pytest.mark.check  # 45 s on the idle 2-core machine: past the slow tier's margin
 def test_reverse_mode_over_held_steps_agrees_with_central_differences_over_three_cycles():
     """``simulate(..., adjoint="reverse_held")`` along the mixed direction: over steps
     chosen with a tangent in the error norm it is right at 1e-5 and 1e-8
