@@ -79,6 +79,7 @@ def test_parameter_and_initial_state_gradients_equal_diffrax_checkpointed_adjoin
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=0.0)
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_only_the_differentiated_parameters_get_cotangents():
     """A gradient in one leaf alone equals that leaf of the full gradient."""
     full = jax.grad(lambda p: loss_stored(p, DRIVE, U0)[0])(PARAMS)

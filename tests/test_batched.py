@@ -116,6 +116,7 @@ def test_one_lane_jvp_in_the_component_layout():
         jax.jvp(lambda w: solve(w, y0, True)[1], (w,), (dw,))[1]), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_step_budget_is_reported_not_raised():
     op = e.OperatingPoint(30, 24, 0.3, 5.0)
     tr = e.simulate(P, op, adjoint="forward", max_steps=40)
@@ -124,6 +125,7 @@ def test_step_budget_is_reported_not_raised():
         e.check_trace(tr, "30 psi")
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_per_run_parameters_equal_separate_runs():
     op = e.OperatingPoint(30, 24, 0.3, 5.0)
     drives = e.stack_drives([op, op])
@@ -139,6 +141,7 @@ def test_per_run_parameters_equal_separate_runs():
     assert peaks[0] > peaks[1] + 1e-4  # the damping matters: the runs really differ
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_zero_lag_and_full_period_segments():
     # lag 0 (solenoids together) and lag + on = period: zero-length segments
     ops = [e.OperatingPoint(30, 24, 0.3, 0.0), e.OperatingPoint(40, 24, 0.6, 9.6)]

@@ -34,6 +34,7 @@ def test_simulate_json_and_outputs(capsys, tmp_path):
     assert png.stat().st_size > 10_000
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_simulate_cycles_and_set(capsys):
     rc, out, _ = run(capsys, "simulate", "--supply-psi", "30", "--period-ms", "24",
                      "--duty", "0.3", "--lag-ms", "3", "--cycles", "2", "--json",
@@ -43,6 +44,7 @@ def test_simulate_cycles_and_set(capsys):
     assert d["peak_lift_mm"] == d["per_cycle"][0]["peak_lift_mm"]
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_matrix_json(capsys):
     rc, out, _ = run(capsys, "matrix", "--json")
     rows = json.loads(out)

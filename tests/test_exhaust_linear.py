@@ -138,6 +138,7 @@ def _fs(a):
     return x + 1e-3 * v
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_gradients_match_central_differences():
     """Every case at once: one compile of vmap(grad) and of vmap(f)."""
     args = np.array(list(CASES.values()), dtype=np.float64)  # (cases, 6)

@@ -49,6 +49,7 @@ def _full_states(params, op, ts):
     return drive, ys
 
 
+@pytest.mark.slow  # 8-15 s of compilation: past the fast tier's margin
 def test_chamber_mass_balance():
     """Integrated net mass flow into the chamber equals its change of mass (Eq. 2.21)."""
     ts = jnp.linspace(0.0, 0.025, 12501)  # 2 us steps over the opening and dwell
