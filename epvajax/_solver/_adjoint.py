@@ -115,7 +115,7 @@ def _flags(x):
 
 
 def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, steps=False,
-                  t0=0.0, adjoint=None, stability_cap=False):
+                  t0=0.0, adjoint=None, stability_cap=False, norm=None):
     """One ``diffrax.diffeqsolve`` of ``field_t(t, u, args)``: Tsit5, PI steps (pcoeff 0.4,
     icoeff 0.3) clipped to the jump times ``jump_ts``, from ``t0`` to ``t1`` with first
     step 1e-6, saving at ``ts``, at ``t1`` and (``steps``) at every accepted step.
@@ -123,9 +123,11 @@ def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, 
     ``stability_cap``: also keep h |lambda| within Tsit5's stability limit
     (:class:`StabilityCap`; the steps for derivatives). ``adjoint`` is diffrax's (default
     ``RecursiveCheckpointAdjoint``); failures do not raise (``throw=False``: see
-    ``sol.result``). Returns the ``diffrax.Solution``.
+    ``sol.result``). ``norm``: the controller's error norm (default diffrax's RMS norm).
+    Returns the ``diffrax.Solution``.
     """
-    pid = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3)
+    kw = {} if norm is None else {"norm": norm}
+    pid = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3, **kw)
     if stability_cap:
         pid = StabilityCap(pid, field_t)
     controller = diffrax.ClipStepSizeController(pid, jump_ts=jump_ts)

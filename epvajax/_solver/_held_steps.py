@@ -23,7 +23,6 @@ one per differentiated scalar (``"each"``, CVODES's choice: every sensitivity in
 
 from __future__ import annotations
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,7 +73,7 @@ def _max_norm(scaled):
     return jnp.maximum(_rms(u_err), jnp.max(tangents))
 
 
-def _augmented_field(field_t, merge, n_diff):
+def _augmented_field(field_t, merge):
     """``(t, (u, S), (args, diff, V)) -> (f, S')``: the field and its JVPs along the k
     directions ``V`` (each a list like the differentiated leaves ``diff``); ``merge(diff)``
     rebuilds the field's ``args`` from them."""
@@ -106,19 +105,13 @@ def held_steps_solve(field_t, merge, diff, u0, t1, ts, jump_ts, rtol, atol, max_
     the step end times (max_steps,) and diffrax's counts. Only the recorded steps matter to
     the backward pass; the values are those of this (finer) solve.
     """
+    from ._adjoint import diffrax_solve  # the one Tsit5 + PI set-up (imports this module)
+
     dirs = tangent_directions(diff, kind)
     stacked = [jnp.stack([d[i] for d in dirs]) for i in range(len(diff))]
     s0 = jnp.zeros((len(dirs),) + u0.shape, u0.dtype)
-    pid = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3, norm=_max_norm)
-    controller = diffrax.ClipStepSizeController(pid, jump_ts=jump_ts)
-    subs = [diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True),
-            diffrax.SubSaveAt(steps=True)]
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_augmented_field(field_t, merge, len(diff))),
-        diffrax.Tsit5(), 0.0, t1, dt0=1e-6, y0=(u0, s0), args=(list(diff), stacked),
-        saveat=diffrax.SaveAt(subs=subs), stepsize_controller=controller,
-        max_steps=max_steps, throw=False,
-    )
+    sol = diffrax_solve(_augmented_field(field_t, merge), (list(diff), stacked), (u0, s0), t1,
+                        ts, jump_ts, rtol, atol, max_steps, steps=True, norm=_max_norm)
     (us, _), (uend, _), (ustep, _) = sol.ys
     return (us, uend[-1], ustep, sol.ts[2], sol.result._value, sol.stats["num_steps"],
             sol.stats["num_accepted_steps"])
