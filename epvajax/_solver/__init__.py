@@ -9,8 +9,8 @@ The Tsit5 coefficients are diffrax's own (``_tableau``). The package is private:
 layers use it through these names.
 """
 
-from ._adjoint import diffrax_solve as diffrax_solve
 from ._adjoint import stored_step_solve as stored_step_solve
+from ._diffrax import diffrax_solve as diffrax_solve
 from ._rk import MAX_COMPONENT_TANGENTS as MAX_COMPONENT_TANGENTS
 from ._rk import solve_segments as solve_segments
 from ._stiffness import STABILITY_LIMIT as STABILITY_LIMIT

@@ -30,13 +30,12 @@ from __future__ import annotations
 
 import functools
 
-import diffrax
 import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
+from ._diffrax import diffrax_solve
 from ._held_steps import held_steps_solve
-from ._stiffness import StabilityCap
 from ._tableau import A_PAD, dense_weights
 
 _DENSE_DERIV = jax.vmap(jax.jacfwd(dense_weights))
@@ -112,43 +111,6 @@ def _value(x):
 def _flags(x):
     """Whether each leaf of a pytree of ``custom_vjp`` inputs is differentiated."""
     return jax.tree_util.tree_map(lambda p: p.perturbed, x)
-
-
-def diffrax_solve(field_t, args, u0, t1, ts, jump_ts, rtol, atol, max_steps, *, steps=False,
-                  t0=0.0, adjoint=None, stability_cap=False, norm=None):
-    """One ``diffrax.diffeqsolve`` of ``field_t(t, u, args)``: Tsit5, PI steps (pcoeff 0.4,
-    icoeff 0.3) clipped to the jump times ``jump_ts``, from ``t0`` to ``t1`` with first
-    step 1e-6, saving at ``ts``, at ``t1`` and (``steps``) at every accepted step.
-
-    ``stability_cap``: also keep h |lambda| within Tsit5's stability limit
-    (:class:`StabilityCap`; the steps for derivatives). ``adjoint`` is diffrax's (default
-    ``RecursiveCheckpointAdjoint``); failures do not raise (``throw=False``: see
-    ``sol.result``). ``norm``: the controller's error norm (default diffrax's RMS norm).
-    Returns the ``diffrax.Solution``.
-    """
-    kw = {} if norm is None else {"norm": norm}
-    pid = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3, **kw)
-    if stability_cap:
-        pid = StabilityCap(pid, field_t)
-    controller = diffrax.ClipStepSizeController(pid, jump_ts=jump_ts)
-    subs = [diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)]
-    if steps:
-        subs.append(diffrax.SubSaveAt(steps=True))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field_t),
-        diffrax.Tsit5(),
-        t0,
-        t1,
-        dt0=1e-6,
-        y0=u0,
-        args=args,
-        saveat=diffrax.SaveAt(subs=subs),
-        stepsize_controller=controller,
-        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
-        max_steps=max_steps,
-        throw=False,
-    )
-    return sol
 
 
 @functools.cache
@@ -371,4 +333,4 @@ def _pull_back_step(field_seg, split, steps, g, with_times, carry):
     return m - 1, u_bar + g_direct[m], t_bar, gp, gd, ge
 
 
-__all__ = ["diffrax_solve", "stored_step_solve"]
+__all__ = ["stored_step_solve"]

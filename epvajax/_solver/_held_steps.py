@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._diffrax import diffrax_solve
+
 #: The choices of tangent directions (see the module docstring).
 DIRECTIONS = ("one", "each")
 
@@ -105,8 +107,6 @@ def held_steps_solve(field_t, merge, diff, u0, t1, ts, jump_ts, rtol, atol, max_
     the step end times (max_steps,) and diffrax's counts. Only the recorded steps matter to
     the backward pass; the values are those of this (finer) solve.
     """
-    from ._adjoint import diffrax_solve  # the one Tsit5 + PI set-up (imports this module)
-
     dirs = tangent_directions(diff, kind)
     stacked = [jnp.stack([d[i] for d in dirs]) for i in range(len(diff))]
     s0 = jnp.zeros((len(dirs),) + u0.shape, u0.dtype)
