@@ -184,16 +184,25 @@ def test_held_steps_keep_the_adjoint_of_a_stiff_mode_at_rest_right():
     assert 0.2 * L_STIFF * T_END < int(n_held) < L_STIFF * T_END
 
 
-@pytest.mark.check  # 45 s on the idle 2-core machine: past the slow tier's margin
-def test_reverse_mode_over_held_steps_agrees_with_central_differences_over_three_cycles():
-    """``simulate(..., adjoint="reverse_held")`` along the mixed direction: over steps
-    chosen with a tangent in the error norm it is right at 1e-5 and 1e-8
-    (the experiment sweeps 1e-5 .. 1e-10, docs/RESULTS.md)."""
+#: Every tolerance of the bench check (docs/RESULTS.md "Error-controlled sensitivities").
+RTOLS_ALL = (1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
+
+
+@pytest.mark.check  # two modes at six tolerances: minutes on the idle 2-core machine
+def test_jvp_and_held_vjp_agree_with_central_differences_at_every_tolerance():
+    """Forward mode's JVP and ``adjoint="reverse_held"``'s VJP along the mixed direction,
+    over three bench cycles, at rtol 1e-5 .. 1e-10: each within 1e-2 of the central
+    difference of a tight solve and of each other, and closer from 1e-8 on than at 1e-5."""
     fd = _central_difference()
     grad = jax.jit(jax.grad(_loss), static_argnums=2)
-    errs = []
-    for rtol in RTOLS:
+    err_fwd, err_rev = [], []
+    for rtol in RTOLS_ALL:
+        jvp = float(jax.jvp(lambda x: _loss(x, rtol, "forward"), (X0,), (V,))[1])
         vjp = float(jnp.dot(grad(X0, rtol, "reverse_held"), V))
-        assert abs(vjp - fd) < 1e-2 * abs(fd), (rtol, vjp, fd)
-        errs.append(abs(vjp - fd))
-    assert errs[-1] <= errs[0]
+        assert abs(jvp - fd) < 1e-2 * abs(fd), (rtol, "forward", jvp, fd)
+        assert abs(vjp - fd) < 1e-2 * abs(fd), (rtol, "reverse_held", vjp, fd)
+        assert abs(jvp - vjp) < 1e-2 * abs(fd), (rtol, jvp, vjp)
+        err_fwd.append(abs(jvp - fd))
+        err_rev.append(abs(vjp - fd))
+    assert max(err_fwd[3:]) <= err_fwd[0], err_fwd
+    assert max(err_rev[3:]) <= err_rev[0], err_rev
