@@ -35,6 +35,7 @@ import epvajax as ej
 from epvajax.tune import (
     EVAL_SEED_MIN,
     IntakeTuneSettings,
+    apply_gains,
     cma_tune,
     evaluate_intake,
     from_unconstrained,
@@ -52,7 +53,7 @@ OUT = os.path.join(os.path.dirname(__file__), "out")
 
 
 def gradcheck(ts, step):
-    pr = intake_problem(ts)
+    pr = intake_problem(ts, adjoint="forward")  # the level-one plant's jvp
     keys = seed_keys(ts.seed_list)
     th = to_unconstrained(pr.settings, ts.free_names)
     vg, v = make_cost(pr, keys, ts.weights, smooth=True)
@@ -121,8 +122,12 @@ def evaluate(cases, settings_by_name, n_eval, on_row=None):
     seeds = list(range(EVAL_SEED_MIN, EVAL_SEED_MIN + n_eval))
     out = {}
     for name, s_vals in settings_by_name.items():
-        th = {k: jnp.log(jnp.float64(v)) for k, v in s_vals.items()}
-        s = from_unconstrained(th, cases[0][1].settings, smooth=False)
+        base = cases[0][1].settings
+        apply_gains(base, s_vals, valve="intake", expected_valve="intake")  # the names
+        keys = list(s_vals)  # arrays, not floats: one compiled program for every settings
+        s = from_unconstrained({}, eqx.tree_at(lambda q: tuple(getattr(q, k) for k in keys),
+                                               base, tuple(jnp.float64(s_vals[k]) for k in keys)),
+                               smooth=False)
         t0 = time.time()
         evs = evaluate_intake([p for _, p, _ in cases], s, seeds)
         wall = time.time() - t0
@@ -180,6 +185,7 @@ def _settings_from(a):
         kw.update(rpm=meta["rpm"], runs=tf["runs"], cycles_per_step=tf["cycles_per_step"],
                   iters=tf["iterations"], learning_rate=tf["learning_rate"],
                   seeds=tuple(tf["seeds"]), free=tuple(values), tune_plant=tf["tune_plant"],
+                  open_cycles=tf.get("open_cycles", a.open_cycles),
                   weights=(tf["weights"]["steady"], tf["weights"]["first_cycle"],
                            tf["weights"]["effort"]))
     return IntakeTuneSettings(**kw)

@@ -4,6 +4,7 @@ central differences and a real tune (the ``check`` tier: ``make checks``)."""
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,9 +24,11 @@ from epvajax.intake import (
 )
 from epvajax.tune import (
     EVAL_SEED_MIN,
+    LINEAR_TUNABLE,
     IntakeProblem,
     IntakeTuneSettings,
     apply_gains,
+    calibrate_slope_mean,
     cost_terms,
     evaluate_intake,
     evaluation_seeds,
@@ -91,6 +94,84 @@ def test_log_parametrisation_round_trip():
     assert float(s2.ki_lift) == pytest.approx(0.4) and float(s2.gamma1_open) == pytest.approx(0.6)
 
 
+def test_signed_slope_mean_is_tuned_linearly():
+    s = IntakeSettings(slope_mean=-0.2, ki_lift=0.4)
+    th = to_unconstrained(s, ("slope_mean", "ki_lift"))
+    assert float(th["slope_mean"]) == pytest.approx(-0.2 / LINEAR_TUNABLE["slope_mean"])
+    s2 = from_unconstrained(dict(th, slope_mean=th["slope_mean"] + 0.5), s, smooth=False)
+    assert float(s2.slope_mean) == pytest.approx(-0.2 + 0.5 * LINEAR_TUNABLE["slope_mean"])
+    assert float(s2.ki_lift) == pytest.approx(0.4)
+    with pytest.raises(EpvaError, match="IntakeTuneSettings.free: nope"):
+        IntakeTuneSettings(free=("ki_lift", "nope"))
+    assert IntakeTuneSettings(free=("slope_mean",)).free_names == ("slope_mean",)
+
+
+def _slope_after(s, samples):
+    """The step transfer's slope (s/m) after ``samples`` of (peak lift m, lag error s)."""
+    from types import SimpleNamespace
+
+    from epvajax.intake._loop import feedforward_slope
+
+    state = SimpleNamespace(fe=jnp.zeros(5))
+    for y, e in samples:
+        det = SimpleNamespace(pts=SimpleNamespace(y_peak=jnp.float64(y)))
+        fe, slope = feedforward_slope(s, state, jnp.float64(e), det, jnp.float64(0.0), True)
+        state = SimpleNamespace(fe=fe)
+    return float(slope)
+
+
+def test_step_transfer_shrinks_towards_its_prior_mean():
+    # one lift seen: no data on the slope, the prior mean is the slope (0 by default)
+    base = dict(slope_memory=1e9, slope_prior=1e-3)
+    assert _slope_after(IntakeSettings(**base), [(9e-3, 1e-4)]) == 0.0
+    assert _slope_after(IntakeSettings(**base, slope_mean=0.3), [(9e-3, 1e-4)]) == (
+        pytest.approx(0.3))
+    # two lifts 3 mm apart, data slope 0.1 s/m: the posterior mean of the two, weights
+    # s_yy = 4.5e-6 m^2 and n prior^2 = 2e-6 m^2
+    pts = [(9e-3, 1e-4), (6e-3, 1e-4 - 0.1 * 3e-3)]
+    for mean in (0.0, 0.3, -0.2):
+        want = (0.1 * 4.5e-6 + 2e-6 * mean) / (4.5e-6 + 2e-6)
+        got = _slope_after(IntakeSettings(**base, slope_mean=mean), pts)
+        assert got == pytest.approx(want, rel=1e-9)
+    assert _slope_after(IntakeSettings(slope_memory=0.0, slope_mean=0.3), pts) == 0.0  # off
+
+
+def test_slope_calibration_rounds_reach_the_plants_slope(monkeypatch):
+    """The rounds of calibrate_slope_mean, on a stand-in loop whose final fitted slope is
+    the posterior mean of a data slope of 0.2 s/m and the prior (equal weights)."""
+    from epvajax.tune import _prior
+
+    def fake_records(problem, settings, keys):
+        n = keys.shape[0]
+        closed = np.r_[[False] * 2, [True] * 6]
+        slope = np.where(closed, 0.5 * (float(settings.slope_mean) + 0.2), np.nan)
+        slope[-1] = np.nan  # a last cycle without a finite slope: the one before counts
+        z = np.zeros(8)
+        one = dict(closed=closed, feedforward_slope=slope, reference=z + 9e-3, peak=z + 9e-3,
+                   lag=z, t_on1=z, t_off1=z)
+        return {k: np.tile(v, (n, 1)) for k, v in one.items()}
+
+    monkeypatch.setattr(_prior, "hard_records", fake_records)
+    monkeypatch.setattr(_prior, "hard_cost",  # cost_terms has its own test; eager it is slow
+                        lambda rec, pr, w: float(np.mean((rec["reference"] - rec["peak"])**2)))
+    problem = IntakeProblem(plant=None, model=None, settings=IntakeSettings(slope_memory=60.0),
+                            schedule=Schedule(lift=jnp.asarray([9e-3, 6e-3]), opening=None,
+                                              closing=None, per=jnp.asarray(3), open_lift=None),
+                            on_time=None, n_cycles=8, per=3)
+    keys = jnp.zeros((2, 2), dtype=jnp.uint32)
+    mean, hist = calibrate_slope_mean(problem, keys, rounds=2)
+    assert [h["prior"] for h in hist] == pytest.approx([0.0, 0.1])
+    assert mean == pytest.approx(0.15) and hist[0]["switched"] == 2
+    assert hist[0]["hard_cost"] == pytest.approx(0.0)  # every peak on its reference
+    with pytest.raises(EpvaError, match="step transfer is off"):
+        calibrate_slope_mean(eqx.tree_at(lambda p: p.settings.slope_memory, problem, 0.0),
+                             keys)
+    with pytest.raises(EpvaError, match="rounds"):
+        calibrate_slope_mean(problem, keys, rounds=0)
+    with pytest.raises(EpvaError, match="slope_rounds"):
+        IntakeTuneSettings(slope_rounds=-1)
+
+
 def test_cost_masks_pick_the_first_cycle_after_each_change():
     # one run: 2 open cycles, then per = 3 cycles at each of 9, 6, 10 mm
     per, refs = 3, np.array([9.0, 6.0, 10.0])
@@ -144,6 +225,8 @@ def test_mit_window_ramp_is_continuous_in_the_window_end():
 @pytest.mark.parametrize("argv", [
     ["tune", "intake", "--runs", "0"],
     ["tune", "intake", "--cycles", "1"],
+    ["tune", "intake", "--free", "ki_lift,no_such_gain"],
+    ["tune", "intake", "--slope-rounds", "-1"],
     ["tune", "intake", "--out", "/nonexistent/dir/g.json"],
     ["tune", "intake", "--plot", "/nonexistent/dir/c.png"],
 ])

@@ -47,6 +47,15 @@ def add_parser(sub):
                       description="Tune the intake loop (MIT gains, lift PI, step transfer, "
                       "switch thresholds) on the chapter-5 reference sequence.")
     _common_args(q, "intake")
+    q.add_argument("--free", metavar="A,B", default=None,
+                   help="comma-separated settings to tune (default tune.LIFT_TUNABLE); on "
+                   "the level-one plant each name is one forward-mode tangent")
+    q.add_argument("--open-cycles", type=int, default=None,
+                   help="cycles allowed before the switch (default min_open_cycles + 10)")
+    q.add_argument("--slope-rounds", type=int, default=0,
+                   help="first calibrate the step transfer's prior mean slope (slope_mean) "
+                   "on the tuning plant, this many hard-loop rounds (0: no); with --iters 0 "
+                   "no gradient is taken")
     q.set_defaults(func=run_intake)
     e = vs.add_parser("exhaust", help="the exhaust loop (epvajax.tune.tune_exhaust)",
                       description="Tune the exhaust loop (epvajax.tune.tune_exhaust).")
@@ -98,9 +107,11 @@ def run_intake(args):
     from epvajax.tune import IntakeTuneSettings, tune_intake
 
     _check(args)
+    free = None if args.free is None else tuple(n for n in args.free.split(",") if n)
     ts = IntakeTuneSettings(rpm=args.rpm, plant=args.plant, tune_plant=args.tune_plant,
                             runs=args.runs, cycles_per_step=args.cycles, iters=args.iters,
-                            learning_rate=args.lr)
+                            learning_rate=args.lr, free=free, open_cycles=args.open_cycles,
+                            slope_rounds=args.slope_rounds)
     if args.plant != args.tune_plant:
         print(f"epvajax tune intake: tuning on the {args.tune_plant} plant for the "
               f"{args.plant} plant", file=sys.stderr)

@@ -91,6 +91,9 @@ class IntakeSettings(eqx.Module):
     # by a lift-dependent amount the integrator learned at the old one cannot carry
     slope_memory: float = 0.0  # cycles
     slope_prior: float = 0.5e-3  # m
+    # the prior's mean slope (s/m; 0: shrunk towards no transfer): the slope a tuning on the
+    # plant has learned before any step, e.g. the level-one plant's lift-against-lag mismatch
+    slope_mean: float = 0.0  # s/m
     # closing-timing PI on delta_2 (s per s)
     kp_close: float = 0.0
     ki_close: float = 0.5
@@ -481,8 +484,9 @@ def feedforward_slope(s: IntakeSettings, state: ControllerState, lag, det: _Dete
                       d1o_meas, ok):
     """Step transfer: the feedforward's error at the measured peak, ``lag - delta1o(y_peak)``,
     fitted against the lift (forgotten least squares, memory ``slope_memory`` cycles, the
-    slope shrunk by a prior spread ``slope_prior`` of the lifts; see IntakeSettings).
-    **Returns** ``(fe, slope)``: the forgotten sums and the slope (s/m, 0 when off)."""
+    slope shrunk by a prior spread ``slope_prior`` of the lifts towards the prior mean
+    ``slope_mean``; see IntakeSettings). **Returns** ``(fe, slope)``: the forgotten sums
+    and the slope (s/m, 0 when off)."""
     use_slope = s.slope_memory > 0
     lam = jnp.where(use_slope, 1.0 - 1.0 / jnp.maximum(s.slope_memory, 1.0), 0.0)
     yk, ek = det.pts.y_peak, lag - d1o_meas
@@ -492,7 +496,8 @@ def feedforward_slope(s: IntakeSettings, state: ControllerState, lag, det: _Dete
     y_bar, e_bar = fe[1] / n_w, fe[3] / n_w
     s_yy = fe[2] - n_w * y_bar**2
     s_ye = fe[4] - n_w * y_bar * e_bar
-    slope = jnp.where(use_slope, s_ye / (s_yy + n_w * s.slope_prior**2), 0.0)  # s/m
+    w_p = n_w * s.slope_prior**2  # the prior's weight, shrinking towards slope_mean
+    slope = jnp.where(use_slope, (s_ye + w_p * s.slope_mean) / (s_yy + w_p), 0.0)  # s/m
     return fe, slope
 
 

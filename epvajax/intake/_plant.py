@@ -169,6 +169,9 @@ class LevelOnePlant(eqx.Module):
     variation: Variation
     n_samples: int = eqx.field(static=True)
     dt: float = eqx.field(static=True)
+    #: the solve's derivative mode (``epvajax.simulate_cycle``'s ``adjoint``): None the
+    #: reverse-mode stored-step adjoint; ``"forward"`` diffrax's forward mode (``jax.jvp``)
+    adjoint: object = eqx.field(static=True, default=None)
 
     def init(self, key):
         return (initial_noise_state(key, self.variation), rest_state(self.params, self.drive))
@@ -186,7 +189,8 @@ class LevelOnePlant(eqx.Module):
             on_time=on_time - j1,
             lag=cmd.lag + j2 - j1,
         )
-        tr, y_end = simulate_cycle(self.params, drive, y, self.n_samples, self.dt)
+        tr, y_end = simulate_cycle(self.params, drive, y, self.n_samples, self.dt,
+                                   adjoint=self.adjoint)
         shift = cmd.t_on1 + j1
 
         place = functools.partial(_place, t - shift, tr.t)

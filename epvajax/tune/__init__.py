@@ -30,6 +30,7 @@ from ._gains import apply_gains as apply_gains
 from ._gains import read_gains as read_gains
 from ._gains import write_gains as write_gains
 from ._intake import LIFT_TUNABLE as LIFT_TUNABLE
+from ._intake import LINEAR_TUNABLE as LINEAR_TUNABLE
 from ._intake import TIMING_TUNABLE as TIMING_TUNABLE
 from ._intake import ZERO_START as ZERO_START
 from ._intake import IntakeProblem as IntakeProblem
@@ -40,6 +41,7 @@ from ._optimize import OptimizeResult as OptimizeResult
 from ._optimize import adam_clipped as adam_clipped
 from ._optimize import optimize as optimize
 from ._optimize import plot_cost_history as plot_cost_history
+from ._prior import calibrate_slope_mean as calibrate_slope_mean
 from ._seeds import EVAL_SEED_MIN as EVAL_SEED_MIN
 from ._seeds import evaluation_seeds as evaluation_seeds
 from ._seeds import tuning_seeds as tuning_seeds

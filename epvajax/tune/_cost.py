@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from .._errors import EpvaError
 from ..units import MM, MS
-from ._intake import LIFT_TUNABLE, TIMING_TUNABLE, from_unconstrained, rollout
+from ._intake import LIFT_TUNABLE, LINEAR_TUNABLE, TIMING_TUNABLE, from_unconstrained, rollout
 from ._seeds import tuning_seeds
 
 #: The chapter-5 reference sequence (mm), Sec. 5.3 (L1729-L1737).
@@ -47,6 +47,9 @@ class IntakeTuneSettings:
       (None: :data:`LIFT_TUNABLE`, plus :data:`TIMING_TUNABLE` with timing references).
     - `iters`, `learning_rate`, `clip`: clipped Adam in the log space.
     - `opening_ms`, `closing_ms`: timing references (None: lift only).
+    - `slope_rounds`: rounds of :func:`~epvajax.tune.calibrate_slope_mean` on the tuning
+      plant before Adam (0: none); the step transfer's prior mean ``slope_mean`` then
+      starts at the calibrated value (and is a gains file's setting).
     """
 
     rpm: float = 1200.0
@@ -67,6 +70,7 @@ class IntakeTuneSettings:
     clip: float = 1.0
     opening_ms: float | None = None
     closing_ms: float | None = None
+    slope_rounds: int = 0
 
     def __post_init__(self):
         _check_settings(self)
@@ -107,6 +111,7 @@ def _check_settings(ts: IntakeTuneSettings):
     _positive_int("runs", ts.runs)
     _positive_int("cycles_per_step", ts.cycles_per_step, 2)
     _positive_int("iters", ts.iters, 0)
+    _positive_int("slope_rounds", ts.slope_rounds, 0)
     if ts.open_cycles is not None:
         _positive_int("open_cycles", ts.open_cycles)
     if len(ts.references_mm) < 2 or not all(0.5 <= float(r) <= 20 for r in ts.references_mm):
@@ -118,6 +123,11 @@ def _check_settings(ts: IntakeTuneSettings):
     if ts.seeds is not None and len(ts.seeds) != ts.runs:
         raise EpvaError(f"IntakeTuneSettings.seeds: {len(ts.seeds)} seeds for {ts.runs} runs")
     ts.seed_list  # noqa: B018 - the seed rule
+    known = LIFT_TUNABLE + TIMING_TUNABLE + tuple(LINEAR_TUNABLE)
+    if ts.free is not None and (not ts.free or any(n not in known for n in ts.free)):
+        bad = [n for n in ts.free if n not in known] or ["(none given)"]
+        raise EpvaError(f"IntakeTuneSettings.free: {', '.join(map(str, bad))} not a tunable "
+                        f"setting (one of {', '.join(known)})")
 
 
 class CostTerms(NamedTuple):

@@ -28,6 +28,11 @@ TIMING_TUNABLE = ("kp_open", "ki_open", "kp_close", "ki_close")
 #: Start of a tuned value whose hand value is 0 (a log cannot start at 0): kp gains
 #: (dimensionless loop gain, small against ki = 0.5), the step transfer's memory (cycles).
 ZERO_START = {"kp_lift": 0.01, "kp_open": 0.01, "kp_close": 0.01, "slope_memory": 1.0}
+#: Signed settings, tuned linearly: ``theta = value / scale``. ``slope_mean``, the step
+#: transfer's prior mean slope (s/m, i.e. ms of lag per mm of lift), on a scale of 1 s/m:
+#: the level-one plant's lift-against-lag mismatch is a fraction of the model's own slope
+#: (about 0.5 s/m at 1200 rpm), so Adam's steps of 0.05 move it by a few percent of it.
+LINEAR_TUNABLE = {"slope_mean": 1.0}
 
 
 class IntakeProblem(eqx.Module):
@@ -47,10 +52,13 @@ class IntakeProblem(eqx.Module):
 
 def to_unconstrained(settings: IntakeSettings, names) -> dict:
     """The tunable values of ``settings`` as ``{name: log(value)}`` (a value of 0 starts at
-    ``ZERO_START[name]``)."""
+    ``ZERO_START[name]``; a signed name of :data:`LINEAR_TUNABLE` as ``value / scale``)."""
     out = {}
     for k in names:
         v = float(getattr(settings, k))
+        if k in LINEAR_TUNABLE:
+            out[k] = jnp.float64(v / LINEAR_TUNABLE[k])
+            continue
         if v <= 0:
             v = ZERO_START.get(k, 1e-3)
         out[k] = jnp.log(jnp.float64(v))
@@ -58,10 +66,12 @@ def to_unconstrained(settings: IntakeSettings, names) -> dict:
 
 
 def from_unconstrained(theta: dict, settings: IntakeSettings, *, smooth: bool) -> IntakeSettings:
-    """``settings`` with ``exp(theta[name])`` put in for each tuned name, and the loop's
-    smoothing (``IntakeSettings.smooth``) on or off."""
+    """``settings`` with ``exp(theta[name])`` (``scale * theta[name]`` for a name of
+    :data:`LINEAR_TUNABLE`) put in for each tuned name, and the loop's smoothing
+    (``IntakeSettings.smooth``) on or off."""
     keys = list(theta)
-    vals = tuple(jnp.exp(theta[k]) for k in keys)
+    vals = tuple(theta[k] * LINEAR_TUNABLE[k] if k in LINEAR_TUNABLE else jnp.exp(theta[k])
+                 for k in keys)
     s = eqx.tree_at(lambda q: tuple(getattr(q, k) for k in keys), settings, vals)
     return s if s.smooth == smooth else _with_smooth(s, smooth)
 
@@ -89,7 +99,8 @@ def _run_one(problem: IntakeProblem, settings: IntakeSettings, key, checkpoint: 
         cs, rec = controller_update(settings, problem.model, cs, t, meas, problem.schedule,
                                     problem.on_time, problem.n_cycles)
         keep = ("closed", "reference", "peak", "lag", "t_on1", "t_off1", "opening",
-                "closing", "opening_reference", "closing_reference", "c_f1", "c_f2")
+                "closing", "opening_reference", "closing_reference", "c_f1", "c_f2",
+                "feedforward_slope")
         return (ps, cs), {k_: rec[k_] for k_ in keep}
 
     if checkpoint:
@@ -101,5 +112,5 @@ def _run_one(problem: IntakeProblem, settings: IntakeSettings, key, checkpoint: 
 def rollout(problem: IntakeProblem, settings: IntakeSettings, keys, *, checkpoint=True):
     """The loop over a batch of PRNG ``keys`` (one run each, vmapped). **Returns** the
     per-cycle records ``(runs, cycles)`` (SI): closed, reference, peak, lag, S1 on/off,
-    true opening/closing and their references, the estimates."""
+    true opening/closing and their references, the estimates, the step transfer's slope."""
     return jax.vmap(lambda k: _run_one(problem, settings, k, checkpoint))(keys)

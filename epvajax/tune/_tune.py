@@ -19,6 +19,7 @@ from ..units import BENCH_DT, MM, MS, rpm_to_period_s
 from ._cost import IntakeTuneSettings, _bench_case, cost_terms, intake_cost
 from ._intake import IntakeProblem, from_unconstrained, rollout, to_unconstrained
 from ._optimize import optimize, plot_cost_history
+from ._prior import calibrate_slope_mean, hard_cost, hard_records
 from ._seeds import evaluation_seeds
 
 
@@ -33,7 +34,8 @@ def _schedule(refs_mm, per, opening_ms=None, closing_ms=None):
 
 
 def intake_problem(ts: IntakeTuneSettings, *, plant: str | None = None, params=None,
-                   variation=None, cycles_per_step: int | None = None) -> IntakeProblem:
+                   variation=None, cycles_per_step: int | None = None,
+                   adjoint=None) -> IntakeProblem:
     """The :class:`IntakeProblem` of the bench case at ``ts.rpm`` (Sec. 5.3): the bench
     preset, its calibrated variation (:func:`~epvajax.intake.calibrate_variation`) and the
     level-one model reduction as the estimator's model, the hand settings
@@ -44,7 +46,11 @@ def intake_problem(ts: IntakeTuneSettings, *, plant: str | None = None, params=N
     currents end the pulse at the valley, so ``pulse_end_extra`` is 0 there). `params` a
     level-one :class:`epvajax.Params` in place of the bench preset (the reduction and the
     calibration stay the preset's); `variation` in place of the calibrated one;
-    `cycles_per_step` in place of ``ts.cycles_per_step``.
+    `cycles_per_step` in place of ``ts.cycles_per_step``; `adjoint` the level-one plant's
+    derivative mode (``LevelOnePlant.adjoint``: None the reverse-mode adjoint of the
+    solver layer, several times faster to run; ``"forward"`` diffrax's forward mode, which
+    the forward-mode gradient of :func:`make_cost` needs: :func:`tune_intake` asks for it
+    when it takes a gradient).
     """
     plant = ts.tune_plant if plant is None else plant
     p0, var, vinfo, model, minfo = _bench_case(float(ts.rpm), float(ts.supply_psi),
@@ -58,7 +64,7 @@ def intake_problem(ts: IntakeTuneSettings, *, plant: str | None = None, params=N
     n_samples = int(round(period_ms * MS / BENCH_DT))
     if plant == "level_one":
         pl = LevelOnePlant(params=params, drive=drive, variation=var, n_samples=n_samples,
-                           dt=BENCH_DT)
+                           dt=BENCH_DT, adjoint=adjoint)
         settings = level_one_settings(minfo, lag_init=lag)
     else:
         pl = LevelTwoPlant(p2=model, a_p=params.a_p, air_fraction=jnp.float64(
@@ -143,39 +149,81 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
     :class:`IntakeProblem` in place of :func:`intake_problem`'s; `progress` the progress
     line (``None``: :class:`epvajax.Progress`'s rule).
 
+    With ``settings.slope_rounds`` > 0 the step transfer's prior mean ``slope_mean`` is
+    first calibrated on the tuning plant (:func:`~epvajax.tune.calibrate_slope_mean`, the
+    tuning seeds) and Adam starts there; with ``iters`` 0 no gradient is taken (the hard
+    costs come from the calibration's own runs: one compiled program, the hard loop).
+
     **Returns:** a :class:`TuneResult`: the best point of the run (smoothed cost), the hard
-    cost before and after on the same tuning seeds.
+    cost before and after on the same tuning seeds; the hand settings if the tuned ones
+    are worse on the hard loop.
     """
     ts = IntakeTuneSettings() if settings is None else settings
-    problem = intake_problem(ts) if problem is None else problem
-    keys = seed_keys(ts.seed_list)
-    names = ts.free_names
-    theta0 = to_unconstrained(problem.settings, names)
-    vg, _ = make_cost(problem, keys, ts.weights, smooth=True)
-    _, hard = make_cost(problem, keys, ts.weights, smooth=False)
-    t0 = time.perf_counter()
-    res = optimize(vg, theta0, iters=ts.iters, learning_rate=ts.learning_rate, clip=ts.clip,
-                   desc="tune intake", progress=progress)
-    cost_before, cost_after = float(hard(theta0)), float(hard(res.best))
-    if not cost_after <= cost_before:  # the smoothed optimum is worse on the hard loop
-        best = theta0
+    if problem is None:
+        problem = intake_problem(ts, adjoint="forward" if ts.iters > 0 else None)
+    keys, names, t0 = seed_keys(ts.seed_list), ts.free_names, time.perf_counter()
+    start, calib, cost_before = problem, None, None
+    if ts.slope_rounds:
+        problem = eqx.tree_at(lambda p: p.settings.slope_mean, problem,  # an array: one
+                              jnp.float64(problem.settings.slope_mean))  # program per round
+        mean, calib = calibrate_slope_mean(problem, keys, rounds=ts.slope_rounds,
+                                           weights=ts.weights)
+        cost_before = calib[0]["hard_cost"]  # round 1 runs the hand settings
+        start = eqx.tree_at(lambda p: p.settings.slope_mean, problem, jnp.float64(mean))
+    theta0 = to_unconstrained(start.settings, names)
+    if ts.iters > 0:
+        vg, _ = make_cost(start, keys, ts.weights, smooth=True)
+        res = optimize(vg, theta0, iters=ts.iters, learning_rate=ts.learning_rate,
+                       clip=ts.clip, desc="tune intake", progress=progress)
+        _, hard = make_cost(start, keys, ts.weights, smooth=False)
+        if cost_before is None:
+            cost_before = float(hard(to_unconstrained(problem.settings, names)))
+        best, cost_after = res.best, float(hard(res.best))
+        history, wall, compile_s = res.history, res.wall_s, res.compile_s
     else:
-        best = res.best
-    tuned = from_unconstrained(best, problem.settings, smooth=False)
-    values = {k: float(getattr(tuned, k)) for k in names}
-    hand = {k: float(getattr(problem.settings, k)) for k in names}
-    tuned_for = dict(
+        best, cost_after = theta0, None
+        history, wall, compile_s = np.zeros(0), np.zeros(0), 0.0
+        if calib is not None:
+            cost_after = _hard_cost(from_unconstrained(theta0, start.settings, smooth=False),
+                                    start, keys, ts.weights)
+            calib.append(dict(prior=float(start.settings.slope_mean), hard_cost=cost_after))
+        else:  # nothing to tune: the hand settings' hard cost
+            cost_before = cost_after = _hard_cost(problem.settings, problem, keys, ts.weights)
+    keep = cost_after <= cost_before and (ts.iters > 0 or calib is not None)  # else hand
+    tuned = from_unconstrained(best if keep else to_unconstrained(problem.settings, names),
+                               (start if keep else problem).settings, smooth=False)
+    out_names = names + (("slope_mean",) if calib is not None and "slope_mean" not in names
+                         else ())
+    values = {k: float(getattr(tuned, k)) for k in out_names}
+    hand = {k: float(getattr(problem.settings, k)) for k in out_names}
+    if not keep:
+        values = dict(hand)
+    tuned_for = _tuned_for(ts, problem, names, hand, calib, history, wall, compile_s,
+                           (cost_before, min(cost_after, cost_before), keep), t0)
+    return TuneResult(settings=tuned if keep else problem.settings, values=values, hand=hand,
+                      history=history, wall_s=wall, compile_s=compile_s,
+                      cost_before=cost_before, cost_after=min(cost_after, cost_before),
+                      tuned_for=tuned_for)
+
+
+def _tuned_for(ts, problem, names, hand, calib, history, wall, compile_s, costs, t0) -> dict:
+    """The gains file's ``tuned_for`` record of :func:`tune_intake`."""
+    return dict(
         references_mm=list(ts.references_mm), cycles_per_step=problem.per, runs=ts.runs,
         cycles=problem.n_cycles, seeds=list(ts.seed_list),
         weights=dict(steady=ts.weights[0], first_cycle=ts.weights[1], effort=ts.weights[2]),
         iterations=ts.iters, learning_rate=ts.learning_rate, tune_plant=ts.tune_plant,
-        cost_before=cost_before, cost_after=min(cost_after, cost_before),
-        smoothed_cost_history=[float(c) for c in res.history],
-        wall_s=time.perf_counter() - t0, iteration_wall_s=[float(w) for w in res.wall_s],
-        compile_s=res.compile_s, hand=hand)
-    return TuneResult(settings=tuned, values=values, hand=hand, history=res.history,
-                      wall_s=res.wall_s, compile_s=res.compile_s, cost_before=cost_before,
-                      cost_after=min(cost_after, cost_before), tuned_for=tuned_for)
+        open_cycles=problem.n_cycles - len(ts.references_mm) * problem.per, free=list(names),
+        slope_rounds=ts.slope_rounds, slope_calibration=calib, cost_before=costs[0],
+        cost_after=costs[1], kept_tuned=costs[2],
+        smoothed_cost_history=[float(c) for c in history],
+        wall_s=time.perf_counter() - t0, iteration_wall_s=[float(w) for w in wall],
+        compile_s=compile_s, hand=hand)
+
+
+def _hard_cost(settings, problem, keys, weights) -> float:
+    """The hard loop's cost at ``settings`` (the calibration's compiled rollout)."""
+    return hard_cost(jax.device_get(hard_records(problem, settings, keys)), problem, weights)
 
 
 @eqx.filter_jit

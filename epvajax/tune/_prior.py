@@ -1,0 +1,90 @@
+"""The step transfer's prior mean slope calibrated on the tuning plant (thesis Sec. 5.3).
+
+The intake loop's step transfer (``IntakeSettings.slope_memory`` / ``slope_prior`` /
+``slope_mean``) fits the feedforward's lag
+error, ``lag - delta1o(y_peak)``, against the measured lift and moves the lift integrator
+by the slope times each reference step. Before the loop has seen two lifts (the first
+step of the sequence, 9 -> 6 mm, L1729-L1737) the slope is the prior mean alone, so a
+plant whose lift against the lag differs in slope from the level-two model's misses the
+first new reference by the whole mismatch. :func:`calibrate_slope_mean` learns that mean
+from the loop itself: it runs the hard loop on the tuning seeds (< 10000) and takes the
+runs' mean of the slope fitted by the end of the sequence (every lift of it seen), with
+the prior centred on the previous round's value, so that the prior's shrinkage fades
+round by round (a fixed point: the slope the data give when the prior agrees with them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import EpvaError
+from ._intake import IntakeProblem, rollout
+
+
+@eqx.filter_jit
+def hard_records(problem, settings, keys):
+    """The hard loop's records over ``keys`` (one compiled program per problem shape)."""
+    return rollout(problem, settings, keys, checkpoint=False)
+
+
+def _final_slopes(rec) -> np.ndarray:
+    """Per run, the step transfer's slope (s/m) at the last closed-loop cycle."""
+    closed = np.asarray(rec["closed"]).astype(bool)
+    slope = np.asarray(rec["feedforward_slope"])
+    out = np.full(closed.shape[0], np.nan)
+    for r in range(closed.shape[0]):
+        idx = np.where(closed[r] & np.isfinite(slope[r]))[0]
+        if idx.size:
+            out[r] = slope[r, idx[-1]]
+    return out
+
+
+def hard_cost(rec, problem, weights=(1.0, 1.0, 0.01)) -> float:
+    """The closed-loop cost (default weights) of a batch of hard-loop records."""
+    from ._cost import cost_terms
+
+    t = cost_terms({k: jnp.asarray(v) for k, v in rec.items()}, problem.per,
+                   problem.schedule.lift.shape[0])
+    return float(weights[0] * t.steady + weights[1] * t.first + weights[2] * t.effort)
+
+
+def calibrate_slope_mean(problem: IntakeProblem, keys, *, rounds: int = 2,
+                         weights=(1.0, 1.0, 0.01)):
+    """The step transfer's prior mean ``slope_mean`` (s/m) learned on ``problem``'s plant.
+
+    **Arguments:** `problem` an :class:`~epvajax.tune.IntakeProblem` whose settings have
+    the step transfer on (``slope_memory`` > 0); `keys` the tuning batch's PRNG keys
+    (:func:`~epvajax.tune.seed_keys` of seeds < 10000); `rounds` >= 1 runs of the hard
+    loop, each with the prior centred on the last round's mean slope (the first on the
+    settings' own ``slope_mean``); `weights` of the cost reported per round.
+
+    **Returns:** ``(slope_mean, history)``: the last round's mean over the runs of the
+    slope fitted by the last closed-loop cycle (s/m), and per round a dict of ``prior``
+    (the slope_mean run with), ``slopes`` (per run), ``hard_cost`` (the hard loop's cost
+    of the round) and ``switched`` (the runs that reached closed loop). Refuses
+    (:class:`~epvajax.EpvaError`) settings without a step transfer
+    and a batch in which no run reached closed loop.
+    """
+    s = problem.settings
+    if not float(s.slope_memory) > 0:
+        raise EpvaError("calibrate_slope_mean: the step transfer is off (slope_memory 0)")
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise EpvaError(f"calibrate_slope_mean: rounds must be an integer >= 1, got {rounds!r}")
+    mean, history = float(s.slope_mean), []
+    for _ in range(rounds):
+        # an array, not a float: one compiled program for every round
+        si = dataclasses.replace(s, slope_mean=jnp.float64(mean), smooth=False)
+        rec = jax.device_get(hard_records(problem, si, keys))
+        slopes = _final_slopes(rec)
+        if not np.isfinite(slopes).any():
+            raise EpvaError("calibrate_slope_mean: no run of the batch reached closed loop")
+        history.append(dict(prior=mean, slopes=slopes.tolist(),
+                            hard_cost=hard_cost(rec, problem, weights),
+                            switched=int(np.isfinite(slopes).sum())))
+        mean = float(np.nanmean(slopes))
+    return mean, history
