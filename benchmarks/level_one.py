@@ -17,7 +17,9 @@ What it measures, in one run on this machine:
    ``adjoint="reverse_held"``) and forward mode (jax.jacfwd), against one forward solve.
 
 Compile times are reported on their own; every timed call is run after a warm-up, best of
-several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]``.
+several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]
+[--gradients-only [--forward-only]] [--repeats N]`` (``--forward-only``: section 4's
+batched value solve and its two forward Jacobians alone).
 """
 
 from __future__ import annotations
@@ -154,6 +156,24 @@ def matrix(reps, best):
               f"ratio {t_sp / t_mat:.1f}x (vmapped diffrax: {t_sp / t_vmap:.1f}x)")
 
 
+def interleaved_best(calls, x, rounds):
+    """Best time of each ``(name, fn)`` of ``calls`` at ``x`` over interleaved ``rounds``
+    (a burst of load on a shared machine then hits every call alike instead of one of
+    them), and each one's compile + first call, apart. **Returns** ``(best, first)`` (s)."""
+    first = []
+    for _, fn in calls:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        first.append(time.perf_counter() - t0)
+    best = [np.inf] * len(calls)
+    for _ in range(rounds):
+        for k, (_, fn) in enumerate(calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(x))
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best, first
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
@@ -161,6 +181,9 @@ def main():
                     help="only section 4 (value and gradient against one forward solve)")
     ap.add_argument("--repeats", type=int, default=None,
                     help="timed repeats (default 5, --quick 2; section 4 runs 3x as many rounds)")
+    ap.add_argument("--forward-only", action="store_true",
+                    help="in section 4 only the batched solver's value solve and its two "
+                    "forward Jacobians (tangents' error control on and off)")
     args = ap.parse_args()
     reps = args.repeats or (2 if args.quick else 5)
     print(f"# level-one benchmark ({platform.processor() or platform.machine()}, "
@@ -201,22 +224,13 @@ def main():
              ("value+jacfwd, forward (batched segment solver)", jac_fwd),
              ("value+jacfwd, forward (batched, tangents not error-controlled)", jac_off),
              ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm))
-    comps = []
-    for name, fn in calls:
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x0))
-        comps.append(time.perf_counter() - t0)
-    # Interleaved rounds, best of each: a burst of load on a shared machine then hits
-    # every call alike instead of one of them.
-    best = [np.inf] * len(calls)
-    for _ in range(3 * reps):
-        for k, (_, fn) in enumerate(calls):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(x0))
-            best[k] = min(best[k], time.perf_counter() - t0)
+    if args.forward_only:
+        calls = tuple(c for c in calls if c[1] in (fwd_b, jac_fwd, jac_off))
+    best, comps = interleaved_best(calls, x0, 3 * reps)
     rows = [(name, dt, comp) for (name, _), dt, comp in zip(calls, best, comps)]
-    base, base_b = rows[0][1], rows[1][1]
-    print("| call | time (ms) | ratio to forward solve (diffrax) | ratio to the batched "
+    base = rows[0][1]
+    base_b = next(dt for (name, dt, _) in rows if "batched segment solver)" in name)
+    print(f"| call | time (ms) | ratio to {rows[0][0]} | ratio to the batched "
           "solver's forward solve | compile + first call (s) |")
     print("|---|---|---|---|---|")
     for name, dt, comp in rows:
