@@ -23,12 +23,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import EpvaError
+from ._cost import cost_terms
 from ._intake import IntakeProblem, rollout
 
 
 @eqx.filter_jit
 def hard_records(problem, settings, keys):
-    """The hard loop's records over ``keys`` (one compiled program per problem shape)."""
+    """The hard loop's records over ``keys``: one jitted function for the calibration and
+    every evaluation, so that problems and settings of the same shapes (a scaled plant,
+    other gains passed as arrays) reuse the compiled program."""
     return rollout(problem, settings, keys, checkpoint=False)
 
 
@@ -46,8 +49,6 @@ def _final_slopes(rec) -> np.ndarray:
 
 def hard_cost(rec, problem, weights=(1.0, 1.0, 0.01)) -> float:
     """The closed-loop cost (default weights) of a batch of hard-loop records."""
-    from ._cost import cost_terms
-
     t = cost_terms({k: jnp.asarray(v) for k, v in rec.items()}, problem.per,
                    problem.schedule.lift.shape[0])
     return float(weights[0] * t.steady + weights[1] * t.first + weights[2] * t.effort)

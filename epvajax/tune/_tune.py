@@ -227,16 +227,8 @@ def _hard_cost(settings, problem, keys, weights) -> float:
 
 
 @eqx.filter_jit
-def _eval_rollout(problem, settings, keys):
-    """The hard loop's records over ``keys``; one jitted function for every evaluation, so
-    that problems and settings of the same shapes (a scaled plant, other gains passed as
-    arrays) reuse the compiled program."""
-    return rollout(problem, settings, keys, checkpoint=False)
-
-
-@eqx.filter_jit
 def _eval_rollout_plants(problems, settings, keys):
-    """:func:`_eval_rollout` vmapped over a stack of problems (leading axis: the plant)."""
+    """:func:`hard_records` vmapped over a stack of problems (leading axis: the plant)."""
     arrays, static = eqx.partition(problems, eqx.is_array)
     return jax.vmap(lambda a: rollout(eqx.combine(a, static), settings, keys,
                                       checkpoint=False))(arrays)
@@ -269,7 +261,7 @@ def evaluate_intake(problem, settings, seeds):
     keys = seed_keys(seeds)
     s = settings if not settings.smooth else from_unconstrained({}, settings, smooth=False)
     if isinstance(problem, IntakeProblem):
-        return _eval_summary(problem, jax.device_get(_eval_rollout(problem, s, keys)), seeds)
+        return _eval_summary(problem, jax.device_get(hard_records(problem, s, keys)), seeds)
     problems = list(problem)
     rec = jax.device_get(_eval_rollout_plants(_stack_problems(problems), s, keys))
     return [_eval_summary(p, {k: v[i] for k, v in rec.items()}, seeds)
