@@ -10,11 +10,18 @@
    ``--eval-runs`` evaluation seeds (>= 10000) on the plant of ``--eval-plant``, nominal, and
    with ``--plants N`` N plants whose c_f, cd_in, cd_out and supply are scaled by
    U[0.9, 1.1] each; ``--eval-per`` closed-loop cycles per step in the evaluation.
+3. ``--slope-plants N``: only the step transfer's prior mean calibrated on the nominal
+   tuning plant and N plants scaled as the evaluation's, drawn from another numpy seed
+   (``--slope-plant-seed``, not 0), on the tuning seeds; a gains file for ``--gains``.
+4. ``--trace N --gains FILE``: only the per-cycle records of evaluation case N for the hand
+   and the file's settings, and the reduced model's feedforward at the largest reference
+   against C_f1.
 
 Run: .venv/bin/python experiments/tune_intake.py [--gradcheck] [--rpm 1200] [--runs 4]
 [--per 6] [--iters 20] [--gains FILE] [--cma-gains FILE] [--cma-wall S] [--no-cma]
 [--eval-plant level_two|level_one] [--eval-runs 10] [--eval-per N] [--plants 0]
 [--free a,b] [--open-cycles N] [--tune-plant level_two|level_one]
+[--slope-plants N [--slope-plant-seed 1] [--slope-rounds 3]] [--trace N [--trace-seeds A,B]]
 Writes experiments/out/tune_intake_<rpm>.json (the evaluation as it goes), .png (the cost
 against wall time), and tune_cma_<rpm>.json (CMA-ES's best settings, a gains file).
 """
@@ -28,21 +35,27 @@ import os
 import time
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import epvajax as ej
+from epvajax.intake import delta1_exact
+from epvajax.level_two import peak_after_pulse
 from epvajax.tune import (
     EVAL_SEED_MIN,
     IntakeTuneSettings,
     apply_gains,
+    calibrate_slope_mean,
     cma_tune,
     evaluate_intake,
+    evaluation_seeds,
     from_unconstrained,
     intake_problem,
     make_cost,
     plot_cost_history,
     read_gains,
+    rollout,
     seed_keys,
     to_unconstrained,
     tune_intake,
@@ -75,6 +88,78 @@ def gradcheck(ts, step):
                 fd_hard=fdh, grad_norm=norm, max_rel_err_smooth=max(rel.values()),
                 max_rel_err_hard=max(relh.values()), rel_err_smooth=rel, rel_err_hard=relh,
                 first_call_s=t_grad)
+
+
+def slope_on_plants(ts, n_plants, plant_seed, rounds, tag):
+    """``slope_mean`` calibrated (:func:`~epvajax.tune.calibrate_slope_mean`, tuning seeds)
+    on the nominal tuning plant and ``n_plants`` plants scaled as the evaluation's (c_f,
+    cd_in, cd_out, supply by U[0.9, 1.1]) but drawn from numpy seed ``plant_seed`` (not
+    the evaluation plants' 0); then the hard cost on those plants at the result. Writes
+    the gains file ``gains_<tag>.json`` that ``--gains`` evaluates."""
+    if plant_seed == 0:
+        raise ej.EpvaError("--slope-plant-seed 0 draws the evaluation plants: use another")
+    t0 = time.time()
+    cases = eval_cases(ts, ts.tune_plant, n_plants, ts.cycles_per_step, seed=plant_seed)
+    s0 = cases[0][1].settings
+    arr = lambda pr, m: eqx.tree_at(lambda z: z.settings.slope_mean, pr,  # noqa: E731
+                                    jnp.float64(m))
+    problems = [arr(pr, s0.slope_mean) for _, pr, _ in cases]
+    keys = seed_keys(ts.seed_list)
+    mean, hist = calibrate_slope_mean(problems, keys, rounds=rounds, weights=ts.weights)
+    last = calibrate_slope_mean([arr(pr, mean) for pr in problems], keys, rounds=1,
+                                weights=ts.weights)[1][0]
+    hist.append(dict(prior=mean, hard_cost=last["hard_cost"], slopes=last["slopes"]))
+    tf = dict(method="calibrate_slope_mean on scaled tuning plants",
+              references_mm=list(ts.references_mm), cycles_per_step=ts.cycles_per_step,
+              runs=ts.runs, seeds=list(ts.seed_list), iterations=0,
+              learning_rate=ts.learning_rate, tune_plant=ts.tune_plant,
+              open_cycles=ts.open_cycles, free=["slope_mean"], slope_rounds=rounds,
+              tuning_plants=dict(nominal=True, scaled=n_plants, numpy_seed=plant_seed,
+                                 factors_cf_cdin_cdout_supply=[f for _, _, f in cases]),
+              weights=dict(steady=ts.weights[0], first_cycle=ts.weights[1],
+                           effort=ts.weights[2]),
+              slope_calibration=hist, cost_before=hist[0]["hard_cost"],
+              cost_after=last["hard_cost"], smoothed_cost_history=[], iteration_wall_s=[],
+              compile_s=0.0, wall_s=time.time() - t0,
+              hand={"slope_mean": float(s0.slope_mean)})
+    path = os.path.join(OUT, f"gains_{tag}.json")
+    write_gains(path, "intake", ts.rpm, ts.plant, {"slope_mean": mean}, tf)
+    print(json.dumps(dict(slope_mean=mean, rounds=[(h["prior"], h["hard_cost"]) for h in hist],
+                          wall_s=tf["wall_s"], out=path)), flush=True)
+    return path
+
+
+def trace_case(ts, case, settings_by_name, seeds, tag):
+    """Per-cycle records of one evaluation case (0 the nominal plant, i + 1 scaled plant i)
+    on evaluation ``seeds`` for each settings, and the reduced model's feedforward at the
+    largest reference against C_f1 (pulse width, the model's peak at it, its lift
+    sensitivity g): writes ``tune_intake_<tag>_trace<case>.json``."""
+    name, pr, f = eval_cases(ts, "level_one", max(case, 0), ts.cycles_per_step)[case]
+    keys = seed_keys(evaluation_seeds(seeds))
+    run = eqx.filter_jit(lambda p_, s_, k_: rollout(p_, s_, k_, checkpoint=False))
+    out = dict(case=name, factors_cf_cdin_cdout_supply=f, seeds=list(seeds), records={})
+    for sname, s_vals in settings_by_name.items():
+        ks = list(s_vals)
+        s = from_unconstrained({}, eqx.tree_at(lambda q: tuple(getattr(q, k) for k in ks),
+                                               pr.settings,
+                                               tuple(jnp.float64(s_vals[k]) for k in ks)),
+                               smooth=False)
+        rec = run(pr, s, keys)
+        out["records"][sname] = {k: np.asarray(v).tolist() for k, v in rec.items()}
+    y = float(max(ts.references_mm)) * 1e-3
+    rows = []
+    for c1 in np.linspace(60.0, 66.0, 13):
+        q = eqx.tree_at(lambda m: m.c_f1, pr.model, jnp.float64(c1))
+        w = delta1_exact(pr.model, c1, y)
+        pk, g = jax.jvp(lambda x: peak_after_pulse(q, x)[0], (w,), (jnp.ones_like(w),))
+        rows.append(dict(c_f1=float(c1), width_ms=float(w) * 1e3, model_peak_mm=float(pk) * 1e3,
+                         g_m_per_s=float(g)))
+    out["feedforward_at_largest_reference"] = dict(reference_mm=y * 1e3, rows=rows)
+    for r in rows:
+        print(json.dumps(r), flush=True)
+    path = os.path.join(OUT, f"tune_intake_{tag}_trace{case}.json")
+    ej.atomic_write_text(path, json.dumps(out))
+    print(path)
 
 
 def _scaled_params(p, rng):
@@ -288,6 +373,15 @@ def _args():
     ap.add_argument("--only", default=None,
                     help="evaluate only these of hand,tuned,cma (hand alone: no tune)")
     ap.add_argument("--tag", default=None, help="output name's tag (default: the rpm)")
+    ap.add_argument("--slope-plants", type=int, default=None,
+                    help="only calibrate slope_mean on the nominal tuning plant and this many "
+                    "scaled ones (numpy seed --slope-plant-seed), write gains_<tag>.json")
+    ap.add_argument("--slope-plant-seed", type=int, default=1)
+    ap.add_argument("--slope-rounds", type=int, default=3)
+    ap.add_argument("--trace", type=int, default=None,
+                    help="only the per-cycle records of evaluation case N (0 nominal, i + 1 "
+                    "scaled plant i) for hand and tuned settings (--gains), --trace-seeds")
+    ap.add_argument("--trace-seeds", default="10001,10002")
     return ap.parse_args()
 
 
@@ -303,12 +397,22 @@ def main():
         ej.atomic_write_text(os.path.join(OUT, f"tune_gradcheck_{tag}.json"),
                              json.dumps(r, indent=2))
         return
+    if a.slope_plants is not None:
+        slope_on_plants(ts, a.slope_plants, a.slope_plant_seed, a.slope_rounds, tag)
+        return
     if a.cma_only:
         _cma_run(a, ts, a.cma_wall or 1200.0, tag)
         return
     path = os.path.join(OUT, f"tune_intake_{tag}.json")
     out = dict(settings=ts.__dict__)
     only = None if a.only is None else set(a.only.split(","))
+    if a.trace is not None:
+        _, values, meta = read_gains(a.gains)
+        ts_e = dataclasses.replace(ts, open_cycles=a.eval_open or ts.open_cycles,
+                                   cycles_per_step=a.eval_per or ts.cycles_per_step)
+        trace_case(ts_e, a.trace, {"hand": meta["tuned_for"]["hand"], "tuned": values},
+                   [int(x) for x in a.trace_seeds.split(",")], tag)
+        return
     if only == {"hand"}:  # the hand settings alone: no tune, no CMA-ES
         hs = intake_problem(ts).settings
         settings = {"hand": {k: float(getattr(hs, k)) for k in ts.free_names}}

@@ -163,6 +163,14 @@ def test_slope_calibration_rounds_reach_the_plants_slope(monkeypatch):
     assert [h["prior"] for h in hist] == pytest.approx([0.0, 0.1])
     assert mean == pytest.approx(0.15) and hist[0]["switched"] == 2
     assert hist[0]["hard_cost"] == pytest.approx(0.0)  # every peak on its reference
+    # two plants (data slopes 0.2 and 0.4 s/m): the mean over both plants' runs
+    monkeypatch.setattr(_prior, "stack_problems", lambda problems: len(problems))
+    monkeypatch.setattr(_prior, "hard_records_plants", lambda n, s, k: {
+        key: np.stack([v, v + (0.1 if key == "feedforward_slope" else 0.0)])
+        for key, v in fake_records(None, s, k).items()})
+    mean2, hist2 = calibrate_slope_mean([problem, problem], keys, rounds=1)
+    assert len(hist2[0]["slopes"]) == 4 and hist2[0]["switched"] == 4
+    assert mean2 == pytest.approx(0.5 * (0.1 + 0.2))  # at prior 0: 0.5 (0 + 0.2 or 0.4)
     with pytest.raises(EpvaError, match="step transfer is off"):
         calibrate_slope_mean(eqx.tree_at(lambda p: p.settings.slope_memory, problem, 0.0),
                              keys)
@@ -170,6 +178,41 @@ def test_slope_calibration_rounds_reach_the_plants_slope(monkeypatch):
         calibrate_slope_mean(problem, keys, rounds=0)
     with pytest.raises(EpvaError, match="slope_rounds"):
         IntakeTuneSettings(slope_rounds=-1)
+
+
+def test_slope_calibration_turns_an_absent_step_transfer_on(monkeypatch):
+    """Hand settings without a step transfer (5000 rpm): the rounds run with it on at
+    SLOPE_MEMORY, slope_memory joins the values (hand 0), the cost before is the hand
+    settings' own run, and the hand settings come back if the calibrated ones are worse."""
+    from epvajax.intake._reduction import SLOPE_MEMORY
+    from epvajax.tune import _tune, tune_intake
+
+    seen = {}
+
+    def fake_calibrate(problem, keys, rounds, weights):
+        seen["memory"] = float(problem.settings.slope_memory)
+        return -0.05, [dict(prior=0.0, slopes=[-0.05], hard_cost=9.0, switched=1)]
+
+    def fake_cost(cost_of_calibrated):
+        return lambda s, pr, k, w: (cost_of_calibrated if float(s.slope_memory) > 0 else 1.0)
+
+    monkeypatch.setattr(_tune, "calibrate_slope_mean", fake_calibrate)
+    problem = IntakeProblem(plant=None, model=None, settings=IntakeSettings(slope_memory=0.0),
+                            schedule=Schedule(lift=jnp.asarray([9e-3, 6e-3]), opening=None,
+                                              closing=None, per=jnp.asarray(3), open_lift=None),
+                            on_time=None, n_cycles=8, per=3)
+    ts = IntakeTuneSettings(runs=1, cycles_per_step=3, iters=0, free=("slope_mean",),
+                            slope_rounds=1)
+    monkeypatch.setattr(_tune, "_hard_cost", fake_cost(0.5))
+    res = tune_intake(ts, problem=problem, progress=False)
+    assert seen["memory"] == SLOPE_MEMORY
+    assert res.values == {"slope_mean": pytest.approx(-0.05), "slope_memory": SLOPE_MEMORY}
+    assert res.hand == {"slope_mean": 0.0, "slope_memory": 0.0}
+    assert (res.cost_before, res.cost_after) == (1.0, 0.5)  # not round 1's 9.0
+    assert float(res.settings.slope_memory) == SLOPE_MEMORY
+    monkeypatch.setattr(_tune, "_hard_cost", fake_cost(2.0))  # worse: the hand settings
+    res = tune_intake(ts, problem=problem, progress=False)
+    assert res.values == res.hand and float(res.settings.slope_memory) == 0.0
 
 
 def test_cost_masks_pick_the_first_cycle_after_each_change():

@@ -35,6 +35,32 @@ def hard_records(problem, settings, keys):
     return rollout(problem, settings, keys, checkpoint=False)
 
 
+@eqx.filter_jit
+def hard_records_plants(problems, settings, keys):
+    """:func:`hard_records` vmapped over a stack of problems (:func:`stack_problems`;
+    leading axis the plant): one call for the same case on several plants."""
+    arrays, static = eqx.partition(problems, eqx.is_array)
+    return jax.vmap(lambda a: rollout(eqx.combine(a, static), settings, keys,
+                                      checkpoint=False))(arrays)
+
+
+def stack_problems(problems):
+    """Problems of the same shapes stacked on a leading axis (their array leaves)."""
+    arrays = [eqx.filter(p, eqx.is_array) for p in problems]
+    static = eqx.filter(problems[0], eqx.is_array, inverse=True)
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *arrays)
+    return eqx.combine(stacked, static)
+
+
+def _round_records(problems, settings, keys) -> dict:
+    """The hard loop's records of one round, ``(runs, cycles)``; for several plants their
+    runs one after the other (``plants x runs``)."""
+    if len(problems) == 1:
+        return jax.device_get(hard_records(problems[0], settings, keys))
+    rec = jax.device_get(hard_records_plants(stack_problems(problems), settings, keys))
+    return {k: np.reshape(v, (-1,) + v.shape[2:]) for k, v in rec.items()}
+
+
 def _final_slopes(rec) -> np.ndarray:
     """Per run, the step transfer's slope (s/m) at the last closed-loop cycle."""
     closed = np.asarray(rec["closed"]).astype(bool)
@@ -59,7 +85,9 @@ def calibrate_slope_mean(problem: IntakeProblem, keys, *, rounds: int = 2,
     """The step transfer's prior mean ``slope_mean`` (s/m) learned on ``problem``'s plant.
 
     **Arguments:** `problem` an :class:`~epvajax.tune.IntakeProblem` whose settings have
-    the step transfer on (``slope_memory`` > 0); `keys` the tuning batch's PRNG keys
+    the step transfer on (``slope_memory`` > 0), or a list of problems of the same shapes
+    and settings (the same case on several tuning plants, e.g. scaled ones: the plants
+    vmapped, the mean taken over every plant's runs); `keys` the tuning batch's PRNG keys
     (:func:`~epvajax.tune.seed_keys` of seeds < 10000); `rounds` >= 1 runs of the hard
     loop, each with the prior centred on the last round's mean slope (the first on the
     settings' own ``slope_mean``); `weights` of the cost reported per round.
@@ -71,7 +99,8 @@ def calibrate_slope_mean(problem: IntakeProblem, keys, *, rounds: int = 2,
     (:class:`~epvajax.EpvaError`) settings without a step transfer
     and a batch in which no run reached closed loop.
     """
-    s = problem.settings
+    problems = [problem] if isinstance(problem, IntakeProblem) else list(problem)
+    s = problems[0].settings
     if not float(s.slope_memory) > 0:
         raise EpvaError("calibrate_slope_mean: the step transfer is off (slope_memory 0)")
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
@@ -80,12 +109,12 @@ def calibrate_slope_mean(problem: IntakeProblem, keys, *, rounds: int = 2,
     for _ in range(rounds):
         # an array, not a float: one compiled program for every round
         si = dataclasses.replace(s, slope_mean=jnp.float64(mean), smooth=False)
-        rec = jax.device_get(hard_records(problem, si, keys))
+        rec = _round_records(problems, si, keys)
         slopes = _final_slopes(rec)
         if not np.isfinite(slopes).any():
             raise EpvaError("calibrate_slope_mean: no run of the batch reached closed loop")
         history.append(dict(prior=mean, slopes=slopes.tolist(),
-                            hard_cost=hard_cost(rec, problem, weights),
+                            hard_cost=hard_cost(rec, problems[0], weights),
                             switched=int(np.isfinite(slopes).sum())))
         mean = float(np.nanmean(slopes))
     return mean, history

@@ -15,11 +15,18 @@ import numpy as np
 from .._errors import EpvaError
 from .._operating import OperatingPoint
 from ..intake import CurrentShape, LevelOnePlant, LevelTwoPlant, Schedule, level_one_settings
+from ..intake._reduction import SLOPE_MEMORY
 from ..units import BENCH_DT, MM, MS, rpm_to_period_s
 from ._cost import IntakeTuneSettings, _bench_case, cost_terms, intake_cost
-from ._intake import IntakeProblem, from_unconstrained, rollout, to_unconstrained
+from ._intake import IntakeProblem, from_unconstrained, to_unconstrained
 from ._optimize import optimize, plot_cost_history
-from ._prior import calibrate_slope_mean, hard_cost, hard_records
+from ._prior import (
+    calibrate_slope_mean,
+    hard_cost,
+    hard_records,
+    hard_records_plants,
+    stack_problems,
+)
 from ._seeds import evaluation_seeds
 
 
@@ -152,7 +159,11 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
     With ``settings.slope_rounds`` > 0 the step transfer's prior mean ``slope_mean`` is
     first calibrated on the tuning plant (:func:`~epvajax.tune.calibrate_slope_mean`, the
     tuning seeds) and Adam starts there; with ``iters`` 0 no gradient is taken (the hard
-    costs come from the calibration's own runs: one compiled program, the hard loop).
+    costs come from the calibration's own runs: one compiled program, the hard loop). Where
+    the hand settings have no step transfer (``slope_memory`` 0: the level-one plant at
+    5000 rpm) the calibration turns it on at ``SLOPE_MEMORY`` cycles, and ``slope_memory``
+    joins the result's values (hand value 0); the hard cost before is then the hand
+    settings' own run.
 
     **Returns:** a :class:`TuneResult`: the best point of the run (smoothed cost), the hard
     cost before and after on the same tuning seeds; the hand settings if the tuned ones
@@ -162,14 +173,18 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
     if problem is None:
         problem = intake_problem(ts, adjoint="forward" if ts.iters > 0 else None)
     keys, names, t0 = seed_keys(ts.seed_list), ts.free_names, time.perf_counter()
-    start, calib, cost_before = problem, None, None
+    start, calib, cost_before, added = problem, None, None, ()
     if ts.slope_rounds:
-        problem = eqx.tree_at(lambda p: p.settings.slope_mean, problem,  # an array: one
-                              jnp.float64(problem.settings.slope_mean))  # program per round
-        mean, calib = calibrate_slope_mean(problem, keys, rounds=ts.slope_rounds,
+        problem, base = _slope_problems(problem)
+        mean, calib = calibrate_slope_mean(base, keys, rounds=ts.slope_rounds,
                                            weights=ts.weights)
-        cost_before = calib[0]["hard_cost"]  # round 1 runs the hand settings
-        start = eqx.tree_at(lambda p: p.settings.slope_mean, problem, jnp.float64(mean))
+        if base is problem:  # round 1 runs the hand settings
+            cost_before = calib[0]["hard_cost"]
+        else:  # the hand settings have no step transfer: their own run
+            cost_before = _hard_cost(problem.settings, problem, keys, ts.weights)
+        start = eqx.tree_at(lambda p: p.settings.slope_mean, base, jnp.float64(mean))
+        added = tuple(k for k in ("slope_mean", "slope_memory") if k not in names and (
+            k == "slope_mean" or base is not problem))
     theta0 = to_unconstrained(start.settings, names)
     if ts.iters > 0:
         vg, _ = make_cost(start, keys, ts.weights, smooth=True)
@@ -192,8 +207,7 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
     keep = cost_after <= cost_before and (ts.iters > 0 or calib is not None)  # else hand
     tuned = from_unconstrained(best if keep else to_unconstrained(problem.settings, names),
                                (start if keep else problem).settings, smooth=False)
-    out_names = names + (("slope_mean",) if calib is not None and "slope_mean" not in names
-                         else ())
+    out_names = names + added
     values = {k: float(getattr(tuned, k)) for k in out_names}
     hand = {k: float(getattr(problem.settings, k)) for k in out_names}
     if not keep:
@@ -204,6 +218,21 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
                       history=history, wall_s=wall, compile_s=compile_s,
                       cost_before=cost_before, cost_after=min(cost_after, cost_before),
                       tuned_for=tuned_for)
+
+
+def _slope_problems(problem):
+    """The calibration's two problems: ``problem`` with ``slope_mean`` and ``slope_memory``
+    as arrays (one compiled program for the hand settings and every round), and the one the
+    rounds run, with the step transfer on (memory ``SLOPE_MEMORY`` cycles, the hand value
+    with holding) where the hand settings have it off (without holding, 5000 rpm:
+    :func:`~epvajax.intake.level_one_settings`): ``slope_mean`` acts only through it."""
+    s = problem.settings
+    problem = eqx.tree_at(lambda p: (p.settings.slope_mean, p.settings.slope_memory), problem,
+                          (jnp.float64(s.slope_mean), jnp.float64(s.slope_memory)))
+    if float(s.slope_memory) > 0:
+        return problem, problem
+    return problem, eqx.tree_at(lambda p: p.settings.slope_memory, problem,
+                                jnp.float64(SLOPE_MEMORY))
 
 
 def _tuned_for(ts, problem, names, hand, calib, history, wall, compile_s, costs, t0) -> dict:
@@ -224,22 +253,6 @@ def _tuned_for(ts, problem, names, hand, calib, history, wall, compile_s, costs,
 def _hard_cost(settings, problem, keys, weights) -> float:
     """The hard loop's cost at ``settings`` (the calibration's compiled rollout)."""
     return hard_cost(jax.device_get(hard_records(problem, settings, keys)), problem, weights)
-
-
-@eqx.filter_jit
-def _eval_rollout_plants(problems, settings, keys):
-    """:func:`hard_records` vmapped over a stack of problems (leading axis: the plant)."""
-    arrays, static = eqx.partition(problems, eqx.is_array)
-    return jax.vmap(lambda a: rollout(eqx.combine(a, static), settings, keys,
-                                      checkpoint=False))(arrays)
-
-
-def _stack_problems(problems):
-    """Problems of the same shapes stacked on a leading axis (their array leaves)."""
-    arrays = [eqx.filter(p, eqx.is_array) for p in problems]
-    static = eqx.filter(problems[0], eqx.is_array, inverse=True)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *arrays)
-    return eqx.combine(stacked, static)
 
 
 def evaluate_intake(problem, settings, seeds):
@@ -263,7 +276,7 @@ def evaluate_intake(problem, settings, seeds):
     if isinstance(problem, IntakeProblem):
         return _eval_summary(problem, jax.device_get(hard_records(problem, s, keys)), seeds)
     problems = list(problem)
-    rec = jax.device_get(_eval_rollout_plants(_stack_problems(problems), s, keys))
+    rec = jax.device_get(hard_records_plants(stack_problems(problems), s, keys))
     return [_eval_summary(p, {k: v[i] for k, v in rec.items()}, seeds)
             for i, p in enumerate(problems)]
 
