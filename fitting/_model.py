@@ -252,27 +252,24 @@ class FitModel(eqx.Module):
 
     def evaluate_jacobian(self, u):
         """``(residuals, Jacobian, per-group residual blocks, per-group solver results)`` at
-        ``u`` in one traceable function, so one compiled program holds one copy of the ODE
-        solve for all of them (batched solver only): the solve's forward-mode derivative
-        along :meth:`_solve_tangents` only, the offset and shift columns through the
-        post-processing, the ``lag`` central difference as two more lane variants of the
-        same solve. Equal to :meth:`residuals` and :meth:`jacobian` (``tests/test_fit.py``)."""
+        ``u`` in one traceable function (batched solver only): the solve's values for every
+        lane variant (``u`` and, for the ``lag`` central difference, ``u`` plus and minus
+        the lag step); its forward-mode derivative along :meth:`_solve_tangents` for the
+        ``u`` variant only (the difference lanes need no tangents); the offset and shift
+        columns through the post-processing. Equal to :meth:`residuals` and
+        :meth:`jacobian` (``tests/test_fit.py``)."""
         fd = self.uses_lag_fd
         tangents = self._ad_tangents(u)
         idx = np.asarray(self._solve_tangents(), dtype=int)
-
-        def solve_part(v):
-            return self._raw_lifts(v, fd)
-
+        lifts, results = self._raw_lifts(u, fd)
         if idx.size:
-            lifts, dl, results = jax.vmap(
-                lambda t: jax.jvp(solve_part, (u,), (t,), has_aux=True),
-                out_axes=(None, 0, None),
+            dl0 = jax.vmap(
+                lambda t: jax.jvp(lambda v: self._raw_lifts(v, False)[0], (u,), (t,))[1]
             )(tangents[idx])
-            dl = [jnp.zeros((tangents.shape[0],) + x.shape[1:], x.dtype).at[idx].set(x)
-                  for x in dl]
+            # the difference lanes' tangents are unused (only variant 0's columns are kept)
+            dl = [jnp.zeros((tangents.shape[0],) + x.shape, x.dtype).at[idx, :1].set(d)
+                  for x, d in zip(lifts, dl0)]
         else:  # no tangent reaches the solve (only offsets, shifts, a lag difference)
-            lifts, results = solve_part(u)
             dl = [jnp.zeros((tangents.shape[0],) + x.shape, x.dtype) for x in lifts]
         if tangents.shape[0]:
             rv, cols, blocks = jax.vmap(
