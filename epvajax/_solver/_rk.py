@@ -203,7 +203,9 @@ def _tangent_rule(field, field_terms, control, build, config):
 
     def run(components, p, pt, others, rho):
         fn = field_terms if components else field
-        return _solve_tangents(fn, components, control, build, p, pt, others, rho, **config)
+        if not control:
+            return _jvp_tangents(fn, components, build, p, pt, others, **config)
+        return _solve_tangents(fn, components, build, p, pt, others, rho, **config)
 
     one = field_terms is not None
 
@@ -618,21 +620,36 @@ def _jvp_k(fn, primals, tangents):
     )
 
 
-def _solve_tangents(field, components, control, build, p, pt, others, rho, *,
+def _jvp_tangents(field, components, build, p, pt, others, **config):
+    """The tangents of ``solve_segments``' ``(ys, y_end)`` along k directions without error
+    control: JAX's JVP of the value solve (:func:`_solve`: its step sequence, steps chosen
+    by the state's error alone and not differentiated), vmapped over the k tangents.
+
+    JAX differentiates the whole loop at once and carries only the tangents that can be
+    nonzero; it runs 1.4x faster than the same tangents stepped by :func:`_solve_tangents`
+    (one lane, four tangents: docs/RESULTS.md, "Speed of the level-one model")."""
+
+    def solve(q):
+        return _solve(field, components, *build(q, others), **config)[:2]
+
+    return jax.vmap(lambda t: jax.jvp(solve, (p,), (t,))[1])(pt)
+
+
+def _solve_tangents(field, components, build, p, pt, others, rho, *,
                     n_samples, max_steps, block, save):
-    """The tangents of ``solve_segments``' ``(ys, y_end)`` along k directions, the state
-    and its k tangents integrated together with ONE step sequence per lane.
+    """The error-controlled tangents of ``solve_segments``' ``(ys, y_end)`` along k
+    directions, the state and its k tangents integrated together with ONE step sequence
+    per lane.
 
     ``build(p, others)`` gives the solve's arguments from the differentiated leaves ``p``
     (tangents ``pt``, leading axis k) and the others. A step is the JVP of the Tsit5 step
     (the tangent's stages are the JVPs of the stages, its error estimate the JVP of the
     state's), with the step size's own tangent where the step ends on a parameter-dependent
-    edge. With ``control`` the error ratio is the larger of the state's and
+    edge. The error ratio is the larger of the state's and
     :func:`_sensitivity_error_ratio` (tangent i scaled by ``atol rho[i] + rtol |s_i|``,
-    ``rho`` from :func:`_tangent_scale`),
-    so steps shrink where the tangents are hard to follow; without, the state's only
-    (then the result is the plain JVP of the solve). Returns ``(ys_dot, y_end_dot)``,
-    each with the leading k axis.
+    ``rho`` from :func:`_tangent_scale`), so steps shrink where the tangents are hard to
+    follow (without error control the tangents are :func:`_jvp_tangents`). Returns
+    ``(ys_dot, y_end_dot)``, each with the leading k axis.
     """
     static = dict(n_samples=n_samples, block=block, save=save)
     problem = lambda q: _Problem(field, components, build(q, others), **static)  # noqa: E731
@@ -643,11 +660,11 @@ def _solve_tangents(field, components, control, build, p, pt, others, rho, *,
         x, xd, meta = c
         trial, trial_d, hit = _jvp_k(lambda q, xx: _try_step(problem(q), xx, meta), (p, x),
                                      (pt, xd))
-        err = _error_ratio(pb.lay, x[1], trial[4], trial[5], pb.rtol, pb.atol)
-        if control:
-            err_s = _sensitivity_error_ratio(pb.lay, xd[1], trial_d[4], trial_d[5], pb.rtol,
-                                             pb.atol * rho)
-            err = jnp.maximum(err, err_s)
+        err = jnp.maximum(
+            _error_ratio(pb.lay, x[1], trial[4], trial[5], pb.rtol, pb.atol),
+            _sensitivity_error_ratio(pb.lay, xd[1], trial_d[4], trial_d[5], pb.rtol,
+                                     pb.atol * rho),
+        )
         accept, h_next, inv_store = _pi_step_size(err, meta["h"], trial[0], meta["prev_inv"])
         take = ~meta["done"] & accept
         x_new, xd_new, count = _jvp_k(
