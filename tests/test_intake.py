@@ -27,7 +27,14 @@ from epvajax.intake import (
     summarize,
 )
 from epvajax.intake._detect import free_return_start
-from epvajax.intake._feedforward import MAX_PULSE, rise_time
+from epvajax.intake._feedforward import (
+    MAX_PULSE,
+    delta1_floored,
+    largest_lift_gain,
+    lift_gain,
+    rise_time,
+    saturation_point,
+)
 from epvajax.intake._plant import _draws, initial_noise_state
 from epvajax.intake._variation import correlated_share, predicted_reduction, window_factors
 from epvajax.level_two import (
@@ -296,3 +303,113 @@ def test_plot_run_returns_the_figure_and_draws_into_a_given_one():
     assert isinstance(fig, Figure) and len(fig.axes) == 3
     mine = Figure()
     assert plot_run(res, fig=mine) is mine and len(mine.axes) == 3
+
+
+def _lift_loop_on_a_linear_plant(p2, settings, y_ref, g_true, lag_star, n):
+    """The closed-loop lift command of :func:`lift_command` run ``n`` cycles against a
+    linear stand-in plant ``y = y_ref + g_true (lag - lag_star)`` (the feedforward at the
+    reference, ``dt1 = dt2``): the measured peaks, m."""
+    from types import SimpleNamespace
+
+    from epvajax.intake._loop import initial_controller, lift_command
+
+    w_ff = delta1_exact(p2, p2.c_f1, y_ref)
+    ff1 = lambda y: w_ff  # noqa: E731 (the reference is constant)
+    ref = SimpleNamespace(lift=y_ref)
+    st0 = eqx.tree_at(lambda s: s.closed, initial_controller(settings, p2, 20e-3),
+                      jnp.asarray(True))
+
+    def body(carry, _):
+        i_lift, lag = carry
+        y = y_ref + g_true * (lag - lag_star)
+        st = eqx.tree_at(lambda s: s.i_lift, st0, i_lift)
+        det = SimpleNamespace(pts=SimpleNamespace(y_peak=y))
+        i_new, lag_new = lift_command(settings, st, p2, ff1, ref, ref, det, w_ff,
+                                      jnp.asarray(True), 0.0)
+        return (i_new, lag_new), y
+
+    _, ys = jax.lax.scan(body, (jnp.float64(0.0), w_ff), None, length=n)
+    return ys
+
+
+def test_lift_gain_floor_stops_the_period_two_cycle_above_the_model_peak(setup):
+    """A reference above the model's largest peak: the feedforward gives the rise time and
+    the model's sensitivity there is 0; the plant (as sensitive as the model at its most
+    sensitive lift) needs 0.5 ms more. With the floor at 1/3 the PI's pole is 1 - 0.5 x 3 =
+    -1/2 (the error halves and alternates), at 1/2 it is 0 (one cycle); a floor far below the
+    plant's sensitivity (0.1 m/s against ~2.6 m/s here) gives a pole far below -1,
+    a period-2 limit cycle held by the anti-windup clamp."""
+    _, _, _, p2 = setup
+    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(30.0))  # under-damped: saturates
+
+    @jax.jit
+    def errors():
+        t_rise = rise_time(q, q.c_f1)
+        y_ref = 1.05 * peak_after_pulse(q, t_rise)[0]
+        g_top = jax.jvp(lambda w: peak_after_pulse(q, w)[0], (t_rise,), (1.0,))[1]
+        g_true = largest_lift_gain(q)
+
+        def one(x):
+            s = IntakeSettings(lift_gain_floor=x)
+            return y_ref - _lift_loop_on_a_linear_plant(q, s, y_ref, g_true, t_rise + 0.5e-3, 16)
+
+        floors = jnp.stack([jnp.float64(1.0 / 3.0), jnp.float64(0.5), 0.1 / g_true])
+        return jax.vmap(one)(floors), g_top, g_true
+
+    e, g_top, g_true = errors()
+    e = np.asarray(e)
+    assert abs(float(g_top)) < 1e-9  # the model's g at its largest peak
+    e0 = float(g_true) * 0.5e-3  # the first cycle's error, m
+    np.testing.assert_allclose(e[0], e0 * (-0.5) ** np.arange(16), rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(e[1][1:], 0.0, atol=1e-12)
+    assert IntakeSettings().lift_gain_floor == pytest.approx(1.0 / 3.0)
+    tail = e[2][-6:]
+    assert np.all(tail[:-1] * tail[1:] < 0) and np.min(np.abs(tail)) > 1e-3  # period two
+    np.testing.assert_allclose(tail[2:], tail[:-2], rtol=1e-6)
+
+
+def test_floored_feedforward_continues_the_model_past_its_saturation(setup):
+    """Up to the lift where the model's sensitivity falls to the floor the feedforward is the
+    exact inverse; above it the straight line of the floored slope, so a reference above the
+    model's largest peak gets a finite width that grows with the reference (not the rise
+    time), and the model's sensitivity at the saturation point is the floor."""
+    _, _, _, p2 = setup
+    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(30.0))
+
+    @jax.jit
+    def case():
+        pt = saturation_point(q, 1.0 / 3.0)
+        y_top = peak_after_pulse(q, rise_time(q, q.c_f1))[0]
+        ys = jnp.stack([0.5 * pt[1], pt[1], pt[1] + 1e-4, y_top, 1.1 * y_top])
+        ws = jax.vmap(lambda y: delta1_floored(q, q.c_f1, y, pt))(ys)
+        return (pt, ys, ws, peak_after_pulse(q, ws[0])[0], lift_gain(q, pt[0]),
+                largest_lift_gain(q), y_top)
+
+    (w_c, y_c, g_f), ys, ws, y_0, g_c, g_max, y_top = case()
+    assert float(g_f) == pytest.approx(float(g_max) / 3.0, rel=1e-12)
+    assert float(g_c) == pytest.approx(float(g_f), rel=0.03)  # interpolated on the grid
+    assert 0.9 * float(y_top) < float(y_c) < float(y_top)
+    assert float(y_0) == pytest.approx(float(ys[0]), rel=1e-9)  # the exact inverse below
+    assert float(ws[1]) == pytest.approx(float(w_c), rel=1e-9)  # continuous at y_c
+    np.testing.assert_allclose(np.diff(np.asarray(ws[1:])) / np.diff(np.asarray(ys[1:])),
+                               1.0 / float(g_f), rtol=1e-9)
+    assert float(ws[4]) > float(ws[3]) > float(w_c)
+
+
+@pytest.mark.slow
+def test_floored_feedforward_derivative_in_c_f1_matches_differences(setup):
+    """Above the model's largest peak the floored width's forward derivative in C_f1 agrees
+    with central differences, though the saturation width w_c is held in derivatives: the
+    width depends on w_c only through ``1 - g(w_c) / g_f``, which the grid keeps small."""
+    _, _, _, p2 = setup
+    q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(30.0))
+    y = 1.1 * float(peak_after_pulse(q, rise_time(q, q.c_f1))[0])
+
+    def width(c):
+        qc = eqx.tree_at(lambda q: q.c_f1, q, c)
+        return delta1_floored(qc, c, y, saturation_point(qc, 1.0 / 3.0))
+
+    c, h = jnp.float64(30.0), 1e-3
+    d_fwd, d_fd = jax.jit(lambda: (jax.jvp(width, (c,), (1.0,))[1],
+                                   (width(c + h) - width(c - h)) / (2 * h)))()
+    assert float(d_fwd) == pytest.approx(float(d_fd), rel=1e-3)

@@ -17,6 +17,9 @@ Exact forms, from the level-two model itself (closed form plus a scalar root fin
 :func:`delta1_exact` (the pulse width whose peak, after the coast, is ``y_des``),
 :func:`free_return_exact` (the second-order free return (3.5) to the seat) and
 :func:`return_time_exact` (stage III with the damper, the seat time the closing loop sees).
+The loop's lift feedforward is :func:`delta1_floored`: the exact form up to where the
+model's lift sensitivity (:func:`lift_gain`) falls to a floor on its way to the model's
+largest peak, a straight line of the floored slope above (docs/CONTROL.md, section 3).
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from ..level_two import LevelTwoParams, closing_stage, dominant_rate, peak_after
 _BISECT = 50
 #: Longest pulse searched by the exact lift feedforward, s.
 MAX_PULSE = 20e-3
+#: Pulse widths on which :func:`largest_lift_gain` takes the model's largest sensitivity.
+GAIN_GRID = 32
 
 
 def delta1_hat(delta_1, dt1, dt2):
@@ -103,6 +108,57 @@ def _delta1_solve_jvp(primals, tangents):
     held = (w >= t_rise) & jnp.isfinite(t_rise)
     dw = jnp.where(held, dt_rise, dw_free)
     return w, dw
+
+
+def lift_gain(p2: LevelTwoParams, width):
+    """The model's lift sensitivity ``g = dy_max / d delta_1`` (m/s) at the pulse ``width``
+    (s), forward mode."""
+    return jax.jvp(lambda w: peak_after_pulse(p2, w)[0], (width,), (jnp.ones_like(width),))[1]
+
+
+def _gain_grid(p2: LevelTwoParams):
+    """The pulse widths (s) of :func:`largest_lift_gain`'s grid, up to the rise time."""
+    w_hi = jnp.minimum(rise_time(p2, p2.c_f1), MAX_PULSE)
+    return w_hi * jnp.arange(1, GAIN_GRID + 1) / GAIN_GRID
+
+
+def largest_lift_gain(p2: LevelTwoParams):
+    """The model's largest lift sensitivity ``max_w dy_max / d delta_1`` (m/s) over the pulse
+    widths up to the rise time (the reachable lifts), on ``GAIN_GRID`` widths. The peak
+    against the width is S-shaped: ``g`` rises from 0 (a short pulse only coasts up against
+    the free force) to this maximum and falls back to 0 at the rise time, where the model's
+    largest peak is."""
+    return jnp.max(jax.vmap(lambda w: lift_gain(p2, w))(_gain_grid(p2)))
+
+
+def saturation_point(p2: LevelTwoParams, floor_frac):
+    """Where the model's sensitivity, falling towards its largest peak, reaches ``floor_frac``
+    of its largest: ``(w_c, y_c, g_f)``, the pulse width (s), its peak (m) and the floored
+    sensitivity ``g_f = floor_frac * largest_lift_gain`` (m/s). ``w_c`` interpolates
+    linearly in ``g`` between the two widths of :func:`largest_lift_gain`'s grid past its
+    most sensitive one that bracket ``g_f``, and is held in derivatives (``y_c`` and
+    ``g_f`` follow the model)."""
+    widths = _gain_grid(p2)
+    gains = jax.vmap(lambda w: lift_gain(p2, w))(widths)
+    g_f = jnp.maximum(floor_frac * jnp.max(gains), 1e-6)
+    idx = jnp.arange(GAIN_GRID)
+    below = (idx > jnp.argmax(gains)) & (gains <= g_f)
+    j = jnp.where(below.any(), jnp.argmax(below), GAIN_GRID - 1)
+    g_a, g_b = gains[j - 1], gains[j]
+    frac = jnp.clip((g_a - g_f) / jnp.where(g_a > g_b, g_a - g_b, 1.0), 0.0, 1.0)
+    w_c = jax.lax.stop_gradient(widths[j - 1] + frac * (widths[j] - widths[j - 1]))
+    return w_c, peak_after_pulse(p2, w_c)[0], g_f
+
+
+def delta1_floored(p2: LevelTwoParams, c_f1, y_des, point):
+    """The lift feedforward with the model's saturation cut off, s: :func:`delta1_exact` up to
+    the lift ``y_c`` of ``point`` (:func:`saturation_point`), above it the straight line on
+    with the floored sensitivity, ``w_c + (y_des - y_c) / g_f``: a lift at or above the
+    model's largest peak gets a finite, increasing width, the one the lift loop's floored
+    sensitivity assumes (:func:`~epvajax.intake._loop.lift_command`), not the rise time."""
+    w_c, y_c, g_f = point
+    exact = delta1_exact(p2, c_f1, jnp.minimum(y_des, y_c))
+    return jnp.where(y_des <= y_c, exact, w_c + (y_des - y_c) / g_f)
 
 
 def delta2_first_order(p2: LevelTwoParams, c_f2, y_max):

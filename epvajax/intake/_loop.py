@@ -13,7 +13,8 @@ Per cycle, after the plant has run (all in one ``jax.lax.scan`` step, vmappable)
    release. Closed loop:
 
    - lift: ``delta1_hat = delta1_hat_o(C_f1, y_ref) + K_p e + K_i sum(e)``, ``e = y_ref -
-     y_measured`` of the cycle just run, with the exact (default) or first-order
+     y_measured`` of the cycle just run over the model's lift sensitivity (floored at
+     ``lift_gain_floor`` of its largest), with the exact (default) or first-order
      feedforward and ``dt1 - dt2`` from the detected delays (Eq. 3.18 corrected);
    - closing timing (when a closing reference is given): solenoid 1 off at
      ``t_close_ref - delta_2``, ``delta_2 = delta_2o(C_f2, y_ref) + dt_off + PI(e_close)``;
@@ -37,7 +38,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..level_two import LevelTwoParams, peak_after_pulse
+from ..level_two import LevelTwoParams
 from ._detect import (
     CyclePoints,
     detect_points,
@@ -46,11 +47,14 @@ from ._detect import (
     state_at_drop,
 )
 from ._feedforward import (
-    delta1_exact,
     delta1_first_order,
+    delta1_floored,
     delta1_hat,
     delta2_first_order,
+    largest_lift_gain,
+    lift_gain,
     return_time_exact,
+    saturation_point,
 )
 from ._mit import WindowResult, mit_window
 from ._plant import Command
@@ -83,6 +87,13 @@ class IntakeSettings(eqx.Module):
     kp_lift: float = 0.0
     ki_lift: float = 0.5
     windup_lift: float = 2e-3  # s
+    # floor of g as a fraction of the model's largest sensitivity over the pulse widths up to
+    # the rise time (-): where the model's peak saturates (a reference at or above its
+    # largest peak) its g falls to 0 while the plant's does not; the PI's per-cycle pole,
+    # 1 - ki g_true / g (kp = 0), stays above -1 while g_true / g < 2 / (ki + 2 kp), i.e.
+    # below 4 for the hand gains: a floor of 1/3 keeps a plant as sensitive as the model at
+    # its most sensitive lift at a pole of -1/2 (lift_command)
+    lift_gain_floor: float = 1.0 / 3.0
     # step transfer of the lift integrator (0 = off): the feedforward's error at the measured
     # peak, lag - delta1_hat_o(y_peak), is fitted against the lift (least squares, samples
     # forgotten with memory slope_memory cycles, slope shrunk by a prior spread slope_prior
@@ -442,8 +453,9 @@ def feedforward_laws(s: IntakeSettings, model: LevelTwoParams, c1, c2):
     c1``, the pulse width ``ff1(y)`` (s) for a peak ``y`` (m) and the return time ``ff2(y)``
     (s) from a return point ``y``."""
     m1 = eqx.tree_at(lambda q: q.c_f1, model, c1)
-    if s.feedforward == "exact":
-        ff1 = lambda y: delta1_exact(m1, c1, y)  # noqa: E731
+    if s.feedforward == "exact":  # above the model's saturation: the floored line
+        point = saturation_point(m1, s.lift_gain_floor)
+        ff1 = lambda y: delta1_floored(m1, c1, y, point)  # noqa: E731
         ff2 = lambda y: return_time_exact(model, c2, y)  # noqa: E731
     elif s.feedforward == "first_order":
         ff1 = lambda y: delta1_first_order(m1, c1, y)  # noqa: E731
@@ -501,23 +513,29 @@ def feedforward_slope(s: IntakeSettings, state: ControllerState, lag, det: _Dete
     return fe, slope
 
 
-def _lift_gain(m1, w_next):
-    """The model's lift sensitivity ``g = dy_max / d delta_1`` (m/s) at the pulse width
-    ``w_next`` (forward mode)."""
-    return jax.jvp(lambda wd: peak_after_pulse(m1, wd)[0], (w_next,), (jnp.ones_like(w_next),))[1]
-
-
 def lift_command(s: IntakeSettings, state: ControllerState, m1, ff1, ref_now: Reference,
                  ref_next: Reference, det: _Detection, d1o_next, closed, slope, q=None):
-    """Step 4, the lift: ``delta1_hat = delta1o(y_ref) + K_p e + K_i sum(e)`` with ``e = y_ref -
-    y_measured`` normalised by the model's lift sensitivity, the integrator frozen in open
+    """Step 4, the lift PI updated once a cycle (Fig. 3.17, L929): ``delta1_hat = delta1o(y_ref)
+    + (K_p e + K_i sum(e)) / g`` with ``e = y_ref - y_measured`` and ``g`` the model's lift
+    sensitivity ``dy_max / d delta_1`` at the feedforward, the integrator frozen in open
     loop and while the lag is at a limit and the error would push it further (conditional
     integration); at a reference step the integrator moves by ``slope`` times the step
     (``smooth`` settings: the holds and the step weighted by the switch weights ``state.q``
-    and ``q``). **Returns** ``(i_lift, lag_closed)`` (s)."""
+    and ``q``). **Returns** ``(i_lift, lag_closed)`` (s).
+
+    ``g`` is held at or above ``lift_gain_floor`` times the model's largest sensitivity
+    (``largest_lift_gain``). On a plant of sensitivity ``g_true`` the error moves as ``x+ =
+    (1 - (K_i + K_p) r) x + K_p r x-``, ``r = g_true / g``, stable (Jury) while ``r < 2 /
+    (K_i + 2 K_p)`` and ``K_p r < 1``; toward the model's largest peak its ``g`` falls to 0
+    while the plant's does not, so without the floor the loop gain is unbounded there and
+    the loop falls into a period-2 limit cycle. Above the lift where ``g`` reaches the floor
+    the feedforward is the straight line of that slope (``delta1_floored``), so ``g`` is
+    the floor there."""
     e_lift = ref_now.lift - det.pts.y_peak
-    g = _lift_gain(m1, ff1(ref_next.lift))
-    e_lift = e_lift / jnp.maximum(g, 0.1)  # m -> s of pulse width
+    g = lift_gain(m1, ff1(ref_next.lift))
+    # m/s; the 1e-6 m/s keeps the division finite for a floor of 0 or a degenerate model
+    g_floor = jnp.maximum(s.lift_gain_floor * largest_lift_gain(m1), 1e-6)
+    e_lift = e_lift / jnp.maximum(g, g_floor)  # m -> s of pulse width
     lag_ff = d1o_next
     at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
     held = at_limit & (jnp.sign(e_lift) == jnp.sign(state.i_lift))
