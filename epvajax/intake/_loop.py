@@ -449,20 +449,30 @@ def select_references(schedule: Schedule, state: ControllerState, closed, n_cycl
 
 def feedforward_laws(s: IntakeSettings, model: LevelTwoParams, c1, c2):
     """The lift and return feedforwards at the estimates, exact (level-two solutions) or
-    first order (Eqs. 3.19-3.21). **Returns** ``(m1, ff1, ff2)``: the model with ``c_f1 =
-    c1``, the pulse width ``ff1(y)`` (s) for a peak ``y`` (m) and the return time ``ff2(y)``
-    (s) from a return point ``y``."""
+    first order (Eqs. 3.19-3.21). **Returns** ``(m1, ff1, ff2, g_floor)``: the model with
+    ``c_f1 = c1``, the pulse width ``ff1(y)`` (s) for a peak ``y`` (m), the return time
+    ``ff2(y)`` (s) from a return point ``y``, and the lift PI's sensitivity floor (m/s,
+    :func:`lift_floor`; the model's sensitivity grid evaluated once a cycle)."""
     m1 = eqx.tree_at(lambda q: q.c_f1, model, c1)
     if s.feedforward == "exact":  # above the model's saturation: the floored line
         point = saturation_point(m1, s.lift_gain_floor)
         ff1 = lambda y: delta1_floored(m1, c1, y, point)  # noqa: E731
         ff2 = lambda y: return_time_exact(model, c2, y)  # noqa: E731
+        g_floor = point[2]
     elif s.feedforward == "first_order":
         ff1 = lambda y: delta1_first_order(m1, c1, y)  # noqa: E731
         ff2 = lambda y: delta2_first_order(model, c2, y)  # noqa: E731
+        g_floor = lift_floor(s, m1)
     else:
         raise ValueError(f"feedforward must be 'exact' or 'first_order', got {s.feedforward!r}")
-    return m1, ff1, ff2
+    return m1, ff1, ff2, g_floor
+
+
+def lift_floor(s: IntakeSettings, m1):
+    """The lift PI's sensitivity floor (m/s): ``lift_gain_floor`` times the model's largest
+    sensitivity, at least 1e-6 m/s (finite for a floor of 0 or a degenerate model); the
+    same value as :func:`saturation_point`'s ``g_f``."""
+    return jnp.maximum(s.lift_gain_floor * largest_lift_gain(m1), 1e-6)
 
 
 class _Feedforward(NamedTuple):
@@ -514,7 +524,8 @@ def feedforward_slope(s: IntakeSettings, state: ControllerState, lag, det: _Dete
 
 
 def lift_command(s: IntakeSettings, state: ControllerState, m1, ff1, ref_now: Reference,
-                 ref_next: Reference, det: _Detection, d1o_next, closed, slope, q=None):
+                 ref_next: Reference, det: _Detection, d1o_next, closed, slope, q=None,
+                 g_floor=None):
     """Step 4, the lift PI updated once a cycle (Fig. 3.17, L929): ``delta1_hat = delta1o(y_ref)
     + (K_p e + K_i sum(e)) / g`` with ``e = y_ref - y_measured`` and ``g`` the model's lift
     sensitivity ``dy_max / d delta_1`` at the feedforward, the integrator frozen in open
@@ -530,11 +541,11 @@ def lift_command(s: IntakeSettings, state: ControllerState, m1, ff1, ref_now: Re
     while the plant's does not, so without the floor the loop gain is unbounded there and
     the loop falls into a period-2 limit cycle. Above the lift where ``g`` reaches the floor
     the feedforward is the straight line of that slope (``delta1_floored``), so ``g`` is
-    the floor there."""
+    the floor there. `g_floor` is that floor (m/s) where the caller has it
+    (:func:`feedforward_laws`), else :func:`lift_floor`."""
     e_lift = ref_now.lift - det.pts.y_peak
     g = lift_gain(m1, ff1(ref_next.lift))
-    # m/s; the 1e-6 m/s keeps the division finite for a floor of 0 or a degenerate model
-    g_floor = jnp.maximum(s.lift_gain_floor * largest_lift_gain(m1), 1e-6)
+    g_floor = lift_floor(s, m1) if g_floor is None else g_floor
     e_lift = e_lift / jnp.maximum(g, g_floor)  # m -> s of pulse width
     lag_ff = d1o_next
     at_limit = (lag_ff + state.i_lift <= s.lag_min) | (lag_ff + state.i_lift >= s.lag_max)
@@ -671,11 +682,11 @@ def controller_update(
         q, good_soft = closed.astype(jnp.float64), state.good_soft
     ref_now, ref_next, n_closed, per = select_references(schedule, state, closed, n_cycles,
                                                          n_total)
-    m1, ff1, ff2 = feedforward_laws(s, model, idf.c1, idf.c2)
+    m1, ff1, ff2, g_floor = feedforward_laws(s, model, idf.c1, idf.c2)
     ff = feedforwards(model, m1, ff1, ff2, idf.c1, idf.c2, ref_next, det)
     fe, slope = feedforward_slope(s, state, state.cmd_lag, det, ff.d1o_meas, idf.ok)
     i_lift, lag_closed = lift_command(s, state, m1, ff1, ref_now, ref_next, det, ff.d1o_next,
-                                      closed, slope, q)
+                                      closed, slope, q, g_floor)
     i_close, delta2 = closing_command(s, state, ref_now, det, ff.d2o_next)
     i_open, on_closed = opening_command(s, state, ref_now, ref_next, det)
     off_closed = _off_command(s, ref_next, on_closed, lag_closed, delta2, on_time_default)
