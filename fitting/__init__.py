@@ -50,11 +50,13 @@ from ._result import FitResult as FitResult
 from ._result import ParamEstimate as ParamEstimate
 from ._stopping import MAX_REJECTIONS as MAX_REJECTIONS
 from ._stopping import accepted_step_verdict as accepted_step_verdict
+from ._stopping import below_resolution as below_resolution
 from ._stopping import gauss_newton_distance as gauss_newton_distance
 from ._stopping import gauss_newton_step as gauss_newton_step
 from ._stopping import is_small_loss_change as is_small_loss_change
 from ._stopping import is_small_step as is_small_step
 from ._stopping import no_progress as no_progress
+from ._stopping import promised_gain as promised_gain
 from ._stopping import stall_conditions as stall_conditions
 from ._stopping import stall_verdict as stall_verdict
 from ._summary import Z95 as Z95

@@ -23,11 +23,13 @@ from epvajax.lsq import LMState, lm_init, lm_propose, lm_update
 
 from ._stopping import (
     accepted_step_verdict,
+    below_resolution,
     gauss_newton_distance,
     gauss_newton_step,
     is_small_loss_change,
     is_small_step,
     no_progress,
+    promised_gain,
     stall_conditions,
     stall_verdict,
 )
@@ -128,9 +130,12 @@ def _try_gauss_newton(run: _LMRun, it, loss_old) -> tuple[bool, float]:
     return False, loss_gn
 
 
-def _rejected(run: _LMRun, it, pred, loss_old):
+def _rejected(run: _LMRun, it, pred, loss_old, loss_trial):
     """Book a rejected step. Returns None to go on, or ``(converged, reason)`` to stop.
 
+    Where the loss at the trial ``loss_trial`` missed the model's prediction by more than
+    the model promises all the way to its optimum, within ``resolution_gn_tol`` standard
+    errors (:func:`below_resolution`), the point is converged at the loss's resolution.
     Where no step makes progress (:func:`no_progress`) the point is an optimum if the local
     Gauss-Newton model agrees, the loss is at the solve's resolution, or the fit has
     settled (:func:`stall_conditions`); failing those, the Gauss-Newton optimum itself is
@@ -142,6 +147,12 @@ def _rejected(run: _LMRun, it, pred, loss_old):
         run.state = run.state._replace(r=run.res_fn(run.state.u))
         loss_old = _loss(run.state.r)
         run.eval_mode = True
+    d_gn, promised = promised_gain(run.state.jac, run.state.r, run.n_obs)
+    if below_resolution(d_gn, promised, loss_old, loss_trial, pred, s.resolution_gn_tol):
+        miss = abs(loss_trial - (loss_old - float(pred)))
+        return True, (f"at the loss's resolution: the Gauss-Newton optimum {d_gn:.2g} "
+                      f"standard errors away promises {promised:.3g} mm^2, less than the "
+                      f"loss missed its prediction by on a step ({miss:.3g} mm^2)")
     if not no_progress(pred, loss_old, run.rejections):
         return None
     d_gn, _ = gauss_newton_distance(run.state.jac, run.state.r, run.n_obs)
@@ -176,7 +187,7 @@ def lm_drive(full_fn, res_fn, u0, settings, n_obs: int, record) -> DriveResult:
     - `res_fn`: ``u -> r``, the residuals alone (trial points after the first rejection).
     - `u0`: the start (P,).
     - `settings`: the tolerances ``max_iter, xtol, ftol, se_tol, gn_tol, settle_tol,
-      stall_gn_tol`` (a :class:`FitSettings`).
+      stall_gn_tol, resolution_gn_tol`` (a :class:`FitSettings`).
     - `n_obs`: observed samples (the degrees of freedom are ``n_obs - P``).
     - `record`: ``record(iteration, loss, u, extra)``, at the start and each iterate.
 
@@ -203,7 +214,7 @@ def lm_drive(full_fn, res_fn, u0, settings, n_obs: int, record) -> DriveResult:
                 converged, reason = True, reason_
                 break
         else:
-            verdict = _rejected(run, it, pred, loss_old)
+            verdict = _rejected(run, it, pred, loss_old, _loss(r_new))
             if verdict is not None:
                 converged, reason = verdict
                 break

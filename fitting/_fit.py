@@ -76,6 +76,10 @@ class FitSettings:
     # below this many standard errors in every parameter, or if the Gauss-Newton optimum
     # is within stall_gn_tol standard errors (Mahalanobis)
     stall_gn_tol: float = 0.5
+    #: a rejected step whose loss missed the local model's prediction by more than the
+    #: model promises to its optimum ends the fit "at the loss's resolution" if that
+    #: optimum is within this many standard errors (Mahalanobis; 0 turns the rule off)
+    resolution_gn_tol: float = 1.0
     learning_rate: float = 0.02  # optax methods, in unconstrained units
     rtol: float | None = None  # ODE tolerance (rtol = atol, scaled state); None: the model's
     #: ODE step budget per period; None: the model's

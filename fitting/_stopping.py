@@ -3,9 +3,12 @@
 After an accepted step the fit has converged when any of four rules holds
 (:func:`accepted_step_verdict`): the step is small in standard errors, the local
 Gauss-Newton optimum is near, the step is small relative to ``|u|``, or the loss fell by a
-negligible fraction. When no step makes progress (:func:`no_progress`) the point is judged
-by :func:`stall_verdict`. Distances are in standard errors of the estimate, from the
-Gauss-Newton covariance ``s^2 (J^T J)^-1`` with ``s^2 = SSR / (N - P)``.
+negligible fraction. After a rejected step, a loss that missed the local model's
+prediction by more than the model promises to its optimum, that optimum near, ends the
+fit at the loss's resolution (:func:`below_resolution`). When no step makes progress
+(:func:`no_progress`) the point is judged by :func:`stall_verdict`. Distances are in
+standard errors of the estimate, from the Gauss-Newton covariance ``s^2 (J^T J)^-1`` with
+``s^2 = SSR / (N - P)``.
 """
 
 from __future__ import annotations
@@ -98,6 +101,32 @@ def no_progress(predicted: float, loss: float, rejections: int) -> bool:
     below ``1e-7`` of the loss (the ODE solve's own noise), or ``MAX_REJECTIONS`` steps in
     a row were rejected."""
     return float(predicted) <= 1e-7 * max(loss, 1e-300) or rejections >= MAX_REJECTIONS
+
+
+def promised_gain(jac, r, n_obs: int) -> tuple[float, float]:
+    """The Gauss-Newton distance d (standard errors, :func:`gauss_newton_distance`) and the
+    loss reduction the local model promises all the way to its optimum, ``s^2 d^2 / 2``
+    (mm^2; ``s^2 = SSR / (N - P)``)."""
+    d, _ = gauss_newton_distance(jac, r, n_obs)
+    rr = float(np.sum(np.asarray(r) ** 2))
+    s2 = rr / max(n_obs - np.asarray(jac).shape[1], 1)
+    return d, 0.5 * s2 * d * d
+
+
+def below_resolution(gn_distance: float, promised: float, loss_old: float,
+                     loss_trial: float, predicted: float, resolution_gn_tol: float) -> bool:
+    """Whether a rejected step shows that the loss cannot resolve the rest of the way.
+
+    The local model's optimum is within `resolution_gn_tol` standard errors and the whole
+    gain it promises there, `promised` (``s^2 d^2 / 2``, :func:`promised_gain`), is at most
+    how far the loss at the trial missed the model's prediction,
+    ``|loss_trial - (loss_old - predicted)|``: a loss whose noise in ``u`` (the ODE solve's
+    step sequence, the per-cycle shift's interpolation) is that large cannot confirm a
+    smaller gain, so further damped steps wander inside the noise. Non-finite losses never
+    count."""
+    miss = abs(loss_trial - (loss_old - float(predicted)))
+    return (np.isfinite(miss) and gn_distance <= resolution_gn_tol
+            and promised <= miss)
 
 
 def stall_conditions(gn_distance: float, loss: float, loss_start: float, last_se: float,

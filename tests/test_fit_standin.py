@@ -487,3 +487,49 @@ def test_standin_fit_at_its_bound_through_the_fit_pipeline(tmp_path):
     for n in epvajax.PARAM_NAMES:
         assert np.asarray(getattr(back, n)).tobytes() == \
             np.asarray(getattr(res.params, n)).tobytes(), n
+
+
+def test_below_resolution_rule():
+    """The loss missed its prediction by at least the model's whole promised gain, the
+    model's optimum within the tolerance: stop; a smaller miss, a farther optimum or a
+    non-finite loss: go on. The promised gain is s^2 d^2 / 2."""
+    rule = fitting.below_resolution
+    # loss 1.0, predicted gain 1e-4, trial at 1.0 + 5e-5: missed by 1.5e-4
+    assert rule(0.9, 1.5e-4 * (1 - 1e-9), 1.0, 1.0 + 5e-5, 1e-4, 1.0)
+    assert not rule(0.9, 1.5e-4 * (1 + 1e-9), 1.0, 1.0 + 5e-5, 1e-4, 1.0)
+    assert not rule(np.nextafter(1.0, 2), 1e-6, 1.0, 1.0 + 5e-5, 1e-4, 1.0)
+    assert not rule(0.9, 1e-6, 1.0, float("nan"), 1e-4, 1.0)
+    assert rule(0.0, 0.0, 1.0, 1.0, 0.0, 0.0)  # d 0 <= tol 0, promised 0 <= miss 0
+    jac = jnp.asarray(np.random.default_rng(1).normal(size=(40, 2)))
+    r = jnp.asarray(np.random.default_rng(2).normal(size=40))
+    d, gain = fitting.promised_gain(jac, r, 40)
+    s2 = float(r @ r) / 38
+    assert d == pytest.approx(fitting.gauss_newton_distance(jac, r, 40)[0], rel=1e-12)
+    assert gain == pytest.approx(0.5 * s2 * d * d, rel=1e-12)
+
+
+def test_lm_drive_stops_where_the_loss_cannot_resolve_the_model():
+    """A linear problem whose residuals carry a jagged term (amplitude 1e-3, frequency
+    1e7 in sum(u): noise in u at the scale of the last steps) that its Jacobian does not
+    see, as the ODE solve's step sequence is to the bench fit: the rule ends the fit at the
+    first rejection (3 iterations against 7 with it off), within 0.2 standard errors of
+    the smooth part's least-squares optimum."""
+    rng = np.random.default_rng(5)
+    a = jnp.asarray(rng.normal(size=(30, 3)))
+    b = a @ jnp.array([0.3, -1.2, 2.0]) + 0.01 * jnp.asarray(rng.normal(size=30))
+    v = jnp.asarray(rng.normal(size=30))
+
+    def res(u):
+        return a @ u - b + 1e-3 * jnp.sin(1e7 * jnp.sum(u)) * v
+
+    u_ls = np.linalg.lstsq(np.asarray(a), np.asarray(b), rcond=None)[0]
+    outs = [fitting.lm_drive(lambda u: (res(u), a), res, jnp.zeros(3),
+                             FitSettings(resolution_gn_tol=tol), 30, lambda *x, **k: None)
+            for tol in (1.0, 0.0)]
+    on, off = outs
+    assert on.converged and on.reason.startswith(
+        "at the loss's resolution: the Gauss-Newton optimum 0.35 standard errors away")
+    assert (on.iterations, off.iterations) == (3, 7)
+    r = np.asarray(a @ on.u - b)
+    du = np.asarray(on.u) - u_ls
+    assert np.sqrt(du @ np.asarray(a.T @ a) @ du / (r @ r / 27)) < 0.2
