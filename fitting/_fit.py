@@ -8,6 +8,7 @@ import time
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -281,8 +282,13 @@ def fit(
     full_fn = _memo_full(problem.model)
     t_start = time.perf_counter()
     history, record = _recorder(problem, t_start, callback)
+    t0 = time.perf_counter()
+    jax.block_until_ready(full_fn(problem.u0)[1])  # remembered: the probe and LM reuse it
+    first_s = time.perf_counter() - t0  # compilation included
     check_fit_start(problem, full_fn, lambda v: _RES_JIT(problem.model, v))
     result = drive_problem(problem, s, full_fn, record)
+    if s.method == "lm":  # its own first call found the start evaluated
+        result = result._replace(first_evaluation_s=first_s)
     wall = time.perf_counter() - t_start
     out = summarize(problem, result, full_fn, s, history, wall, evaluate_full)
     if s.intervals == "profile":

@@ -106,6 +106,8 @@ def test_noise_free_recovery_within_half_percent(clean_rec):
         assert res.parameters[n].value == pytest.approx(float(getattr(TRUE, n)), rel=5e-3)
     assert res.rmse_mm < 1e-3  # < 1 um: the model reproduces its own data
     assert res.history[0]["loss"] > 100 * res.history[-1]["loss"]
+    # the first evaluation's time (its compilation) is measured before the start probe
+    assert 0.0 < res.compile_time_s < res.history[0]["time_s"]
     doc = res.to_json()
     assert set(doc["parameters"]["c_f"]) == {"value", "stderr", "ci95"}
     json.dumps(doc)  # serialisable, no NaN objects
