@@ -155,7 +155,6 @@ def _rejected(run: _LMRun, it, pred, loss_old, loss_trial):
                       f"loss missed its prediction by on a step ({miss:.3g} mm^2)")
     if not no_progress(pred, loss_old, run.rejections):
         return None
-    d_gn, _ = gauss_newton_distance(run.state.jac, run.state.r, run.n_obs)
     near, tiny, settled = stall_conditions(d_gn, loss_old, run.loss_start, run.last_se,
                                            s.stall_gn_tol, s.settle_tol)
     refuted, gn_rise = False, 0.0
