@@ -177,6 +177,10 @@ BAD = {
         lambda t, p: _mutate(t, lambda ls, h: _set_cell(ls, h, 12, 1, "abc")),
         r"line \d+, column 'lift_mm': 'abc' is not a number",
     ),
+    "blank line inside": (
+        lambda t, p: _mutate(t, lambda ls, h: ls.__setitem__(h + 25, "")),
+        r"line \d+ has 0 fields, the header has 5",
+    ),
     "short row": (
         lambda t, p: _mutate(t, lambda ls, h: ls.__setitem__(h + 20, "0.1,2")),
         r"line \d+ has 2 fields, the header has 5",
@@ -363,3 +367,27 @@ def test_load_params_file_bad(tmp_path, content, pattern):
     assert str(ei.value).startswith(str(f))
     with pytest.raises(EpvaError, match="no such file"):
         load_params_file(tmp_path / "none.json", default_params())
+
+
+def test_numeric_reader_equals_cell_reader(tmp_path):
+    """The fast reader of all-number rows (NumPy's) gives the same doubles as the cell by
+    cell one, over number spellings a bench export may use; a quoted cell, which it
+    declines, is read by the cell reader."""
+    from epvajax.bench._csv import _numeric_columns, _read_cells
+
+    header = ["a", "b", "c"]
+    body = [" 1.5,+2,1e-3", ".5,-0.0,3.000000000000001", "1E+2, 7 ,0.1", "", ""]
+    fast = _numeric_columns(header, body)
+    slow = _read_cells("x.csv", header, body, 2)
+    for h in header:
+        ref = np.asarray(slow[h], dtype=np.float64)
+        assert np.array_equal(fast[h], ref) and fast[h].tobytes() == ref.tobytes(), h
+    assert _numeric_columns(header, ['"1",2,3']) is None
+    assert _numeric_columns(header, ["1,2,3", "", "4,5,6"]) is None
+    assert _numeric_columns(header, ["1,2"]) is None
+    text = _good_text(tmp_path)
+    quoted = _mutate(text, lambda ls, h: _set_cell(ls, h, 5, 1, '"0.5"'))
+    (tmp_path / "q.csv").write_text(quoted)
+    r_q, _ = read_bench_csv(tmp_path / "q.csv")
+    r_0, _ = read_bench_csv(tmp_path / "good.csv")
+    assert r_q.lift[5] == 0.5e-3 and np.array_equal(np.delete(r_q.lift, 5), np.delete(r_0.lift, 5))

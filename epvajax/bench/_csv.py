@@ -191,6 +191,32 @@ def _read_header(path: str, line: str, header_line: int, mapped: bool) -> list[s
     return header
 
 
+def _numeric_columns(header: list[str], body: list[str]) -> dict | None:
+    """The data rows as float64 columns keyed by column name, where every row is
+    ``len(header)`` plain numbers (the common case, parsed by NumPy's reader in C); else
+    ``None``, and :func:`_read_cells` reads the cells one by one and names what is wrong.
+
+    Both convert each number by correct rounding, so they give the same doubles. Blank
+    lines at the end are dropped; one inside (which NumPy would skip) or a quoted cell
+    makes this decline."""
+    n = len(body)
+    while n and not body[n - 1].strip():
+        n -= 1
+    if n == 0:
+        return None
+    text = "\n".join(body[:n])
+    if '"' in text:
+        return None
+    try:
+        arr = np.loadtxt(io.StringIO(text), delimiter=",", dtype=np.float64, ndmin=2,
+                         comments=None)
+    except ValueError:
+        return None
+    if arr.shape != (n, len(header)):
+        return None
+    return {h: np.ascontiguousarray(arr[:, j]) for j, h in enumerate(header)}
+
+
 def _read_cells(path: str, header: list[str], body: list[str], first_line: int) -> dict:
     """The data rows as columns of stripped cell text, keyed by column name."""
     rows = list(csv.reader(body))
@@ -217,7 +243,10 @@ def read_csv_table(path, mapped: bool = False) -> Table:
         _fail(path, "no header row (only comments)")
     header = _read_header(path, lines[i], i + 1, mapped)
     first_line = i + 2
-    cells = _read_cells(path, header, lines[i + 1:], first_line)
+    body = lines[i + 1:]
+    cells = _numeric_columns(header, body)
+    if cells is None:
+        cells = _read_cells(path, header, body, first_line)
     return Table(source=path, values=cells, meta=meta, first_line=first_line,
                  number=functools.partial(_column, path, first_line), what="column")
 
