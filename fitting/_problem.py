@@ -283,17 +283,19 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
     params_b = broadcast_params(params, k * c)
 
     def period(carry, s):
-        y, _, res = carry
+        y, res = carry
         y_in = jnp.where((s <= start)[:, None], y_rest, y)
         d = jax.tree.map(lambda a, b: jnp.where(s < nw, a, b), wd, cyc)
         ys, y_end, r, _ = solve_batch(params_b, d, y_in, 1, n, dt, rtol=tol["rtol"],
                                       atol=tol["atol"], max_steps=tol["max_steps"],
                                       save=(LIFT_INDEX,))
-        return (y_end, ys[:, :, 0], jnp.maximum(res, jnp.where(s >= start, r, 0))), None
+        return (y_end, jnp.maximum(res, jnp.where(s >= start, r, 0))), ys[:, :, 0]
 
-    init = (y_rest, jnp.zeros((k * c, n)), jnp.zeros(k * c, dtype=jnp.int32))
-    (_, lift, res), _ = jax.lax.scan(period, init, jnp.arange(nw + 1))
-    return lift.reshape(k, c, n), res.reshape(k, c)
+    # The lift is a per-period output, not a carry: a carry whose tangent starts at zero
+    # makes JAX trace the loop's derivative twice (once to find which tangents are nonzero).
+    init = (y_rest, jnp.zeros(k * c, dtype=jnp.int32))
+    (_, res), lifts = jax.lax.scan(period, init, jnp.arange(nw + 1))
+    return lifts[-1].reshape(k, c, n), res.reshape(k, c)
 
 
 def delay_offset(group: Group, lift, shift, offsets):

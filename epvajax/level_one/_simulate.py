@@ -148,6 +148,12 @@ def _segments(drive: Drive, cycles: int):
     return edges, jnp.stack([c1, c2], axis=-1)
 
 
+#: The batched solver's fields are jitted with ``inline=True``: JAX then traces the 20-state
+#: field once per argument shape and reuses that trace at each of the solver's several calls
+#: (first stage, stages, the derivative's loops), and inlines it, so the compiled program
+#: is the same as without the jit (bit for bit the same results). The default fit's
+#: residual program traces in 0.14 s instead of 1.2 s (docs/RESULTS.md, fit cost).
+@functools.partial(jax.jit, inline=True)
 def _segment_field(u, lane, cmd):
     """The scaled vector field of one lane in one segment (the batched solver's field)."""
     params, drive = lane
@@ -163,6 +169,7 @@ def _segment_commands(ts, lane):
 _SCALE_F = tuple(float(x) for x in _SCALE)
 
 
+@functools.partial(jax.jit, inline=True)
 def _segment_terms(u, lane, cmd):
     """``_segment_field`` term by term: ``u`` a tuple of the 20 scaled components, and the
     scaled rates returned as a tuple (the batched solver's one-lane forward-mode layout)."""
