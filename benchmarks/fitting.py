@@ -200,10 +200,13 @@ def ours_only(args):
     res = fitting.fit(recs, base, settings,
                       callback=lambda *a: cpu.append(time.process_time() - c0) if not cpu else None)
     t_total, cpu_total = time.perf_counter() - t0, time.process_time() - c0
+    # the same compiled program at the fitted parameters (nuisances at zero): a new point,
+    # so that no memo of the fit answers it
+    at_fit = fitting.build_problem(recs, res.params, settings)
     one = []
     for _ in range(2):
         t1 = time.perf_counter()
-        jax.block_until_ready(res.evaluate())
+        jax.block_until_ready(fitting.evaluate_full(at_fit.model, at_fit.u0))
         one.append(time.perf_counter() - t1)
     doc = dict(
         wall_s=t_total, cpu_s=cpu_total, first_evaluation_s=res.compile_time_s,
