@@ -3,10 +3,13 @@
 A forward-mode Jacobian that is wrong (non-finite, or orders of magnitude off where a
 solver's sensitivities go unstable) makes a least-squares fit stop at its start values
 with nothing worse than an identifiability warning. So before the first iteration every
-forward-mode column ``J d`` (``d`` a direction of :meth:`FitModel._ad_tangents`: one per
-global parameter, one per per-cycle nuisance kind) is compared with a one-sided difference
-of the residuals along ``d``, ``(r(u + h d) - r(u)) / h``: one residual evaluation per
-column. A non-finite column, or one whose distance from its probe is more than
+forward-mode column ``J d`` whose direction reaches the ODE solve (``d`` a direction of
+:meth:`FitModel._ad_tangents` in :meth:`FitModel._solve_tangents`: the physical parameters,
+the supply corrections, a forward-mode lag) is compared with a one-sided difference of the
+residuals along ``d``, ``(r(u + h d) - r(u)) / h``: one residual evaluation per column.
+The offset and shift columns act on the solve's output only, so theirs are the exact
+derivatives of that algebra, and are not probed (three residual evaluations fewer at the
+default fit's start). A non-finite column, or one whose distance from its probe is more than
 :data:`PROBE_FACTOR` times the probe's size (or whose size is that far from the probe's),
 stops the fit with one line naming the column, the solver and its tolerance.
 """
@@ -79,14 +82,16 @@ def check_columns(cols, probes, names, where: str) -> None:
 
 
 def check_start_jacobian(model, u0, full_fn, res_fn, names, where: str) -> None:
-    """Probe the forward-mode columns of the fit's Jacobian at ``u0`` (see the module
-    docstring). ``full_fn(u) -> (r, J, ...)`` and ``res_fn(u) -> r`` are the fit's own
-    programs; ``names`` names the global parameters (the per-cycle kinds are named by
-    kind). Raises :class:`EpvaError` on a bad column."""
+    """Probe the forward-mode columns of the fit's Jacobian that reach the solve at ``u0``
+    (see the module docstring). ``full_fn(u) -> (r, J, ...)`` and ``res_fn(u) -> r`` are
+    the fit's own programs; ``names`` names the global parameters (the per-cycle kinds are
+    named by kind). Raises :class:`EpvaError` on a bad column."""
     r, jac = full_fn(u0)[:2]
-    directions = np.asarray(model._ad_tangents(u0))
+    idx = list(model._solve_tangents())
+    directions = np.asarray(model._ad_tangents(u0))[idx]
     labels = list(names)[: model.n_global]
     labels += [f"the per-cycle {k}" for k in model._ad_kinds()]
+    labels = [labels[i] for i in idx]
     cols, probes = probe_columns(res_fn, np.asarray(u0), r, jac, directions)
     check_columns(cols, probes, labels, where)
 

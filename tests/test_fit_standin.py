@@ -533,3 +533,35 @@ def test_lm_drive_stops_where_the_loss_cannot_resolve_the_model():
     r = np.asarray(a @ on.u - b)
     du = np.asarray(on.u) - u_ls
     assert np.sqrt(du @ np.asarray(a.T @ a) @ du / (r @ r / 27)) < 0.2
+
+
+def test_start_probe_checks_the_columns_that_reach_the_solve(problem):
+    """The start probe takes one residual evaluation per direction that reaches the ODE
+    solve (physical parameters, supply corrections) and none for the offsets and shifts,
+    whose columns are exact derivatives of the post-processing: a wrong physical column
+    stops the fit naming it; an offset column is not looked at."""
+    from fitting._probe import check_start_jacobian
+
+    m, u = problem
+    u = u + 0.05
+    r, jac = _full(m, u)[:2]
+    jac = np.asarray(jac)
+    names = [f"g{i}" for i in range(m.n_global)]
+    calls = []
+
+    def res_fn(v):
+        calls.append(v)
+        return _res(m, v)
+
+    def with_col(col, factor):
+        bad = jac.copy()
+        bad[:, col] *= factor
+        return lambda v: (r, bad)
+
+    solve_idx = m._solve_tangents()
+    off = next(m.n_phys + j for j, (kind, _) in enumerate(m.nuis_index) if kind == "offset")
+    assert off not in solve_idx
+    check_start_jacobian(m, u, with_col(off, 1e3), res_fn, names, "test")
+    assert len(calls) == len(solve_idx) < len(m._ad_tangents(u))
+    with pytest.raises(EpvaError, match="column for g0 is .*x off"):
+        check_start_jacobian(m, u, with_col(0, 1e3), res_fn, names, "test")
