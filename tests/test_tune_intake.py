@@ -27,6 +27,7 @@ from epvajax.tune import (
     LINEAR_TUNABLE,
     IntakeProblem,
     IntakeTuneSettings,
+    TuneResult,
     apply_gains,
     calibrate_slope_mean,
     cost_terms,
@@ -83,6 +84,22 @@ def test_gains_file_round_trip_and_refusals(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"valve": "intake", "settings": {"a": "x"}}))
     with pytest.raises(EpvaError, match="settings.a"):
         read_gains(tmp_path / "bad.json")
+
+
+def test_tune_result_writes_its_gains_file(tmp_path):
+    """Either valve's :class:`TuneResult` writes the gains file of what it holds."""
+    for valve, settings in (("intake", {"ki_lift": 0.6}), ("exhaust", {"ki": 0.3})):
+        res = TuneResult(valve=valve, rpm=600.0, plant="level_one", settings=None,
+                         values=settings, hand={k: 1.0 for k in settings},
+                         history=np.array([2.0, 1.0]), wall_s=np.array([0.1, 0.2]),
+                         compile_s=0.0, cost_before=2.0, cost_after=1.0,
+                         tuned_for={"runs": 3})
+        doc = res.write(tmp_path / f"{valve}.json")
+        assert doc == {**res.gains(), "epvajax_version": ej.__version__}
+        got_valve, vals, meta = read_gains(tmp_path / f"{valve}.json")
+        assert (got_valve, vals, meta["rpm"], meta["plant"]) == (valve, settings, 600.0,
+                                                                  "level_one")
+        assert meta["tuned_for"] == {"runs": 3}
 
 
 def test_log_parametrisation_round_trip():
@@ -360,8 +377,9 @@ def test_tiny_tune_writes_gains_that_control_reads(l2_cost, tmp_path, capsys):
                             iters=2, free=SLOW_NAMES, weights=WEIGHTS)
     res = tune_intake(ts, problem=pr, progress=False)
     assert len(res.history) == 3 and res.cost_after <= res.cost_before
+    assert (res.valve, res.rpm, res.plant) == ("intake", 1200.0, "level_two")
     path = tmp_path / "g.json"
-    write_gains(path, "intake", 1200, "level_two", res.values, res.tuned_for)
+    res.write(path)
     valve, vals, meta = read_gains(path)
     assert set(vals) == set(SLOW_NAMES) and meta["tuned_for"]["runs"] == 2
     rc = main(["control", "intake", "--plant", "level_two", "--reference", "9,6",

@@ -75,12 +75,12 @@ def _check(args):
         raise EpvaError(f"--cycles must be >= 2, got {args.cycles}")
 
 
-def _finish(args, valve, res, rpm, plant):
-    """Write the gains file and the plot, print the summary (what was tuned on what)."""
-    from epvajax.tune import write_gains
-
+def _finish(args, res):
+    """Write the gains file and the plot of a :class:`epvajax.tune.TuneResult`, print the
+    summary (what was tuned on what)."""
+    valve, rpm, plant = res.valve, res.rpm, res.plant
     if args.out:
-        write_gains(args.out, valve, rpm, plant, res.values, res.tuned_for)
+        res.write(args.out)
     if args.plot:
         from epvajax.tune import plot_cost_history
 
@@ -116,7 +116,7 @@ def run_intake(args):
         print(f"epvajax tune intake: tuning on the {args.tune_plant} plant for the "
               f"{args.plant} plant", file=sys.stderr)
     res = tune_intake(ts, progress=False if args.quiet else None)
-    return _finish(args, "intake", res, args.rpm, args.plant)
+    return _finish(args, res)
 
 
 def run_exhaust(args):
@@ -129,4 +129,4 @@ def run_exhaust(args):
         kw["rpm"] = args.rpm
     ts = ExhaustTuneSettings(**kw)
     res = tune_exhaust(ts, progress=False if args.quiet else None)
-    return _finish(args, "exhaust", res, ts.rpm, ts.plant)
+    return _finish(args, res)

@@ -17,7 +17,6 @@ from ._cost import intake_cost as intake_cost
 from ._exhaust import EXHAUST_CASES as EXHAUST_CASES
 from ._exhaust import EXHAUST_TUNABLE as EXHAUST_TUNABLE
 from ._exhaust import ExhaustCostTerms as ExhaustCostTerms
-from ._exhaust import ExhaustTuneResult as ExhaustTuneResult
 from ._exhaust import ExhaustTuneSettings as ExhaustTuneSettings
 from ._exhaust import evaluate_exhaust as evaluate_exhaust
 from ._exhaust import exhaust_cost as exhaust_cost
@@ -42,10 +41,10 @@ from ._optimize import adam_clipped as adam_clipped
 from ._optimize import optimize as optimize
 from ._optimize import plot_cost_history as plot_cost_history
 from ._prior import calibrate_slope_mean as calibrate_slope_mean
+from ._result import TuneResult as TuneResult
 from ._seeds import EVAL_SEED_MIN as EVAL_SEED_MIN
 from ._seeds import evaluation_seeds as evaluation_seeds
 from ._seeds import tuning_seeds as tuning_seeds
-from ._tune import TuneResult as TuneResult
 from ._tune import evaluate_intake as evaluate_intake
 from ._tune import intake_problem as intake_problem
 from ._tune import make_cost as make_cost

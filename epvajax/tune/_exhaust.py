@@ -50,8 +50,8 @@ from ..exhaust import (
     with_table,
 )
 from ..units import MM, MS
-from ._gains import write_gains
-from ._optimize import optimize, plot_cost_history
+from ._optimize import optimize
+from ._result import TuneResult
 from ._seeds import evaluation_seeds, tuning_seeds
 
 #: The exhaust loop's tunable settings (names of :class:`epvajax.exhaust.ExhaustSettings`).
@@ -309,44 +309,8 @@ def exhaust_value_and_grad(settings: ExhaustTuneSettings, seeds, *, smooth=True)
 # --- tuning ------------------------------------------------------------------------------
 
 
-class ExhaustTuneResult(NamedTuple):
-    """What :func:`tune_exhaust` returns: the tuned values and the hand values (SI, by
-    setting name), the smoothed cost's history (index 0 the hand settings), the wall time
-    after each evaluation (s), the compile time (s), the real-time (hard) cost before and
-    after on the tuning seeds, the gains file's ``tuned_for`` record, the best point in
-    the tuning space."""
-
-    values: dict
-    hand: dict
-    history: np.ndarray
-    wall_s: np.ndarray
-    compile_s: float
-    cost_before: float
-    cost_after: float
-    tuned_for: dict
-    theta: dict
-    rpm: float
-    plant: str
-
-    def gains(self) -> dict:
-        """The gains-file record: ``valve``, ``rpm``, ``plant``, ``settings``, ``tuned_for``."""
-        return dict(valve="exhaust", rpm=self.rpm, plant=self.plant,
-                    settings=dict(self.values), tuned_for=self.tuned_for)  # fmt: skip
-
-    def write(self, path) -> dict:
-        """Write the gains file (:func:`epvajax.tune.write_gains`)."""
-        g = self.gains()
-        return write_gains(path, "exhaust", g["rpm"], g["plant"], g["settings"],
-                           g["tuned_for"])  # fmt: skip
-
-    def plot(self, ax=None):
-        """The smoothed cost against iteration (:func:`epvajax.tune.plot_cost_history`)."""
-        return plot_cost_history({"gradient (Adam)": self.history}, ax=ax,
-                                 title="exhaust tuning: smoothed cost")  # fmt: skip
-
-
 def tune_exhaust(settings: ExhaustTuneSettings | None = None, *,
-                 progress: bool | None = None) -> ExhaustTuneResult:  # fmt: skip
+                 progress: bool | None = None) -> TuneResult:  # fmt: skip
     """Tune the exhaust loop's settings by clipped Adam on :func:`exhaust_cost`.
 
     From the hand settings (:func:`epvajax.exhaust.default_settings`), ``settings.iters``
@@ -354,7 +318,7 @@ def tune_exhaust(settings: ExhaustTuneSettings | None = None, *,
     real-time (hard) loop's cost on the same seeds is not worse than the hand settings'
     (else the hand settings are returned).
 
-    **Returns:** an :class:`ExhaustTuneResult` (``.write(path)`` the gains file).
+    **Returns:** a :class:`~epvajax.tune.TuneResult` (``.write(path)`` the gains file).
     """
     ts = (ExhaustTuneSettings() if settings is None else settings).check()
     hand_s = _settings_for(ts)
@@ -383,11 +347,10 @@ def tune_exhaust(settings: ExhaustTuneSettings | None = None, *,
         smoothed_best={k: float(getattr(smoothed_best, k)) for k in ts.tunable},
         hard_cost_at_smoothed_best=cost_after,
     )  # fmt: skip
-    return ExhaustTuneResult(values=values, hand=hand, history=res.history,
-                             wall_s=res.wall_s, compile_s=res.compile_s,
-                             cost_before=cost_before, cost_after=min(cost_after, cost_before),
-                             tuned_for=tuned_for, theta={k: float(v) for k, v in best.items()},
-                             rpm=float(ts.rpm), plant=ts.plant)  # fmt: skip
+    return TuneResult(valve="exhaust", rpm=float(ts.rpm), plant=ts.plant, settings=tuned,
+                      values=values, hand=hand, history=res.history, wall_s=res.wall_s,
+                      compile_s=res.compile_s, cost_before=cost_before,
+                      cost_after=min(cost_after, cost_before), tuned_for=tuned_for)
 
 
 # --- evaluation --------------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -19,7 +18,7 @@ from ..intake._reduction import SLOPE_MEMORY
 from ..units import BENCH_DT, MM, MS, rpm_to_period_s
 from ._cost import IntakeTuneSettings, _bench_case, cost_terms, intake_cost
 from ._intake import IntakeProblem, from_unconstrained, to_unconstrained
-from ._optimize import optimize, plot_cost_history
+from ._optimize import optimize
 from ._prior import (
     calibrate_slope_mean,
     hard_cost,
@@ -27,6 +26,7 @@ from ._prior import (
     hard_records_plants,
     stack_problems,
 )
+from ._result import TuneResult
 from ._seeds import evaluation_seeds
 
 
@@ -91,28 +91,6 @@ def seed_keys(seeds):
     """The PRNG keys of a batch of seeds (``jax.random.PRNGKey(seed)``, as
     :func:`~epvajax.intake.intake_run` draws them)."""
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-
-
-class TuneResult(NamedTuple):
-    """What :func:`tune_intake` returns: the tuned :class:`~epvajax.intake.IntakeSettings`
-    (hard loop), the tuned values and the hand values (SI), the cost's history (index 0 the
-    hand settings, smoothed cost), the wall time after each evaluation (s), the compile time
-    (s), the hard cost before and after, the gains file's ``tuned_for`` record."""
-
-    settings: object
-    values: dict
-    hand: dict
-    history: np.ndarray
-    wall_s: np.ndarray
-    compile_s: float
-    cost_before: float
-    cost_after: float
-    tuned_for: dict
-
-    def plot(self, ax=None):
-        """The cost against iteration (:func:`~epvajax.tune.plot_cost_history`)."""
-        return plot_cost_history({"gradient (Adam)": self.history}, ax=ax,
-                                 title="intake tuning: smoothed cost")
 
 
 def _value_and_jacfwd(f):
@@ -214,7 +192,8 @@ def tune_intake(settings: IntakeTuneSettings | None = None, *, problem=None,
         values = dict(hand)
     tuned_for = _tuned_for(ts, problem, names, hand, calib, history, wall, compile_s,
                            (cost_before, min(cost_after, cost_before), keep), t0)
-    return TuneResult(settings=tuned if keep else problem.settings, values=values, hand=hand,
+    return TuneResult(valve="intake", rpm=float(ts.rpm), plant=ts.plant,
+                      settings=tuned if keep else problem.settings, values=values, hand=hand,
                       history=history, wall_s=wall, compile_s=compile_s,
                       cost_before=cost_before, cost_after=min(cost_after, cost_before),
                       tuned_for=tuned_for)
