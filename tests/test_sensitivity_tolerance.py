@@ -99,11 +99,8 @@ def test_probe_passes_a_right_jacobian_and_names_a_wrong_column():
 P = e.default_params("bench")
 OP = e.OperatingPoint(80.0, 24.0, 0.25, 5.0)
 BUDGET = e.level_one.step_budget(3, 1e-11, 1e-11)
-#: Tolerances checked here, a loose and a tight one: forward mode was wrong at both before
-#: the tangents' error control (the experiment sweeps 1e-5 .. 1e-10). Reverse mode over
-#: plain steps (the default) is not asserted: it blows up at 1e-5 along this direction;
-#: over held steps (not the default, docs/MODEL.md "Integration") it is, below.
-RTOLS = (1e-5, 1e-8)
+#: Plain reverse mode (the default adjoint) is not asserted: it blows up at 1e-5 along this
+#: direction; over held steps (not the default, docs/MODEL.md "Integration") it is, below.
 
 
 def _loss(x, rtol, adjoint):
@@ -121,18 +118,6 @@ def _central_difference(h=2e-3):
     """The derivative of ``_loss`` at X0 along V by central differences at rtol 1e-11."""
     return float(_loss(X0 + h * V, 1e-11, "reverse") - _loss(X0 - h * V, 1e-11, "reverse")) / (
         2 * h)
-
-
-@pytest.mark.slow
-def test_forward_mode_agrees_with_central_differences_over_three_cycles():
-    x0, v = X0, V
-    fd = _central_difference()
-    errs = []
-    for rtol in RTOLS:
-        jvp = float(jax.jvp(lambda x: _loss(x, rtol, "forward"), (x0,), (v,))[1])
-        assert abs(jvp - fd) < 1e-2 * abs(fd), (rtol, jvp, fd)
-        errs.append(abs(jvp - fd))
-    assert errs[-1] <= errs[0]
 
 
 def test_held_step_directions_are_relative_and_span_the_leaves():
@@ -188,7 +173,7 @@ def test_held_steps_keep_the_adjoint_of_a_stiff_mode_at_rest_right():
 RTOLS_ALL = (1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
 
 
-@pytest.mark.check  # two modes at six tolerances: minutes on the idle 2-core machine
+@pytest.mark.slow  # two modes at six tolerances: about 75 s on the idle 2-core machine
 def test_jvp_and_held_vjp_agree_with_central_differences_at_every_tolerance():
     """Forward mode's JVP and ``adjoint="reverse_held"``'s VJP along the mixed direction,
     over three bench cycles, at rtol 1e-5 .. 1e-10: each within 1e-2 of the central

@@ -66,7 +66,7 @@ def optimize(value_and_grad, x0, *, iters: int, learning_rate: float = 0.05,
             if i > 0:
                 c, g = value_and_grad(x)
                 c = float(c)
-            norm = float(optax.global_norm(g))
+            norm = float(optax.tree.norm(g))
             hist.append(c)
             gn.append(norm)
             wall.append(time.perf_counter() - t0)
