@@ -277,7 +277,7 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
         wd = jax.tree.map(lambda x: x[group.warm_lane],
                           _shift_supply(group.warm_drive, supply_dp[group.warm_rec]))
     wd = jax.tree.map(tile, wd)
-    y_rest = jax.vmap(lambda d: rest_state(params, d))(wd)
+    y_rest = _tangent_like(jax.vmap(lambda d: rest_state(params, d))(wd), params)
     nw = 0 if warmup == "rest" else group.n_warm
     start = tile(nw - group.warm_periods) if nw else jnp.zeros(k * c, dtype=jnp.int32)
     params_b = broadcast_params(params, k * c)
@@ -296,6 +296,32 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
     init = (y_rest, jnp.zeros(k * c, dtype=jnp.int32))
     (_, res), lifts = jax.lax.scan(period, init, jnp.arange(nw + 1))
     return lifts[-1].reshape(k, c, n), res.reshape(k, c)
+
+
+@jax.custom_jvp
+def _tangent_like(y, like):
+    """``y`` unchanged; in forward mode its tangent is ``y``'s own made explicit (zeros where
+    ``y`` has none) and batched along ``like``'s tangents.
+
+    Why: the rest state does not depend on the fitted parameters, so the warm-up scan's
+    carry would start with a symbolic zero tangent, unbatched; JAX's scan derivative and
+    its batching rule then each trace the loop twice to find that the carry's tangent is
+    nonzero and batched. Started so, the error-controlled tangent solve is traced twice
+    instead of four times (the default fit's Jacobian program: 10.3 -> 6.1 s of tracing,
+    docs/RESULTS.md). The values, and the tangents' values, are the same."""
+    return y
+
+
+@_tangent_like.defjvp
+def _tangent_like_jvp(primals, tangents):
+    y, _ = primals
+    ty, t_like = tangents
+    leaves = [t for t in jax.tree_util.tree_leaves(t_like)
+              if jnp.issubdtype(jnp.result_type(t), jnp.inexact)]
+    if not leaves:
+        return y, ty
+    tag = sum(jnp.sum(t) for t in leaves)  # any batched tangent batches it
+    return y, jnp.where(True, ty, tag)  # ty exactly (a select, no arithmetic)
 
 
 def delay_offset(group: Group, lift, shift, offsets):
