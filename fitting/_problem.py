@@ -291,8 +291,9 @@ def group_lift_raw(params, group: Group, supply_dp, warmup: str, dlag, rtol=None
                                       save=(LIFT_INDEX,))
         return (y_end, jnp.maximum(res, jnp.where(s >= start, r, 0))), ys[:, :, 0]
 
-    # The lift is a per-period output, not a carry: a carry whose tangent starts at zero
-    # makes JAX trace the loop's derivative twice (once to find which tangents are nonzero).
+    # The lift is a per-period output, not a carry: a carry whose tangent starts as a
+    # symbolic zero makes JAX trace the loop's derivative twice (see _tangent_like, which
+    # starts the state's carry with an explicit tangent for the same reason).
     init = (y_rest, jnp.zeros(k * c, dtype=jnp.int32))
     (_, res), lifts = jax.lax.scan(period, init, jnp.arange(nw + 1))
     return lifts[-1].reshape(k, c, n), res.reshape(k, c)
@@ -307,7 +308,7 @@ def _tangent_like(y, like):
     carry would start with a symbolic zero tangent, unbatched; JAX's scan derivative and
     its batching rule then each trace the loop twice to find that the carry's tangent is
     nonzero and batched. Started so, the error-controlled tangent solve is traced twice
-    instead of four times (the default fit's Jacobian program: 10.3 -> 6.1 s of tracing,
+    instead of four times (the default fit's Jacobian program: 10.3 -> 5.6 s of tracing,
     docs/RESULTS.md). The values, and the tangents' values, are the same."""
     return y
 

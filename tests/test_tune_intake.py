@@ -100,6 +100,9 @@ def test_tune_result_writes_its_gains_file(tmp_path):
         assert (got_valve, vals, meta["rpm"], meta["plant"]) == (valve, settings, 600.0,
                                                                   "level_one")
         assert meta["tuned_for"] == {"runs": 3}
+        ax = res.plot().axes[0]
+        assert ax.get_title() == f"{valve} tuning: smoothed cost"
+        assert np.array_equal(ax.lines[0].get_ydata(), res.history)
 
 
 def test_log_parametrisation_round_trip():

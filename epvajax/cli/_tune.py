@@ -82,10 +82,8 @@ def _finish(args, res):
     if args.out:
         res.write(args.out)
     if args.plot:
-        from epvajax.tune import plot_cost_history
-
         use_agg()
-        save_figure(plot_cost_history({f"{valve}: gradient (Adam)": res.history}), args.plot)
+        save_figure(res.plot(), args.plot)
     tp = res.tuned_for.get("tune_plant", plant)
     doc = dict(valve=valve, rpm=rpm, plant=plant, tune_plant=tp, settings=res.values,
                hand=res.hand, cost_before=res.cost_before, cost_after=res.cost_after,
