@@ -118,6 +118,28 @@ def test_mit_sensitivity_filter_is_the_error_gradient(setup):
     assert np.nanmax(np.abs(np.asarray(w.sensitivity))) > 1e-5
 
 
+@pytest.mark.parametrize("ramp", [False, True])
+def test_empty_window_has_zero_rms_and_a_finite_derivative(setup, ramp):
+    """A window whose end lies before its start (the level-one plant's closing window on a
+    low lift, whose late start falls after point 4) has no samples: RMS 0, and in forward
+    mode a zero derivative, not the square root's 0/0 at 0 (NaN through the whole loop)."""
+    _, d, _, p2 = setup
+    _, y, _ = _sim(p2, d.lag, d.on_time, T)
+    pts = _detect(y, d.on_time)
+
+    def rms(t_end, c0):
+        return mit_window(
+            T, y, t0=pts.t_start, t_end=t_end, t_pulse_end=5e-3 + p2.dt2, y0=0.0, c0=c0,
+            gamma=0.0, mass=p2.mass, k_p=p2.k_p, f_pulse=p2.f_pulse, f_free=p2.f_free,
+            n_window=400, adapt=False, ramp=ramp).rms_error
+
+    f = jax.jit(lambda a, b: jax.jvp(rms, (a, b), (jnp.float64(1.0), jnp.float64(1.0))))
+    empty, d_empty = f(pts.t_start - 3 * DT, jnp.float64(70.0))
+    assert float(empty) == 0.0 and float(d_empty) == 0.0
+    full, d_full = f(pts.t_peak, jnp.float64(70.0))  # a real window: a real derivative
+    assert float(full) > 0 and np.isfinite(float(d_full)) and float(d_full) != 0.0
+
+
 def test_mit_rule_converges_to_the_plant_damping(setup):
     _, d, _, p2 = setup
     _, y, _ = _sim(p2, d.lag, d.on_time, T)

@@ -57,6 +57,13 @@ def _rk4(s, h, c, mass, k_p, force, y0):
     return s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+def _root(ms):
+    """``sqrt(ms)`` of a mean square, with derivative 0 where ``ms`` is 0 (an empty window:
+    the plain square root's derivative there is 0/0, NaN in forward mode)."""
+    pos = ms > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, ms, 1.0)), 0.0)
+
+
 def mit_window(
     t,
     lift,
@@ -127,9 +134,9 @@ def mit_window(
                                                       (t_w, y_w, inside, wgt))
     n = jnp.sum(inside)
     if ramp:
-        rms = jnp.sqrt(jnp.sum(wgt * e * e) / jnp.maximum(jnp.sum(wgt), 1.0))
+        rms = _root(jnp.sum(wgt * e * e) / jnp.maximum(jnp.sum(wgt), 1.0))
     else:
-        rms = jnp.sqrt(jnp.sum(jnp.where(inside, e * e, 0.0)) / jnp.maximum(n, 1))
+        rms = _root(jnp.sum(jnp.where(inside, e * e, 0.0)) / jnp.maximum(n, 1))
     nan = jnp.nan
     return WindowResult(
         c=c_end,
