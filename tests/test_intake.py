@@ -419,19 +419,23 @@ def test_floored_feedforward_continues_the_model_past_its_saturation(setup):
 
 
 @pytest.mark.slow
-def test_floored_feedforward_derivative_in_c_f1_matches_differences(setup):
-    """Above the model's largest peak the floored width's forward derivative in C_f1 agrees
-    with central differences, though the saturation width w_c is held in derivatives: the
-    width depends on w_c only through ``1 - g(w_c) / g_f``, which the grid keeps small."""
+@pytest.mark.parametrize("wrt", ["c_f1", "lift_gain_floor"])
+def test_floored_feedforward_derivative_matches_differences(setup, wrt):
+    """Above the model's largest peak the floored width's forward derivative in C_f1 and in
+    the sensitivity floor agrees with central differences, though the saturation width w_c
+    is held in derivatives: the width depends on w_c only through ``1 - g(w_c) / g_f``,
+    which is zero where the grid's interpolation puts w_c."""
     _, _, _, p2 = setup
     q = eqx.tree_at(lambda q: q.c_f1, p2, jnp.float64(30.0))
     y = 1.1 * float(peak_after_pulse(q, rise_time(q, q.c_f1))[0])
 
-    def width(c):
+    def width(x):
+        c, floor = (x, 1.0 / 3.0) if wrt == "c_f1" else (jnp.float64(30.0), x)
         qc = eqx.tree_at(lambda q: q.c_f1, q, c)
-        return delta1_floored(qc, c, y, saturation_point(qc, 1.0 / 3.0))
+        return delta1_floored(qc, c, y, saturation_point(qc, floor))
 
-    c, h = jnp.float64(30.0), 1e-3
-    d_fwd, d_fd = jax.jit(lambda: (jax.jvp(width, (c,), (1.0,))[1],
-                                   (width(c + h) - width(c - h)) / (2 * h)))()
+    x, h = (jnp.float64(30.0), 1e-3) if wrt == "c_f1" else (jnp.float64(1.0 / 3.0), 1e-5)
+    d_fwd, d_fd = jax.jit(lambda: (jax.jvp(width, (x,), (1.0,))[1],
+                                   (width(x + h) - width(x - h)) / (2 * h)))()
+    assert abs(float(d_fwd)) > 0
     assert float(d_fwd) == pytest.approx(float(d_fd), rel=1e-3)

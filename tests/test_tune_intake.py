@@ -24,6 +24,7 @@ from epvajax.intake import (
 )
 from epvajax.tune import (
     EVAL_SEED_MIN,
+    FLOOR_TUNABLE,
     LINEAR_TUNABLE,
     IntakeProblem,
     IntakeTuneSettings,
@@ -124,6 +125,16 @@ def test_signed_slope_mean_is_tuned_linearly():
     with pytest.raises(EpvaError, match="IntakeTuneSettings.free: nope"):
         IntakeTuneSettings(free=("ki_lift", "nope"))
     assert IntakeTuneSettings(free=("slope_mean",)).free_names == ("slope_mean",)
+
+
+def test_sensitivity_floor_is_tunable_on_request_in_log_space():
+    s = IntakeSettings()
+    assert "lift_gain_floor" not in IntakeTuneSettings().free_names
+    ts = IntakeTuneSettings(free=FLOOR_TUNABLE + ("ki_lift",))
+    th = to_unconstrained(s, ts.free_names)
+    assert float(th["lift_gain_floor"]) == pytest.approx(np.log(1.0 / 3.0))
+    s2 = from_unconstrained(dict(th, lift_gain_floor=jnp.log(0.5)), s, smooth=False)
+    assert float(s2.lift_gain_floor) == pytest.approx(0.5)
 
 
 def _slope_after(s, samples):

@@ -28,6 +28,7 @@ from ._exhaust import tune_exhaust as tune_exhaust
 from ._gains import apply_gains as apply_gains
 from ._gains import read_gains as read_gains
 from ._gains import write_gains as write_gains
+from ._intake import FLOOR_TUNABLE as FLOOR_TUNABLE
 from ._intake import LIFT_TUNABLE as LIFT_TUNABLE
 from ._intake import LINEAR_TUNABLE as LINEAR_TUNABLE
 from ._intake import TIMING_TUNABLE as TIMING_TUNABLE

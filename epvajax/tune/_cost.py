@@ -22,7 +22,14 @@ import jax.numpy as jnp
 
 from .._errors import EpvaError
 from ..units import MM, MS
-from ._intake import LIFT_TUNABLE, LINEAR_TUNABLE, TIMING_TUNABLE, from_unconstrained, rollout
+from ._intake import (
+    FLOOR_TUNABLE,
+    LIFT_TUNABLE,
+    LINEAR_TUNABLE,
+    TIMING_TUNABLE,
+    from_unconstrained,
+    rollout,
+)
 from ._seeds import tuning_seeds
 
 #: The chapter-5 reference sequence (mm), Sec. 5.3 (L1729-L1737).
@@ -123,7 +130,7 @@ def _check_settings(ts: IntakeTuneSettings):
     if ts.seeds is not None and len(ts.seeds) != ts.runs:
         raise EpvaError(f"IntakeTuneSettings.seeds: {len(ts.seeds)} seeds for {ts.runs} runs")
     ts.seed_list  # noqa: B018 - the seed rule
-    known = LIFT_TUNABLE + TIMING_TUNABLE + tuple(LINEAR_TUNABLE)
+    known = LIFT_TUNABLE + TIMING_TUNABLE + FLOOR_TUNABLE + tuple(LINEAR_TUNABLE)
     if ts.free is not None and (not ts.free or any(n not in known for n in ts.free)):
         bad = [n for n in ts.free if n not in known] or ["(none given)"]
         raise EpvaError(f"IntakeTuneSettings.free: {', '.join(map(str, bad))} not a tunable "

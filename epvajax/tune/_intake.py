@@ -25,6 +25,11 @@ LIFT_TUNABLE = ("gamma1_open", "gamma2_open", "gamma1_closed", "gamma2_closed", 
                 "ki_lift", "slope_memory", "slope_prior", "conv_tol", "noise_factor")
 #: Added when the sequence has timing references (opening, closing).
 TIMING_TUNABLE = ("kp_open", "ki_open", "kp_close", "ki_close")
+#: Tunable on request (``free``), not by default: the lift PI's sensitivity floor, as a
+#: fraction of the model's largest sensitivity (it also sets where the exact feedforward
+#: turns into the floored line; its derivative passes the saturation point exactly to first
+#: order, docs/TUNING.md).
+FLOOR_TUNABLE = ("lift_gain_floor",)
 #: Start of a tuned value whose hand value is 0 (a log cannot start at 0): kp gains
 #: (dimensionless loop gain, small against ki = 0.5), the step transfer's memory (cycles).
 ZERO_START = {"kp_lift": 0.01, "kp_open": 0.01, "kp_close": 0.01, "slope_memory": 1.0}
