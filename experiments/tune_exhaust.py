@@ -64,11 +64,13 @@ def _level_one_only(a, ts):
     seeds = list(range(10_000, 10_000 + a.level_one_seeds))
     ts = dataclasses.replace(ts, cases=("chamber",))
     _evaluate(rows, "hand", {}, ts, seeds, "level_one", a.level_one_cycles)
-    while a.wait and not os.path.exists(a.level_one_only):
-        time.sleep(10)
-    _, values, meta = read_gains(a.level_one_only)
-    _evaluate(rows, "tuned", values, ts, seeds, "level_one", a.level_one_cycles)
-    out = dict(date="2026-12-17", gains=a.level_one_only, tuned=values,
+    values, meta = {}, {}
+    if a.level_one_only != "hand":  # "hand": the hand settings' row only
+        while a.wait and not os.path.exists(a.level_one_only):
+            time.sleep(10)
+        _, values, meta = read_gains(a.level_one_only)
+        _evaluate(rows, "tuned", values, ts, seeds, "level_one", a.level_one_cycles)
+    out = dict(date=time.strftime("%Y-%m-%d"), gains=a.level_one_only, tuned=values,
                tuned_for=meta.get("tuned_for", {}), evaluation=rows, thesis=THESIS)
     atomic_write_text(os.path.join(a.out, "tune_exhaust_level_one.json"),
                       json.dumps(out, indent=1))
@@ -85,7 +87,8 @@ def main():
     ap.add_argument("--level-one-cycles", type=int, default=3)
     ap.add_argument("--level-one-only", metavar="GAINS",
                     help="skip the tuning: evaluate the hand settings and this gains file on "
-                    "the level-one plant's chamber case (DIR/tune_exhaust_level_one.json)")
+                    "the level-one plant's chamber case (DIR/tune_exhaust_level_one.json); "
+                    "'hand': the hand settings only")
     ap.add_argument("--wait", action="store_true",
                     help="with --level-one-only: build the plant first, then wait for GAINS")
     a = ap.parse_args()

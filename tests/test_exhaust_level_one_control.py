@@ -6,9 +6,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from epvajax.exhaust import SegmentModel, control_exhaust
+from epvajax import default_params
+from epvajax.exhaust import SegmentModel, control_exhaust, default_settings
+from epvajax.exhaust._config import (
+    LEVEL_ONE_WINDOW,
+    assemble_config,
+    operating_drive,
+    peak_window,
+)
 from epvajax.exhaust._identify import least_squares_box
 from epvajax.exhaust._piecewise import pdc_creep, pdc_sampled, transitions
+from epvajax.level_two import level_two_params
 
 # Level-one loop tolerance on every cycle of the 11 -> 6 mm step (an equivalent-rectangle
 # model of the pulse is off by ~5 mm at 11 mm)
@@ -127,3 +135,25 @@ def test_stable_post_pulse_segments_remove_the_jump_at_the_break():
     # 6 mm equilibrium), 1.5x with it (the deceleration grows with the velocity)
     assert step_u > 10.0 * span_u / 230
     assert step_s < 2.0 * span_s / 230
+
+
+@pytest.mark.parametrize("rpm", [600.0, 6000.0])
+def test_level_one_window_reaches_the_late_peak_within_the_period(rpm):
+    """On the level-one plant the controlled window (whose largest estimate is the PI's
+    measured peak) is widened to LEVEL_ONE_WINDOW, the valve's late peak, but never to
+    within 2 ms of the period's end; the firing rule's window is the floor."""
+    params, s = default_params("exhaust"), default_settings()
+    drive = operating_drive(rpm, 120.0, None, s)
+    p2 = level_two_params(params, drive, dt_off=s.dt_off)
+    cfg = assemble_config(params, s, drive, p2, rpm=rpm, kind="chamber", plant="level_one",
+                          predictor="sampled", source="kalman", use_icp=True, closed=True,
+                          full_cycle=True, scale_pressure=True)
+    dt = float(cfg.settings.dt)
+    firing = float(cfg.settings.window)
+    assert firing < LEVEL_ONE_WINDOW  # the firing rule alone stops before the late peak
+    wide = peak_window(cfg)
+    want = max(firing, min(LEVEL_ONE_WINDOW, cfg.n_cycle * dt - 2e-3))
+    assert float(wide.settings.window) == pytest.approx(want, rel=1e-12)
+    assert wide.n_window == round(want / dt)
+    assert wide.n_window * dt <= cfg.n_cycle * dt - 2e-3 + 1e-12
+    assert peak_window(wide) is wide  # already wide: unchanged

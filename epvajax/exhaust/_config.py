@@ -31,6 +31,14 @@ PREDICTORS = ("sampled", "closed_form")
 FEEDFORWARDS = ("predictive", "table")
 SOURCES = ("kalman", "true")
 PDC_HORIZON = 10e-3  # s: a valve still rising this long after the pulse "never stops"
+#: s: the controlled window's least length on the level-one plant while the loop runs
+#: (:func:`peak_window`). Its largest Kalman estimate is the PI's measured peak, so the
+#: window must reach the peak, and the level-one valve is still rising long after the
+#: level-two model's: at 6 mm in the chamber case at 600 rpm its peak comes 20-25 ms after
+#: solenoid 1 on. The firing rule's 17 ms window read that peak up to 1.5 mm low (the PI
+#: then trimmed the lift 0.5-0.9 mm high, and the next step's first cycle missed by up to
+#: 1.4 mm); docs/EXHAUST.md, docs/RESULTS.md.
+LEVEL_ONE_WINDOW = 30e-3
 # level-one plant: its identified model is overdamped and peaks up to ~12 ms after the
 # pulse (the level-one valve peaks 11-15 ms after solenoid 1); 40 ms is past any peak
 PDC_HORIZON_L1 = 40e-3  # s
@@ -201,6 +209,19 @@ def _level_one_delays(p2: LevelTwoParams, s: ExhaustSettings, n_cycle: int, rpm)
         if int(round(float(s.window) / dt)) >= n_cycle:
             raise EpvaError(f"rpm {rpm}: the period is shorter than the controlled window")
     return p2, s
+
+
+def peak_window(cfg: ExhaustConfig) -> ExhaustConfig:
+    """``cfg`` with the controlled window widened to :data:`LEVEL_ONE_WINDOW` (where it is
+    shorter and the period leaves 2 ms beyond it), so that the Kalman estimate runs through
+    the level-one valve's late peak. The model's identification keeps the firing rule's
+    window (lag_max + dt2 + 3 ms): the prediction uses the model up to the firing only."""
+    dt = float(cfg.settings.dt)
+    window = min(LEVEL_ONE_WINDOW, cfg.n_cycle * dt - 2 * MS)
+    if window <= float(cfg.settings.window):
+        return cfg
+    cfg = with_settings(cfg, replace_settings(cfg.settings, window=window))
+    return with_fields(cfg, n_window=int(round(window / dt)))
 
 
 def assemble_config(

@@ -15,6 +15,7 @@ from ._config import (
     check_window,
     observers_for,
     operating_drive,
+    peak_window,
 )
 from ._identify import fit_model, identify_level_one, level_one_actuator
 from ._piecewise import SegmentModel
@@ -90,4 +91,4 @@ def make_config(
         cfg = eqx.tree_at(lambda c: c.observers, cfg, observers_for(cfg.model, cfg.settings))
         if plant == "level_one" and actuator is None:
             cfg = identify_level_one(cfg)
-    return cfg
+    return peak_window(cfg) if plant == "level_one" else cfg
