@@ -439,3 +439,16 @@ def test_floored_feedforward_derivative_matches_differences(setup, wrt):
                                    (width(x + h) - width(x - h)) / (2 * h)))()
     assert abs(float(d_fwd)) > 0
     assert float(d_fwd) == pytest.approx(float(d_fd), rel=1e-3)
+
+
+def test_initial_controller_state_is_not_weakly_typed(setup):
+    """The cycle scan's initial carry has the dtypes the update returns, none weakly typed:
+    a weakly typed carry makes ``lax.scan`` trace the whole cycle (plant and controller)
+    twice, to promote it."""
+    from epvajax.intake._loop import initial_controller
+
+    _, _, _, p2 = setup
+    state = initial_controller(IntakeSettings(), p2, 20e-3)
+    weak = [jax.tree_util.keystr(path) for path, leaf in
+            jax.tree_util.tree_flatten_with_path(state)[0] if leaf.weak_type]
+    assert weak == []

@@ -204,18 +204,22 @@ class Schedule(eqx.Module):
 def initial_controller(settings: IntakeSettings, p2: LevelTwoParams, on_time) -> ControllerState:
     """The state before the first cycle: the estimates at ``c1_init``, ``c2_init``, the
     delays at the model's ``dt1``, ``dt2``, ``dt_off``, the open-loop commands (lag
-    ``lag_init``, solenoid 1 on at 0 for ``on_time`` s)."""
+    ``lag_init``, solenoid 1 on at 0 for ``on_time`` s).
+
+    Every leaf has a fixed (not weak) dtype, the one the cycle's update returns: a
+    ``lax.scan`` whose initial carry is weakly typed traces its body twice, to promote it."""
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+    n = lambda x: jnp.asarray(x, dtype=int)  # noqa: E731
     return ControllerState(
         c1=f(settings.c1_init),
         c2=f(settings.c2_init),
         closed=jnp.asarray(False),
-        good=jnp.asarray(0),
-        n_cycles=jnp.asarray(0),
-        n_closed=jnp.asarray(0),
+        good=n(0),
+        n_cycles=n(0),
+        n_closed=n(0),
         q=f(0.0),
         good_soft=f(0.0),
-        per=jnp.asarray(1),
+        per=n(1),
         i_lift=f(0.0),
         i_close=f(0.0),
         i_open=f(0.0),
