@@ -220,8 +220,9 @@ def peak_window(cfg: ExhaustConfig) -> ExhaustConfig:
     window = min(LEVEL_ONE_WINDOW, cfg.n_cycle * dt - 2 * MS)
     if window <= float(cfg.settings.window):
         return cfg
-    cfg = with_settings(cfg, replace_settings(cfg.settings, window=window))
-    return with_fields(cfg, n_window=int(round(window / dt)))
+    # the observers depend on the model and the noise densities, not on the window
+    return with_fields(cfg, settings=replace_settings(cfg.settings, window=window),
+                       n_window=int(round(window / dt)))
 
 
 def assemble_config(
