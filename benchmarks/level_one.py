@@ -13,8 +13,9 @@ What it measures, in one run on this machine:
    solver; and, for comparison, ``jax.vmap`` over diffrax) against SciPy point by point
    (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
-   reverse mode (jax.grad; also over steps chosen with one tangent in the error norm,
-   ``adjoint="reverse_held"``) and forward mode (jax.jacfwd), against one forward solve.
+   reverse mode (jax.grad; over steps chosen with one tangent in the error norm, the
+   default, and over the value solve's plain steps, ``sensitivity_error_control=False``)
+   and forward mode (jax.jacfwd), against one forward solve.
 
 Compile times are reported on their own; every timed call is run after a warm-up, best of
 several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]
@@ -206,8 +207,8 @@ def main():
 
     fwd = jax.jit(lambda x: loss(x, None))
     fwd_b = jax.jit(lambda x: loss(x, "forward"))
-    vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
-    vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse_held")))
+    vg_rev = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse", False)))
+    vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
     rca = diffrax.RecursiveCheckpointAdjoint()
     vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
@@ -218,8 +219,9 @@ def main():
     print("\n## value and gradient of a trace loss (4 parameters)\n")
     print(f"load average at the start: {os.getloadavg()[0]:.1f}")
     calls = (("forward solve", fwd), ("forward solve (batched segment solver)", fwd_b),
-             ("value+grad, reverse (stored-step discrete adjoint)", vg_rev),
-             ("value+grad, reverse over held steps (one tangent in the error norm)", vg_held),
+             ("value+grad, reverse over held steps (one tangent in the error norm; the "
+              "default)", vg_held),
+             ("value+grad, reverse over plain steps (error control off)", vg_rev),
              ("value+grad, reverse (diffrax RecursiveCheckpointAdjoint)", vg_rca),
              ("value+jacfwd, forward (batched segment solver)", jac_fwd),
              ("value+jacfwd, forward (batched, tangents not error-controlled)", jac_off),

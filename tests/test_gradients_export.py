@@ -25,7 +25,7 @@ def _loss_fn(adjoint):
     return loss
 
 
-# ~18 s (the level-one model under the stability-capped reverse pass): slow tier; the
+# ~21 s (the level-one model under the held-step reverse pass): slow tier; the
 # adjoint's logic is covered on stand-ins in tests/test_adjoint_standin.py.
 @pytest.mark.slow
 def test_level_one_reverse_mode_matches_central_differences():
@@ -91,9 +91,10 @@ def test_scipy_integration_agrees_with_simulate():
 
 @pytest.mark.check
 def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
-    """The stored-step discrete adjoint (adjoint="reverse") is the gradient of the same
-    computed trace as diffrax's RecursiveCheckpointAdjoint: equal to rounding, alone and
-    under vmap (simulate_matrix)."""
+    """The stored-step discrete adjoint over the value solve's own steps (adjoint="reverse",
+    sensitivity_error_control=False) is the gradient of the same computed trace as
+    diffrax's RecursiveCheckpointAdjoint: equal to rounding, alone and under vmap
+    (simulate_matrix)."""
     import diffrax
 
     x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
@@ -101,7 +102,8 @@ def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
 
     def loss(x, adjoint):
         p = e.replace_params(P, **dict(zip(NAMES, x)))
-        return jnp.mean((e.simulate(p, OP, adjoint=adjoint).lift - ref) ** 2) * 1e6
+        tr = e.simulate(p, OP, adjoint=adjoint, sensitivity_error_control=False)
+        return jnp.mean((tr.lift - ref) ** 2) * 1e6
 
     g_new = jax.jit(jax.grad(lambda x: loss(x, "reverse")))(x0)
     g_rca = jax.jit(jax.grad(lambda x: loss(x, diffrax.RecursiveCheckpointAdjoint())))(x0)
@@ -111,7 +113,8 @@ def test_reverse_adjoint_equals_diffrax_checkpointed_adjoint():
     ops = [OP, e.OperatingPoint(40.0, 24.0, 0.30, 3.0)]
 
     def mloss(cf, adjoint):
-        tr = e.simulate_matrix(e.replace_params(P, c_f=cf), ops, adjoint=adjoint)
+        tr = e.simulate_matrix(e.replace_params(P, c_f=cf), ops, adjoint=adjoint,
+                               sensitivity_error_control=False)
         return jnp.nansum(tr.lift**2) * 1e6
 
     m_new = jax.grad(lambda c: mloss(c, "reverse"))(80.0)

@@ -1,8 +1,8 @@
 """Derivatives a user can trust at every tolerance: the error-controlled forward
 sensitivities of the batched solver (``solve_segments(..., sensitivity_error_control=)``)
 and the fit's finite-difference probe of its Jacobian; reverse mode over held steps
-(``stored_step_solve(..., held_steps=)``: the forward pass steps with a tangent in the
-error norm).
+(``stored_step_solve(..., held_steps=)``, the default of ``simulate(...,
+adjoint="reverse")``: the forward pass steps with a tangent in the error norm).
 
 Fast: the tangents' error ratio (scaling, worst tangent, non-finite); the probe on a
 stand-in residual with a deliberately wrong Jacobian. Slow: a stiff stand-in whose state
@@ -99,8 +99,9 @@ def test_probe_passes_a_right_jacobian_and_names_a_wrong_column():
 P = e.default_params("bench")
 OP = e.OperatingPoint(80.0, 24.0, 0.25, 5.0)
 BUDGET = e.level_one.step_budget(3, 1e-11, 1e-11)
-#: Plain reverse mode (the default adjoint) is not asserted: it blows up at 1e-5 along this
-#: direction; over held steps (not the default, docs/MODEL.md "Integration") it is, below.
+#: Reverse mode over plain steps (``sensitivity_error_control=False``) is not asserted: it
+#: blows up at 1e-5 along this direction; over held steps (the default, docs/MODEL.md
+#: "Integration") it is, below.
 
 
 def _loss(x, rtol, adjoint):
@@ -134,6 +135,29 @@ def test_held_step_directions_are_relative_and_span_the_leaves():
     assert np.count_nonzero(flat) == 3 and np.all(np.count_nonzero(flat, axis=1) == 1)
     with pytest.raises(ValueError, match="held-step directions"):
         tangent_directions(leaves, "all")
+
+
+@pytest.mark.parametrize("control, held", [(True, "one"), (False, None)])
+def test_reverse_mode_steps_with_a_tangent_in_the_norm_unless_told_not_to(monkeypatch,
+                                                                          control, held):
+    """``simulate``'s reverse mode (the default adjoint) builds its solve over held steps
+    by default and over the value solve's plain steps with
+    ``sensitivity_error_control=False`` (the wiring, at trace time; what held steps do is
+    checked on the stiff stand-in below and over bench cycles in the slow tier)."""
+    from epvajax.level_one import _simulate
+
+    seen, real = [], _simulate.stored_step_solve
+
+    def spy(*args, held_steps=None, **kw):
+        seen.append(held_steps)
+        return real(*args, held_steps=held_steps, **kw)
+
+    monkeypatch.setattr(_simulate, "stored_step_solve", spy)
+    op = e.OperatingPoint(40.0, 24.0, 0.30, 5.0)
+    # a step budget of its own, so that the jitted solve is traced here, not taken from a cache
+    jax.make_jaxpr(lambda: e.simulate(P, op, max_steps=4321 + control,
+                                      sensitivity_error_control=control).lift)()
+    assert seen == [held]
 
 
 def _stiff_t(t, u, args):
@@ -175,7 +199,8 @@ RTOLS_ALL = (1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
 
 @pytest.mark.slow  # two modes at six tolerances: about 75 s on the idle 2-core machine
 def test_jvp_and_held_vjp_agree_with_central_differences_at_every_tolerance():
-    """Forward mode's JVP and ``adjoint="reverse_held"``'s VJP along the mixed direction,
+    """Forward mode's JVP and reverse mode's VJP (both with their default error control)
+    along the mixed direction,
     over three bench cycles, at rtol 1e-5 .. 1e-10: each within 1e-2 of the central
     difference of a tight solve and of each other, and closer from 1e-8 on than at 1e-5."""
     fd = _central_difference()
@@ -183,9 +208,9 @@ def test_jvp_and_held_vjp_agree_with_central_differences_at_every_tolerance():
     err_fwd, err_rev = [], []
     for rtol in RTOLS_ALL:
         jvp = float(jax.jvp(lambda x: _loss(x, rtol, "forward"), (X0,), (V,))[1])
-        vjp = float(jnp.dot(grad(X0, rtol, "reverse_held"), V))
+        vjp = float(jnp.dot(grad(X0, rtol, "reverse"), V))
         assert abs(jvp - fd) < 1e-2 * abs(fd), (rtol, "forward", jvp, fd)
-        assert abs(vjp - fd) < 1e-2 * abs(fd), (rtol, "reverse_held", vjp, fd)
+        assert abs(vjp - fd) < 1e-2 * abs(fd), (rtol, "reverse", vjp, fd)
         assert abs(jvp - vjp) < 1e-2 * abs(fd), (rtol, jvp, vjp)
         err_fwd.append(abs(jvp - fd))
         err_rev.append(abs(vjp - fd))

@@ -105,20 +105,15 @@ def _vector_field_scaled(t, u, args):
     return level_one_derivatives(t, u * _SCALE, params, drive) / _SCALE
 
 
-#: The reverse modes of the stored-step adjoint: plain (the steps the state's error chose)
-#: and held (the steps a tangent's error chose as well; docs/MODEL.md "Integration").
-_REVERSE_MODES = ("reverse", "reverse_held")
-
-
 def _adjoint(adjoint):
-    if adjoint is None or adjoint in _REVERSE_MODES:
+    if adjoint is None or adjoint == "reverse":
         return diffrax.RecursiveCheckpointAdjoint()
     if adjoint == "forward":
         return diffrax.ForwardMode()
     if isinstance(adjoint, diffrax.AbstractAdjoint):
         return adjoint
-    raise EpvaError(f"adjoint must be 'reverse', 'reverse_held', 'forward' or a diffrax "
-                    f"adjoint, got {adjoint!r}")
+    raise EpvaError(f"adjoint must be 'reverse', 'forward' or a diffrax adjoint, "
+                    f"got {adjoint!r}")
 
 
 def _edges(drive: Drive, cycles: int):
@@ -274,18 +269,19 @@ def _traces_batch(params_b, drives, y0_b, cycles, n_samples, dt, rtol, atol, max
     return jax.vmap(one)(params_b, drives, ys, result), yend, nsteps
 
 
-def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps):
+def _solve(params, drive, y0, t0, t1, ts, jump_ts, adjoint, rtol, atol, max_steps,
+           sensitivity_error_control=True):
     """One diffeqsolve from t0 to t1 saving at ts (clipped into [t0, t1]) and at t1.
 
     ``adjoint`` None or ``"reverse"``: reverse mode by the discrete adjoint of the recorded
-    steps (the solver layer's stored-step adjoint; the values are the plain diffrax
-    solve); ``"reverse_held"``: the same adjoint over the steps of a forward pass that
-    keeps one tangent's error within the tolerance too (``held_steps="one"``); a diffrax
-    adjoint instance is used as given.
+    steps (the solver layer's stored-step adjoint; undifferentiated, the plain diffrax
+    solve). With ``sensitivity_error_control`` the recorded steps are those of a forward
+    pass that keeps one tangent's error within the tolerance too (``held_steps="one"``),
+    else the steps the state's error chose. A diffrax adjoint instance is used as given.
     """
-    reverse = adjoint is None or (isinstance(adjoint, str) and adjoint in _REVERSE_MODES)
+    reverse = adjoint is None or (isinstance(adjoint, str) and adjoint == "reverse")
     if reverse and isinstance(t0, float) and t0 == 0.0:
-        held = "one" if adjoint == "reverse_held" else None
+        held = "one" if sensitivity_error_control else None
         solve = stored_step_solve(
             _vector_field_scaled, _segment_field, _segment_commands, int(max_steps),
             held_steps=held,
@@ -355,7 +351,8 @@ def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, ato
     valid = grid < t1
     ts = jnp.minimum(grid, t1)
     ys, yend, result, nsteps = _solve(
-        params, drive, y0, 0.0, t1, ts, _edges(drive, cycles), adjoint, rtol, atol, max_steps
+        params, drive, y0, 0.0, t1, ts, _edges(drive, cycles), adjoint, rtol, atol, max_steps,
+        sensitivity_error_control,
     )
     return _trace_from_states(grid, ys, params, drive, result, valid), yend, nsteps
 
@@ -413,25 +410,24 @@ def simulate(
       switching times), a ``diffrax.AbstractAdjoint`` used as given, or ``"forward"`` (the
       batched segment solver, the same Tsit5 and step rule, for ``jax.jvp``/``jax.jacfwd``;
       it also carries derivatives with respect to the switching times ``drive.lag`` and
-      ``drive.on_time``). ``"reverse_held"``: reverse mode over the steps of a forward
-      pass that keeps one tangent (along a fixed direction in the differentiated inputs)
-      within the tolerance as well, so that the discrete adjoint is right at every
-      tolerance, where the plain steps can sit past a stiff contact's stability limit and
-      blow it up (docs/MODEL.md "Integration"); about 2.5x the plain reverse pass. Under
-      ``jax.grad`` its values are those of the held-step solve (within the tolerance of
-      the plain one); undifferentiated it is the plain solve.
+      ``drive.on_time``). Undifferentiated, both are the same plain solve.
     - `rtol`, `atol`: tolerances on the scaled state.
     - `y0`: initial state (default :func:`epvajax.rest_state`).
     - `max_steps`: solver step budget (default :func:`step_budget`: ``MAX_STEPS`` per
       period, more at tolerances tighter than the default). Where it runs out,
       ``Trace.result`` is nonzero and the samples after the failure are NaN;
       :func:`check_trace` turns that into an error naming the point.
-    - `sensitivity_error_control`: with ``adjoint="forward"``, whether the step-size
-      controller sees the tangents' local error as well as the state's (default True:
-      CVODES's full error control of forward sensitivities; the derivatives are then right
-      at every tolerance, docs/MODEL.md "Integration"). False: the state's only, the exact
-      JVP of the value solve's steps, which can blow up where the steps sit past a stiff
-      contact's stability limit. No effect on the values.
+    - `sensitivity_error_control`: whether the step-size controller of a differentiated
+      solve sees the derivatives' local error as well as the state's (default True: the
+      derivatives are then right at every tolerance, docs/MODEL.md "Integration").
+      Forward mode: every tangent is in the error norm (CVODES's full error control of
+      forward sensitivities). Reverse mode: the forward pass integrates one tangent, along
+      a fixed direction in the differentiated inputs, in the error norm, and the discrete
+      adjoint runs over the steps it accepted (under ``jax.grad`` the values are those of
+      that finer solve, within the tolerance of the plain one); about 2x the cost of the
+      plain reverse pass. False: the steps the state's error chose, and the exact
+      derivative of that discrete solve, cheaper, but it can blow up where those steps sit
+      past a stiff contact's stability limit. No effect on undifferentiated values.
 
     **Returns:** a :class:`Trace` sampled at ``t = 0, dt, 2 dt, ...`` up to the end.
 
@@ -465,17 +461,20 @@ def simulate_cycle(
     rtol: float = RTOL,
     atol: float = ATOL,
     max_steps: int | None = None,
+    sensitivity_error_control: bool = True,
 ):
     """One solenoid period from state ``y0``: jittable, vmappable and scannable.
 
     Time inside the cycle starts at 0 (solenoid 1 switches on at t = 0). ``n_samples`` is
     static; samples at or past the drive's period are NaN. Returns ``(trace, y_end)``
     with ``y_end`` the state at the end of the period (feed it to the next cycle).
+    `adjoint`, `rtol`, `atol`, `max_steps` and `sensitivity_error_control` as for
+    :func:`simulate`.
     """
     check_params(params, "simulate_cycle")
     trace, yend, _ = simulate_with_steps(
         params, drive, y0, 1, n_samples, dt, adjoint=adjoint, rtol=rtol, atol=atol,
-        max_steps=max_steps,
+        max_steps=max_steps, sensitivity_error_control=sensitivity_error_control,
     )
     return trace, yend
 
@@ -525,6 +524,7 @@ def simulate_matrix(
     atol: float = ATOL,
     max_steps: int | None = None,
     n_devices: int = 1,
+    sensitivity_error_control: bool = True,
 ) -> Trace:
     """Simulate many operating points in one jitted, batched call.
 
@@ -536,8 +536,9 @@ def simulate_matrix(
 
     ``adjoint``: the default (``None`` or ``"forward"``) is the batched segment solver
     (the fast path; forward-differentiable, including the switching times); ``"reverse"``
-    is ``jax.vmap`` over diffrax's solve with its checkpointed adjoint, for ``jax.grad``
-    through the whole matrix. Concrete parameters are checked as by :func:`simulate`.
+    is ``jax.vmap`` over :func:`simulate`'s reverse-mode solve, for ``jax.grad`` through
+    the whole matrix. `sensitivity_error_control` as for :func:`simulate`. Concrete
+    parameters are checked as by :func:`simulate`.
     """
     cycles = _check_cycles(cycles)
     check_params(params, "simulate_matrix")
@@ -548,15 +549,18 @@ def simulate_matrix(
     n = _sample_count(cycles * max(_concrete_period(o) for o in ops), dt)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
     batched = adjoint is None or (isinstance(adjoint, str) and adjoint == "forward")
+    control = bool(sensitivity_error_control)
     if batched and n_devices == 1:
         return _matrix_batch(
-            params, drives, cycles, n, float(dt), float(rtol), float(atol), max_steps
+            params, drives, cycles, n, float(dt), float(rtol), float(atol), max_steps, control
         )
     if n_devices == 1:
-        return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps)
+        return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps,
+                                control)
 
     key = "batch" if batched else adjoint
-    fn = _batched_solver(cycles, n, float(dt), key, float(rtol), float(atol), max_steps)
+    fn = _batched_solver(cycles, n, float(dt), key, float(rtol), float(atol), max_steps,
+                         control)
     n_points = drives.period.shape[0]
     return shard_map_batch(fn, (_broadcast_params(params, n_points), drives), n_devices)
 
@@ -635,41 +639,48 @@ _traces_batch_jit = jax.jit(
 )
 
 
-@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "max_steps"))
-def _matrix_batch(params, drives, cycles, n_samples, dt, rtol, atol, max_steps):
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "max_steps", "control"))
+def _matrix_batch(params, drives, cycles, n_samples, dt, rtol, atol, max_steps, control=True):
     params_b = _broadcast_params(params, drives.period.shape[0])
-    return _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps)
+    return _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps,
+                        control)
 
 
-def _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps):
+def _matrix_body(params_b, drives, cycles, n_samples, dt, rtol, atol, max_steps, control=True):
     """Batched traces from rest (the body of the plain and the sharded fast matrix)."""
     y0 = jax.vmap(rest_state)(params_b, drives)
-    trace, _, _ = _traces_batch(params_b, drives, y0, cycles, n_samples, dt, rtol, atol, max_steps)
+    trace, _, _ = _traces_batch(params_b, drives, y0, cycles, n_samples, dt, rtol, atol,
+                                max_steps, control)
     return trace
 
 
 @functools.lru_cache(maxsize=16)
-def _batched_solver(cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+def _batched_solver(cycles, n_samples, dt, adjoint, rtol, atol, max_steps, control=True):
     """A batched (params, drive) -> Trace solver, one function object per setting (so that
-    the sharded compilation is cached). ``adjoint == "batch"`` is the fast batched solver."""
+    the sharded compilation is cached). ``adjoint == "batch"`` is the fast batched solver;
+    ``control`` the sensitivities' error control."""
 
     if adjoint == "batch":
-        return lambda batch: _matrix_body(*batch, cycles, n_samples, dt, rtol, atol, max_steps)
-    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps)
+        return lambda batch: _matrix_body(*batch, cycles, n_samples, dt, rtol, atol, max_steps,
+                                          control)
+    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps, control)
     return lambda batch: jax.vmap(lambda p, d: _from_rest(p, d, *settings))(*batch)
 
 
-@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps"))
-def _simulate_drives(params, drives, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
-    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps)
+@functools.partial(jax.jit, static_argnames=("cycles", "n_samples", "adjoint", "max_steps",
+                                             "control"))
+def _simulate_drives(params, drives, cycles, n_samples, dt, adjoint, rtol, atol, max_steps,
+                     control=True):
+    settings = (cycles, n_samples, dt, adjoint, rtol, atol, max_steps, control)
     return jax.vmap(lambda drive: _from_rest(params, drive, *settings))(drives)
 
 
-def _from_rest(params, drive, cycles, n_samples, dt, adjoint, rtol, atol, max_steps):
+def _from_rest(params, drive, cycles, n_samples, dt, adjoint, rtol, atol, max_steps,
+               control=True):
     """One point's trace from rest (the body shared by the batched solvers)."""
     y0 = rest_state(params, drive)
     trace, _, _ = _simulate_drive.__wrapped__(
-        params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps
+        params, drive, y0, cycles, n_samples, dt, adjoint, rtol, atol, max_steps, control
     )
     return trace
 

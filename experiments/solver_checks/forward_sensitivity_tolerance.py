@@ -4,8 +4,9 @@ Over three bench cycles (80 psi, 24 ms period, 25 % duty, 5 ms lag, ``bench`` pr
 ``simulate(..., cycles=3)``), d sum(lift^2) / d c_f by: the batched solver's forward mode
 with the tangents in the step's error norm (``adjoint="forward"``, the default), the same
 without (``sensitivity_error_control=False``: the state's error only), the reverse path
-(``jax.grad``, ``adjoint="reverse"``: the stored-step adjoint over diffrax's plain steps;
-over held steps: ``held_steps_reverse.py``), and the central difference of a tight solve
+(``jax.grad``, ``adjoint="reverse", sensitivity_error_control=False``: the stored-step
+adjoint over diffrax's plain steps; over held steps, the default:
+``held_steps_reverse.py``), and the central difference of a tight solve
 (rtol 1e-11, c_f +- 0.5 N s/m). One step budget for every tolerance (one compilation per
 path). See docs/MODEL.md "Integration".
 
@@ -40,7 +41,7 @@ def loss(c_f, rtol, adjoint, control=True):
 def derivatives(rtol, reverse_only=False):
     """d loss / d c_f by each path at ``rtol``: (controlled, uncontrolled, reverse), or
     (reverse,) alone."""
-    rev = float(jax.grad(lambda c: loss(c, rtol, "reverse"))(C_F))
+    rev = float(jax.grad(lambda c: loss(c, rtol, "reverse", False))(C_F))
     if reverse_only:
         return (rev,)
     on = jax.jvp(lambda c: loss(c, rtol, "forward"), (C_F,), (1.0,))[1]

@@ -2,11 +2,12 @@
 
 The stored-step adjoint over diffrax's plain steps blows up where the steps sit past a
 stiff contact's stability limit (docs/MODEL.md "Integration"). With
-``simulate(..., adjoint="reverse_held")`` the forward pass of the differentiated solve
-integrates the state with a tangent along a fixed direction in the differentiated
-parameters in the error norm, and the backward pass differentiates the discrete solve over
-the steps it accepted. Compared, by ``jax.grad`` of the same loss, with the plain
-stored-step adjoint (``adjoint="reverse"``), and:
+``simulate(..., adjoint="reverse")`` (its default ``sensitivity_error_control=True``) the
+forward pass of the differentiated solve integrates the state with a tangent along a fixed
+direction in the differentiated parameters in the error norm, and the backward pass
+differentiates the discrete solve over the steps it accepted. Compared, by ``jax.grad`` of
+the same loss, with the stored-step adjoint over plain steps
+(``sensitivity_error_control=False``), and:
 
 - ``cf``: three bench cycles (80 psi, 24 ms, 25 % duty, 5 ms lag, ``bench`` preset),
   d sum(lift^2) / d c_f at c_f = 80 N s/m against the central difference at rtol 1e-11
@@ -50,14 +51,13 @@ EXPORT_REF = np.array([2.0209e-3, -4.1747e-2, 4.9002e-2, 1.6379e-3])
 
 def lift(params, op, cycles, rtol, kind, max_steps):
     """The lift trace (m) of ``simulate(params, op, cycles, rtol=atol=rtol)`` by reverse
-    mode over plain steps (``kind`` None: ``adjoint="reverse"``) or held steps (``"one"``:
-    ``adjoint="reverse_held"``); also the solver's step count."""
+    mode over plain steps (``kind`` None: ``sensitivity_error_control=False``) or held
+    steps (``"one"``: the default); also the solver's step count."""
     drive = op.drive()
     n = int(np.floor(cycles * op.period_ms * 1e-3 / e.units.BENCH_DT + 1e-9))  # simulate's
-    adjoint = {None: "reverse", "one": "reverse_held"}[kind]
     tr, _, nsteps = e.level_one.simulate_with_steps(
-        params, drive, e.rest_state(params, drive), cycles, n, adjoint=adjoint, rtol=rtol,
-        atol=rtol, max_steps=int(max_steps))
+        params, drive, e.rest_state(params, drive), cycles, n, adjoint="reverse", rtol=rtol,
+        atol=rtol, max_steps=int(max_steps), sensitivity_error_control=kind is not None)
     return tr.lift, nsteps
 
 
