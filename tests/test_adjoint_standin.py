@@ -159,3 +159,30 @@ def test_stability_cap_keeps_the_adjoint_of_a_stiff_mode_at_rest_right():
     np.testing.assert_allclose(float(g_cap), exact, rtol=1e-5)
     assert not abs(float(g_plain) - exact) < 1e-2
     assert int(n_plain) < int(n_cap) < 2 * 3.3 ** -1 * L_STIFF * T_STIFF  # about L T / 3
+
+
+@pytest.mark.slow  # the backward solve's compilation: 10-35 s
+def test_backsolve_adjoint_has_the_layout_and_the_parameter_gradient_of_the_default():
+    """``diffrax.BacksolveAdjoint`` (the continuous adjoint, integrated backward with its own
+    error control) through ``diffrax_solve``: the same outputs (at ``ts`` and at ``t1``) and
+    values, and parameter gradients within the tolerance of the discrete adjoint's."""
+    bs = diffrax.BacksolveAdjoint()
+    u0 = jnp.array([1e-3, 0.0])
+
+    def loss(p, adjoint):
+        sol = diffrax_solve(field_t, (p, DRIVE), u0, T1, TS, DRIVE["lag"][None], 1e-8, 1e-8,
+                            MAX_STEPS, adjoint=adjoint)
+        us, u_end = sol.ys
+        assert us.shape == (TS.shape[0], 2) and u_end.shape[-1] == 2
+        return jnp.sum(us[:, 0] ** 2) + u_end[-1, 1] ** 2
+
+    np.testing.assert_allclose(float(jax.jit(lambda p: loss(p, bs))(PARAMS)),
+                               float(jax.jit(lambda p: loss(p, None))(PARAMS)), rtol=1e-13)
+    g_bs = jax.jit(jax.grad(lambda p: loss(p, bs)))(PARAMS)
+    g_rca = jax.jit(jax.grad(lambda p: loss(p, None)))(PARAMS)
+    for k in PARAMS:
+        assert abs(float(g_rca[k])) > 0.0
+        np.testing.assert_allclose(float(g_bs[k]), float(g_rca[k]), rtol=1e-5, err_msg=k)
+    with pytest.raises(ValueError, match="every step"):
+        diffrax_solve(field_t, (PARAMS, DRIVE), u0, T1, TS, DRIVE["lag"][None], 1e-8, 1e-8,
+                      MAX_STEPS, adjoint=bs, steps=True)

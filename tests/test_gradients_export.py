@@ -66,6 +66,18 @@ def test_gradients_match_central_differences_in_both_modes():
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=2e-3)
 
 
+@pytest.mark.slow  # two compilations of the level-one solve: 15-30 s
+def test_simulate_takes_a_diffrax_adjoint_that_cannot_be_hashed():
+    """``diffrax.BacksolveAdjoint`` (it carries a dict, so it cannot be a static argument of
+    ``simulate``'s jitted solve) runs, and gives the plain solve's values (the same steps)."""
+    import diffrax
+
+    tr = e.simulate(P, OP, adjoint=diffrax.BacksolveAdjoint())
+    np.testing.assert_allclose(np.asarray(tr.lift), np.asarray(e.simulate(P, OP).lift),
+                               rtol=0, atol=1e-15)
+    assert int(tr.result) == 0
+
+
 def test_export_ode_interface():
     ode = e.export_ode(P, OP)
     assert ode.y0.dtype == np.float64 and ode.y0.shape == (e.N_STATES,)

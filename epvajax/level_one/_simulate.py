@@ -357,6 +357,17 @@ def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, ato
     return _trace_from_states(grid, ys, params, drive, result, valid), yend, nsteps
 
 
+def _drive_solver(adjoint):
+    """:func:`_simulate_drive`, jitted where ``adjoint`` can be a static argument (a string,
+    None or a hashable diffrax adjoint); unjitted for an adjoint that cannot be hashed
+    (``diffrax.BacksolveAdjoint`` carries a dict), which then runs under the caller's jit."""
+    try:
+        hash(adjoint)
+    except TypeError:
+        return _simulate_drive.__wrapped__
+    return _simulate_drive
+
+
 def _as_drive(op) -> Drive:
     if isinstance(op, OperatingPoint):
         return op.drive()
@@ -443,7 +454,7 @@ def simulate(
     n = _sample_count(duration, dt)
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
-    trace, _, _ = _simulate_drive(
+    trace, _, _ = _drive_solver(adjoint)(
         params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps,
         bool(sensitivity_error_control),
     )
@@ -507,7 +518,7 @@ def simulate_with_steps(
     check_params(params, "simulate_with_steps")
     cycles = _check_cycles(cycles)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else max_steps
-    return _simulate_drive(
+    return _drive_solver(adjoint)(
         params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
         rtol, atol, int(max_steps), bool(sensitivity_error_control),
     )

@@ -22,8 +22,14 @@ the same loss, with the stored-step adjoint over plain steps
 - ``cost``: value + gradient time of the export loss, plain against held steps (best of
   interleaved repeats; compile apart).
 
+``--kinds`` picks the reverse paths compared (default ``plain,one``): ``plain`` (the
+value solve's steps), ``one`` (held steps, the default of ``simulate``) and ``backsolve``
+(``diffrax.BacksolveAdjoint``: the continuous adjoint, integrated backward with its own
+error control, CVODES's other remedy; it has no switching-time derivatives).
+
 Run: ``.venv/bin/python experiments/solver_checks/held_steps_reverse.py [--parts
-cf,mixed,export,cost] [--rtols 1e-5,...]``; prints Markdown tables.
+cf,mixed,export,cost] [--kinds plain,one,backsolve] [--rtols 1e-5,...]``; prints Markdown
+tables.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import argparse
 import os
 import time
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,12 +58,14 @@ EXPORT_REF = np.array([2.0209e-3, -4.1747e-2, 4.9002e-2, 1.6379e-3])
 
 def lift(params, op, cycles, rtol, kind, max_steps):
     """The lift trace (m) of ``simulate(params, op, cycles, rtol=atol=rtol)`` by reverse
-    mode over plain steps (``kind`` None: ``sensitivity_error_control=False``) or held
-    steps (``"one"``: the default); also the solver's step count."""
+    mode over plain steps (``kind`` None: ``sensitivity_error_control=False``), held
+    steps (``"one"``: the default) or diffrax's backsolve adjoint (``"backsolve"``); also
+    the solver's step count (the forward solve's)."""
     drive = op.drive()
     n = int(np.floor(cycles * op.period_ms * 1e-3 / e.units.BENCH_DT + 1e-9))  # simulate's
+    adjoint = diffrax.BacksolveAdjoint() if kind == "backsolve" else "reverse"
     tr, _, nsteps = e.level_one.simulate_with_steps(
-        params, drive, e.rest_state(params, drive), cycles, n, adjoint="reverse", rtol=rtol,
+        params, drive, e.rest_state(params, drive), cycles, n, adjoint=adjoint, rtol=rtol,
         atol=rtol, max_steps=int(max_steps), sensitivity_error_control=kind is not None)
     return tr.lift, nsteps
 
@@ -77,7 +86,7 @@ def bench_table(name, x0, v, h, rtols, kinds):
     """The derivative of :func:`bench_loss` at ``x0`` along ``v`` by each path and rtol."""
     value = jax.jit(lambda x: bench_loss(x, 1e-11, None))
     ref = float(value(x0 + h * v) - value(x0 - h * v)) / (2 * h)
-    paths = [None, *kinds]
+    paths = kinds
     grads = {k: jax.jit(jax.grad(lambda x, r, k=k: bench_loss(x, r, k))) for k in paths}
     print(f"\n### {name}: reference (central difference, rtol 1e-11) {ref:.6e}\n")
     print("| rtol | " + " | ".join(f"reverse, {k or 'plain'} steps | rel. error"
@@ -119,7 +128,7 @@ def export_table(kinds, forward_ref):
     print(f"\n### export point, default tolerance; reference forward rtol 1e-10: {ref}\n")
     print("| steps | " + " | ".join(NAMES) + " | max rel. error |")
     print("|---|" + "---|" * (len(NAMES) + 1))
-    for k in [None, *kinds]:
+    for k in kinds:
         g = np.asarray(jax.jit(jax.grad(export_loss(k)))(x0))
         rel = np.abs(g - ref) / np.abs(ref)
         cells = " | ".join(f"{a:.4e} ({r:.1e})" for a, r in zip(g, rel))
@@ -129,7 +138,7 @@ def export_table(kinds, forward_ref):
 def cost_table(kinds, rounds=5):
     x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
     calls = [("value only (plain steps)", jax.jit(export_loss(None, steps=True)))]
-    for k in [None, *kinds]:
+    for k in kinds:
         calls.append((f"value+grad, {k or 'plain'} steps",
                       jax.jit(jax.value_and_grad(export_loss(k, steps=True), has_aux=True))))
     comp, best, nsteps = [], [np.inf] * len(calls), []
@@ -144,8 +153,8 @@ def cost_table(kinds, rounds=5):
             jax.block_until_ready(fn(x0))
             best[i] = min(best[i], time.perf_counter() - t0)
     print("\n### cost at the export point (default tolerance, 4 parameters)\n")
-    print("| call | solver steps | time (ms) | ratio to value only | ratio to plain "
-          "value+grad | compile + first call (s) |")
+    print("| call | solver steps | time (ms) | ratio to value only | ratio to "
+          f"{calls[1][0]} | compile + first call (s) |")
     print("|---|---|---|---|---|---|")
     for (name, _), n, b, c in zip(calls, nsteps, best, comp):
         print(f"| {name} | {n} | {b * 1e3:.1f} | {b / best[0]:.2f} | {b / best[1]:.2f} | "
@@ -157,10 +166,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", default="cf,mixed,export,cost")
     ap.add_argument("--rtols", default="1e-5,1e-6,1e-7,1e-8,1e-9,1e-10")
+    ap.add_argument("--kinds", default="plain,one", help="plain, one, backsolve")
     ap.add_argument("--forward-ref", action="store_true",
                     help="recompute the export point's forward-mode reference")
     a = ap.parse_args(argv)
-    kinds = ["one"]
+    kinds = [None if k == "plain" else k for k in a.kinds.split(",")]
     rtols = [float(r) for r in a.rtols.split(",")]
     parts = a.parts.split(",")
     t0 = time.perf_counter()
