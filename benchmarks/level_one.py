@@ -14,8 +14,9 @@ What it measures, in one run on this machine:
    (the best SciPy method at its matched tolerance).
 4. Value plus gradient of a lift-trace loss with respect to c_f, cd_in, cd_out, alpha_p, in
    reverse mode (jax.grad; over steps chosen with one tangent in the error norm, the
-   default, and over the value solve's plain steps, ``sensitivity_error_control=False``)
-   and forward mode (jax.jacfwd), against one forward solve.
+   default, and over the value solve's plain steps, ``sensitivity_error_control=False``;
+   diffrax's checkpointed and backsolve adjoints) and forward mode (jax.jacfwd), against
+   one forward solve.
 
 Compile times are reported on their own; every timed call is run after a warm-up, best of
 several repeats. Run: ``.venv/bin/python benchmarks/level_one.py [--quick]
@@ -211,6 +212,7 @@ def main():
     vg_held = jax.jit(jax.value_and_grad(lambda x: loss(x, "reverse")))
     rca = diffrax.RecursiveCheckpointAdjoint()
     vg_rca = jax.jit(jax.value_and_grad(lambda x: loss(x, rca)))
+    vg_bs = jax.jit(jax.value_and_grad(lambda x: loss(x, diffrax.BacksolveAdjoint())))
     jac_fwd = jax.jit(lambda x: (loss(x, "forward"), jax.jacfwd(lambda z: loss(z, "forward"))(x)))
     jac_off = jax.jit(lambda x: (loss(x, "forward"),
                                  jax.jacfwd(lambda z: loss(z, "forward", False))(x)))
@@ -223,6 +225,7 @@ def main():
               "default)", vg_held),
              ("value+grad, reverse over plain steps (error control off)", vg_rev),
              ("value+grad, reverse (diffrax RecursiveCheckpointAdjoint)", vg_rca),
+             ("value+grad, reverse (diffrax BacksolveAdjoint: the continuous adjoint)", vg_bs),
              ("value+jacfwd, forward (batched segment solver)", jac_fwd),
              ("value+jacfwd, forward (batched, tangents not error-controlled)", jac_off),
              ("value+jacfwd, forward (diffrax ForwardMode)", jac_fm))
