@@ -66,16 +66,19 @@ def test_gradients_match_central_differences_in_both_modes():
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=2e-3)
 
 
-@pytest.mark.slow  # two compilations of the level-one solve: 15-30 s
+@pytest.mark.slow  # three compilations of the level-one solve: 20-45 s
 def test_simulate_takes_a_diffrax_adjoint_that_cannot_be_hashed():
     """``diffrax.BacksolveAdjoint`` (it carries a dict, so it cannot be a static argument of
-    ``simulate``'s jitted solve) runs, and gives the plain solve's values (the same steps)."""
+    the jitted solves) runs in ``simulate`` and ``simulate_matrix``, and gives the plain
+    solve's values (the same steps)."""
     import diffrax
 
     tr = e.simulate(P, OP, adjoint=diffrax.BacksolveAdjoint())
-    np.testing.assert_allclose(np.asarray(tr.lift), np.asarray(e.simulate(P, OP).lift),
-                               rtol=0, atol=1e-15)
+    plain = np.asarray(e.simulate(P, OP).lift)
+    np.testing.assert_allclose(np.asarray(tr.lift), plain, rtol=0, atol=1e-15)
     assert int(tr.result) == 0
+    m = e.simulate_matrix(P, [OP], adjoint=diffrax.BacksolveAdjoint())
+    np.testing.assert_allclose(np.asarray(m.lift[0]), plain, rtol=0, atol=1e-15)
 
 
 def test_export_ode_interface():

@@ -357,15 +357,20 @@ def _simulate_drive(params, drive, y0, cycles, n_samples, dt, adjoint, rtol, ato
     return _trace_from_states(grid, ys, params, drive, result, valid), yend, nsteps
 
 
-def _drive_solver(adjoint):
-    """:func:`_simulate_drive`, jitted where ``adjoint`` can be a static argument (a string,
-    None or a hashable diffrax adjoint); unjitted for an adjoint that cannot be hashed
-    (``diffrax.BacksolveAdjoint`` carries a dict), which then runs under the caller's jit."""
+def _static(fn, adjoint):
+    """``fn`` (jitted, or cached, with ``adjoint`` a static argument) where ``adjoint`` can
+    be hashed (a string, None, most diffrax adjoints); else the function it wraps, which then
+    runs under the caller's jit (``diffrax.BacksolveAdjoint`` carries a dict)."""
     try:
         hash(adjoint)
     except TypeError:
-        return _simulate_drive.__wrapped__
-    return _simulate_drive
+        return fn.__wrapped__
+    return fn
+
+
+def _drive_solver(adjoint):
+    """:func:`_simulate_drive` for ``adjoint`` (see :func:`_static`)."""
+    return _static(_simulate_drive, adjoint)
 
 
 def _as_drive(op) -> Drive:
@@ -566,12 +571,12 @@ def simulate_matrix(
             params, drives, cycles, n, float(dt), float(rtol), float(atol), max_steps, control
         )
     if n_devices == 1:
-        return _simulate_drives(params, drives, cycles, n, dt, adjoint, rtol, atol, max_steps,
-                                control)
+        return _static(_simulate_drives, adjoint)(params, drives, cycles, n, dt, adjoint, rtol,
+                                                  atol, max_steps, control)
 
     key = "batch" if batched else adjoint
-    fn = _batched_solver(cycles, n, float(dt), key, float(rtol), float(atol), max_steps,
-                         control)
+    fn = _static(_batched_solver, key)(cycles, n, float(dt), key, float(rtol), float(atol),
+                                       max_steps, control)
     n_points = drives.period.shape[0]
     return shard_map_batch(fn, (_broadcast_params(params, n_points), drives), n_devices)
 
