@@ -368,11 +368,6 @@ def _static(fn, adjoint):
     return fn
 
 
-def _drive_solver(adjoint):
-    """:func:`_simulate_drive` for ``adjoint`` (see :func:`_static`)."""
-    return _static(_simulate_drive, adjoint)
-
-
 def _as_drive(op) -> Drive:
     if isinstance(op, OperatingPoint):
         return op.drive()
@@ -459,7 +454,7 @@ def simulate(
     n = _sample_count(duration, dt)
     y_init = rest_state(params, drive) if y0 is None else jnp.asarray(y0)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else int(max_steps)
-    trace, _, _ = _drive_solver(adjoint)(
+    trace, _, _ = _static(_simulate_drive, adjoint)(
         params, drive, y_init, cycles, n, dt, adjoint, rtol, atol, max_steps,
         bool(sensitivity_error_control),
     )
@@ -523,7 +518,7 @@ def simulate_with_steps(
     check_params(params, "simulate_with_steps")
     cycles = _check_cycles(cycles)
     max_steps = step_budget(cycles, rtol, atol) if max_steps is None else max_steps
-    return _drive_solver(adjoint)(
+    return _static(_simulate_drive, adjoint)(
         params, drive, jnp.asarray(y0), _check_cycles(cycles), int(n_samples), dt, adjoint,
         rtol, atol, int(max_steps), bool(sensitivity_error_control),
     )

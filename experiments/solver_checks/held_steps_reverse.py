@@ -58,7 +58,7 @@ EXPORT_REF = np.array([2.0209e-3, -4.1747e-2, 4.9002e-2, 1.6379e-3])
 
 def lift(params, op, cycles, rtol, kind, max_steps):
     """The lift trace (m) of ``simulate(params, op, cycles, rtol=atol=rtol)`` by reverse
-    mode over plain steps (``kind`` None: ``sensitivity_error_control=False``), held
+    mode over plain steps (``kind`` ``"plain"``: ``sensitivity_error_control=False``), held
     steps (``"one"``: the default) or diffrax's backsolve adjoint (``"backsolve"``); also
     the solver's step count (the forward solve's)."""
     drive = op.drive()
@@ -66,7 +66,7 @@ def lift(params, op, cycles, rtol, kind, max_steps):
     adjoint = diffrax.BacksolveAdjoint() if kind == "backsolve" else "reverse"
     tr, _, nsteps = e.level_one.simulate_with_steps(
         params, drive, e.rest_state(params, drive), cycles, n, adjoint=adjoint, rtol=rtol,
-        atol=rtol, max_steps=int(max_steps), sensitivity_error_control=kind is not None)
+        atol=rtol, max_steps=int(max_steps), sensitivity_error_control=kind == "one")
     return tr.lift, nsteps
 
 
@@ -84,16 +84,15 @@ def _row(rtol, vals, ref):
 
 def bench_table(name, x0, v, h, rtols, kinds):
     """The derivative of :func:`bench_loss` at ``x0`` along ``v`` by each path and rtol."""
-    value = jax.jit(lambda x: bench_loss(x, 1e-11, None))
+    value = jax.jit(lambda x: bench_loss(x, 1e-11, "plain"))
     ref = float(value(x0 + h * v) - value(x0 - h * v)) / (2 * h)
-    paths = kinds
-    grads = {k: jax.jit(jax.grad(lambda x, r, k=k: bench_loss(x, r, k))) for k in paths}
+    grads = {k: jax.jit(jax.grad(lambda x, r, k=k: bench_loss(x, r, k))) for k in kinds}
     print(f"\n### {name}: reference (central difference, rtol 1e-11) {ref:.6e}\n")
-    print("| rtol | " + " | ".join(f"reverse, {k or 'plain'} steps | rel. error"
-                                  for k in paths) + " |")
-    print("|---|" + "---|---|" * len(paths))
+    print("| rtol | " + " | ".join(f"reverse, {k} steps | rel. error"
+                                  for k in kinds) + " |")
+    print("|---|" + "---|---|" * len(kinds))
     for rtol in rtols:
-        vals = [float(jnp.dot(grads[k](x0, rtol), v)) for k in paths]
+        vals = [float(jnp.dot(grads[k](x0, rtol), v)) for k in kinds]
         print(_row(rtol, vals, ref), flush=True)
 
 
@@ -132,14 +131,14 @@ def export_table(kinds, forward_ref):
         g = np.asarray(jax.jit(jax.grad(export_loss(k)))(x0))
         rel = np.abs(g - ref) / np.abs(ref)
         cells = " | ".join(f"{a:.4e} ({r:.1e})" for a, r in zip(g, rel))
-        print(f"| {k or 'plain'} | {cells} | {rel.max():.1e} |", flush=True)
+        print(f"| {k} | {cells} | {rel.max():.1e} |", flush=True)
 
 
 def cost_table(kinds, rounds=5):
     x0 = jnp.array([float(getattr(P, n)) for n in NAMES])
-    calls = [("value only (plain steps)", jax.jit(export_loss(None, steps=True)))]
+    calls = [("value only (plain steps)", jax.jit(export_loss("plain", steps=True)))]
     for k in kinds:
-        calls.append((f"value+grad, {k or 'plain'} steps",
+        calls.append((f"value+grad, {k} steps",
                       jax.jit(jax.value_and_grad(export_loss(k, steps=True), has_aux=True))))
     comp, best, nsteps = [], [np.inf] * len(calls), []
     for _, fn in calls:
@@ -170,7 +169,10 @@ def main(argv=None):
     ap.add_argument("--forward-ref", action="store_true",
                     help="recompute the export point's forward-mode reference")
     a = ap.parse_args(argv)
-    kinds = [None if k == "plain" else k for k in a.kinds.split(",")]
+    kinds = a.kinds.split(",")
+    unknown = sorted(set(kinds) - {"plain", "one", "backsolve"})
+    if unknown:
+        ap.error(f"--kinds: unknown {', '.join(unknown)} (plain, one, backsolve)")
     rtols = [float(r) for r in a.rtols.split(",")]
     parts = a.parts.split(",")
     t0 = time.perf_counter()
